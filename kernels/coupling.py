@@ -35,7 +35,20 @@ seed paper's F_p and F_M after Shigematsu 1998).  Conventions:
 
 import warp as wp
 
-from .fluid_bc import BC_PERIODIC, MacGrid, cell_pressure, component, face_velocity, unit, wrap
+from .fluid_bc import (
+    BC_PERIODIC,
+    MacGrid,
+    cell_flat,
+    cell_ghost,
+    face_atomic_add,
+    face_flat,
+    face_load,
+    face_store,
+    ghost_face,
+    unit,
+    unravel,
+    wrap,
+)
 
 DRAG_ERGUN_WEN_YU = wp.constant(0)
 DRAG_DI_FELICE = wp.constant(1)
@@ -65,44 +78,6 @@ def drag_gamma(law: int, eps: float, rel_speed: float, diameter: float, volume: 
     return 0.75 * cd_speed * rho / diameter * wp.pow(eps, -1.65) * volume
 
 
-@wp.struct
-class Stencil:
-    base: wp.vec3i
-    frac: wp.vec3
-
-
-@wp.func
-def face_stencil(grid: MacGrid, origin: wp.vec3, comp: int, x: wp.vec3):
-    """Lower corner and weights of the trilinear stencil of component ``comp``'s faces around ``x``:
-    along ``comp`` the faces sit at integer positions, along the other axes at cell centres."""
-    st = Stencil()
-    for b in range(3):
-        s = (x[b] - origin[b]) * grid.inv_spacing[b]
-        if b != comp:
-            s = s - 0.5
-        f = wp.floor(s)
-        st.base[b] = int(f)
-        st.frac[b] = s - f
-    return st
-
-
-@wp.func
-def corner_weight(st: Stencil, c: int):
-    w = float(1.0)
-    for b in range(3):
-        bit = (c >> b) & 1
-        if bit == 1:
-            w = w * st.frac[b]
-        else:
-            w = w * (1.0 - st.frac[b])
-    return w
-
-
-@wp.func
-def corner_index(st: Stencil, c: int):
-    return wp.vec3i(st.base[0] + (c & 1), st.base[1] + ((c >> 1) & 1), st.base[2] + ((c >> 2) & 1))
-
-
 @wp.func
 def fold_face(grid: MacGrid, comp: int, idx: wp.vec3i):
     """An in-range face index of component ``comp`` for a stencil corner: wrapped on periodic axes
@@ -120,89 +95,134 @@ def fold_face(grid: MacGrid, comp: int, idx: wp.vec3i):
     return m
 
 
-@wp.func
-def add_face(
-    grid: MacGrid,
-    comp: int,
-    idx: wp.vec3i,
-    value: float,
-    face_u: wp.array3d(dtype=float),
-    face_v: wp.array3d(dtype=float),
-    face_w: wp.array3d(dtype=float),
-):
-    """Atomically add ``value`` to face ``idx`` of component ``comp`` (and to its periodic twin)."""
-    m = fold_face(grid, comp, idx)
-    for twin in range(2):
-        if twin == 0 or (m[comp] == 0 and grid.bc_type[2 * comp] == BC_PERIODIC):
-            if twin == 1:
-                m[comp] = grid.shape[comp]
-            if comp == 0:
-                wp.atomic_add(face_u, m[0], m[1], m[2], value)
-            elif comp == 1:
-                wp.atomic_add(face_v, m[0], m[1], m[2], value)
-            else:
-                wp.atomic_add(face_w, m[0], m[1], m[2], value)
+# ---------------------------------------------------------------------- padded fields
+# The particles read the fluid from copies of its fields with one ghost layer all round ("pads":
+# (n_a + 3, n_b + 2, n_c + 2) for the faces of component a, (n_x + 2, n_y + 2, n_z + 2) for the
+# cells; pad entry [i + 1, j + 1, k + 1] is face or cell (i, j, k)), so the interpolation needs no
+# boundary logic, and they return their momentum into pads of the same shape that are then folded
+# onto the faces.  The boundary rules are resolved once, at set-up, into gather tables (PadMaps):
+# at run time a pad entry is one multiply-add of one field entry, whatever the boundary.
 
 
-@wp.kernel
-def pad_face_fields(
-    grid: MacGrid,
-    comp: int,
-    u: wp.array3d(dtype=float),
-    v: wp.array3d(dtype=float),
-    w: wp.array3d(dtype=float),
-    cell_p: wp.array3d(dtype=float),
-    # Out: (n_a + 3, n_b + 2, n_c + 2) arrays, entry [i + 1, j + 1, k + 1] is face (i, j, k)
-    velocity_pad_out: wp.array3d(dtype=float),
-    pressure_gradient_pad_out: wp.array3d(dtype=float),
-):
-    """Component ``comp``'s face velocity and relative-pressure gradient with one ghost layer all round,
-    so that the particle interpolation reads them without boundary logic.  Ghost velocities follow the
-    fluid's boundary conditions; a gradient beyond the domain is that of the nearest boundary face."""
-    i, j, k = wp.tid()
-    idx = wp.vec3i(i - 1, j - 1, k - 1)
-    e = unit(comp)
-    interior = True
-    for b in range(3):
-        top = grid.shape[b] - 1
-        if b == comp:
-            top = grid.shape[b] - 1  # faces 1 .. n-1: both neighbouring cells exist
-            if idx[b] < 1 or idx[b] > top:
-                interior = False
-        elif idx[b] < 0 or idx[b] > top:
-            interior = False
-    if interior:  # no boundary logic needed
-        lo = idx - e
-        velocity_pad_out[i, j, k] = component(u, v, w, comp, idx)
-        dp = cell_p[idx[0], idx[1], idx[2]] - cell_p[lo[0], lo[1], lo[2]]
-        pressure_gradient_pad_out[i, j, k] = dp * grid.inv_spacing[comp]
-    else:
-        velocity_pad_out[i, j, k] = face_velocity(grid, u, v, w, comp, idx)
-        f = fold_face(grid, comp, idx)
-        dp = cell_pressure(grid, cell_p, f) - cell_pressure(grid, cell_p, f - e)
-        pressure_gradient_pad_out[i, j, k] = dp * grid.inv_spacing[comp]
+@wp.struct
+class PadMaps:
+    """Tables of :func:`build_pad_maps`.  Entry t runs over the pads of the u, v, w faces and then
+    the cell pad, concatenated (flat, row-major each); ``start`` = (start of v, of w, of the cells,
+    total).  Faces: velocity = scale u[src] + shift (the fluid's ghost rule);
+    grad p = hi_scale p[hi] - lo_scale p[lo] + grad_shift (the gradient across the nearest
+    in-range face); the scatter folds the entry onto face ``fold`` (and its periodic ``twin``,
+    -1: none).  Cells: porosity = eps[src] (zero gradient beyond the domain)."""
 
-
-@wp.kernel
-def pad_cell_field(
-    grid: MacGrid,
-    field: wp.array3d(dtype=float),
-    # Out: (n_x + 2, n_y + 2, n_z + 2), zero gradient beyond the domain
-    field_pad_out: wp.array3d(dtype=float),
-):
-    i, j, k = wp.tid()
-    a = wp.clamp(i - 1, 0, grid.shape[0] - 1)
-    b = wp.clamp(j - 1, 0, grid.shape[1] - 1)
-    c = wp.clamp(k - 1, 0, grid.shape[2] - 1)
-    field_pad_out[i, j, k] = field[a, b, c]
+    start: wp.vec4i
+    src: wp.array(dtype=int)
+    scale: wp.array(dtype=float)
+    shift: wp.array(dtype=float)
+    hi: wp.array(dtype=int)
+    lo: wp.array(dtype=int)
+    hi_scale: wp.array(dtype=float)
+    lo_scale: wp.array(dtype=float)
+    grad_shift: wp.array(dtype=float)
+    fold: wp.array(dtype=int)
+    twin: wp.array(dtype=int)
 
 
 @wp.func
-def interpolate_padded(
-    grid: MacGrid, origin: wp.vec3, field_pad: wp.array3d(dtype=float), staggered_axis: int, x: wp.vec3
+def pad_segment(maps: PadMaps, t: int):
+    """(segment of pad entry t: 0..2 the faces of that component, 3 the cells; its first entry)."""
+    if t < maps.start[0]:
+        return 0, 0
+    if t < maps.start[1]:
+        return 1, maps.start[0]
+    if t < maps.start[2]:
+        return 2, maps.start[1]
+    return 3, maps.start[2]
+
+
+@wp.func
+def pad_entry(grid: MacGrid, maps: PadMaps, t: int):
+    """(segment, grid index) of pad entry t (:func:`pad_segment`)."""
+    seg, begin = pad_segment(maps, t)
+    local = t - begin
+    dims = wp.vec3i(grid.shape[0] + 2, grid.shape[1] + 2, grid.shape[2] + 2)
+    if seg < 3:
+        dims[seg] = dims[seg] + 1
+    k = local % dims[2]
+    r = local // dims[2]
+    return seg, wp.vec3i(r // dims[1] - 1, r % dims[1] - 1, k - 1)
+
+
+@wp.kernel
+def build_pad_maps(grid: MacGrid, maps: PadMaps):
+    """Fill ``maps`` from the generic boundary resolvers (set-up, once)."""
+    t = wp.tid()
+    seg, idx = pad_entry(grid, maps, t)
+    if seg == 3:
+        m = wp.vec3i(0, 0, 0)
+        for b in range(3):
+            m[b] = wp.clamp(idx[b], 0, grid.shape[b] - 1)
+        maps.src[t] = cell_flat(grid, m)
+        maps.scale[t] = 1.0
+        maps.fold[t] = -1
+        maps.twin[t] = -1
+        return
+    comp = seg
+    m, scale, offset = ghost_face(grid, comp, idx)
+    maps.src[t] = face_flat(grid, comp, m)
+    maps.scale[t] = scale
+    maps.shift[t] = offset
+    f = fold_face(grid, comp, idx)
+    mh, sh, oh = cell_ghost(grid, f)
+    ml, sl, ol = cell_ghost(grid, f - unit(comp))
+    inv = grid.inv_spacing[comp]
+    maps.hi[t] = cell_flat(grid, mh)
+    maps.lo[t] = cell_flat(grid, ml)
+    maps.hi_scale[t] = sh * inv
+    maps.lo_scale[t] = sl * inv
+    maps.grad_shift[t] = (oh - ol) * inv
+    maps.fold[t] = face_flat(grid, comp, f)
+    maps.twin[t] = -1
+    if f[comp] == 0 and grid.bc_type[2 * comp] == BC_PERIODIC:
+        g = wp.vec3i(f[0], f[1], f[2])
+        g[comp] = grid.shape[comp]
+        maps.twin[t] = face_flat(grid, comp, g)
+
+
+@wp.kernel
+def pad_fields(
+    grid: MacGrid,
+    maps: PadMaps,
+    # State in (flat):
+    u: wp.array(dtype=float),
+    v: wp.array(dtype=float),
+    w: wp.array(dtype=float),
+    cell_p: wp.array(dtype=float),
+    cell_porosity: wp.array(dtype=float),
+    # Out (flat views of the pads):
+    u_pad: wp.array(dtype=float),
+    v_pad: wp.array(dtype=float),
+    w_pad: wp.array(dtype=float),
+    gx_pad: wp.array(dtype=float),
+    gy_pad: wp.array(dtype=float),
+    gz_pad: wp.array(dtype=float),
+    porosity_pad: wp.array(dtype=float),
 ):
-    """Trilinear value at ``x`` of a padded field: faces normal to ``staggered_axis`` (0..2), or cell
-    centres (-1).  ``x`` is clamped into the grid, so a particle outside samples the boundary."""
+    """Face velocities, relative-pressure gradients and cell porosity with their ghost layer (one
+    launch over every pad entry; :class:`PadMaps`)."""
+    t = wp.tid()
+    c, begin = pad_segment(maps, t)
+    if c == 3:
+        porosity_pad[t - begin] = cell_porosity[maps.src[t]]
+        return
+    grad = maps.hi_scale[t] * cell_p[maps.hi[t]] - maps.lo_scale[t] * cell_p[maps.lo[t]] + maps.grad_shift[t]
+    face_store(u_pad, v_pad, w_pad, c, t - begin, maps.scale[t] * face_load(u, v, w, c, maps.src[t]) + maps.shift[t])
+    face_store(gx_pad, gy_pad, gz_pad, c, t - begin, grad)
+
+
+@wp.func
+def pad_stencil(grid: MacGrid, origin: wp.vec3, x: wp.vec3, staggered_axis: int):
+    """Lower pad corner and weights of the trilinear stencil around ``x`` of the faces normal to
+    ``staggered_axis`` (0..2: they sit at integer positions along it, at cell centres across), or of
+    the cell centres (-1).  ``x`` is clamped into the grid, so a particle outside uses the boundary."""
     base = wp.vec3i(0, 0, 0)
     t = wp.vec3(0.0)
     for b in range(3):
@@ -213,6 +233,12 @@ def interpolate_padded(
         f = wp.floor(s)
         base[b] = int(f) + 1
         t[b] = s - f
+    return base, t
+
+
+@wp.func
+def trilinear(field_pad: wp.array3d(dtype=float), base: wp.vec3i, t: wp.vec3):
+    """Trilinear value of a padded field from its stencil (:func:`pad_stencil`)."""
     i, j, k = base[0], base[1], base[2]
     c00 = field_pad[i, j, k] * (1.0 - t[0]) + field_pad[i + 1, j, k] * t[0]
     c10 = field_pad[i, j + 1, k] * (1.0 - t[0]) + field_pad[i + 1, j + 1, k] * t[0]
@@ -221,6 +247,25 @@ def interpolate_padded(
     c0 = c00 * (1.0 - t[1]) + c10 * t[1]
     c1 = c01 * (1.0 - t[1]) + c11 * t[1]
     return c0 * (1.0 - t[2]) + c1 * t[2]
+
+
+@wp.func
+def scatter_trilinear(field_pad: wp.array3d(dtype=float), base: wp.vec3i, t: wp.vec3, value: float):
+    """Add ``value`` to a pad with the weights of :func:`trilinear` (its transpose)."""
+    for c in range(8):
+        bx = c & 1
+        by = (c >> 1) & 1
+        bz = (c >> 2) & 1
+        wx = 1.0 - t[0]
+        if bx == 1:
+            wx = t[0]
+        wy = 1.0 - t[1]
+        if by == 1:
+            wy = t[1]
+        wz = 1.0 - t[2]
+        if bz == 1:
+            wz = t[2]
+        wp.atomic_add(field_pad, base[0] + bx, base[1] + by, base[2] + bz, wx * wy * wz * value)
 
 
 @wp.kernel
@@ -232,7 +277,7 @@ def sample_fluid(
     fluid_dt_in: wp.array(dtype=float),
     first: int,
     pressure_force: int,
-    # State in (padded fields, see pad_face_fields / pad_cell_field):
+    # State in (padded fields, see pad_fields):
     particle_x: wp.array(dtype=wp.vec3),
     u_pad: wp.array3d(dtype=float),
     v_pad: wp.array3d(dtype=float),
@@ -252,23 +297,19 @@ def sample_fluid(
     i = wp.tid()
     x = particle_x[i]
     r = particle_radius[i]
-    uf = wp.vec3(
-        interpolate_padded(grid, origin, u_pad, 0, x),
-        interpolate_padded(grid, origin, v_pad, 1, x),
-        interpolate_padded(grid, origin, w_pad, 2, x),
-    )
-    grad_p = wp.vec3(
-        interpolate_padded(grid, origin, gx_pad, 0, x),
-        interpolate_padded(grid, origin, gy_pad, 1, x),
-        interpolate_padded(grid, origin, gz_pad, 2, x),
-    )
+    bu, tu = pad_stencil(grid, origin, x, 0)
+    bv, tv = pad_stencil(grid, origin, x, 1)
+    bw, tw = pad_stencil(grid, origin, x, 2)
+    uf = wp.vec3(trilinear(u_pad, bu, tu), trilinear(v_pad, bv, tv), trilinear(w_pad, bw, tw))
+    grad_p = wp.vec3(trilinear(gx_pad, bu, tu), trilinear(gy_pad, bv, tv), trilinear(gz_pad, bw, tw))
     a_f = wp.vec3(0.0)
     if first == 0:
         a_f = (uf - particle_fluid_velocity[i]) / fluid_dt_in[0]
     particle_fluid_velocity[i] = uf
     particle_fluid_acceleration_out[i] = a_f
     particle_pressure_force_out[i] = -float(pressure_force) * (4.0 / 3.0 * wp.pi * r * r * r) * grad_p
-    particle_porosity_out[i] = interpolate_padded(grid, origin, porosity_pad, -1, x)
+    bc, tc = pad_stencil(grid, origin, x, -1)
+    particle_porosity_out[i] = trilinear(porosity_pad, bc, tc)
 
 
 @wp.kernel
@@ -281,25 +322,55 @@ def scatter_exchange(
     # State in:
     particle_x: wp.array(dtype=wp.vec3),
     particle_impulse: wp.array(dtype=wp.vec3),
-    # Out:
-    face_source_u: wp.array3d(dtype=float),
-    face_source_v: wp.array3d(dtype=float),
-    face_source_w: wp.array3d(dtype=float),
+    # Out (pads of the face shapes, zero on entry; fold_exchange empties them):
+    source_u_pad: wp.array3d(dtype=float),
+    source_v_pad: wp.array3d(dtype=float),
+    source_w_pad: wp.array3d(dtype=float),
 ):
-    """Return minus each particle's exchanged impulse J [N s] to the faces of its stencil:
-    S_a += -w J_a / (rho_f V_cell dt_f)  [m/s^2]  (faces outside the grid fold onto the nearest,
-    or onto their periodic image; a periodic pair of twin faces both receive the share)."""
+    """Return minus each particle's exchanged impulse J [N s] to the faces of its stencil, with the
+    interpolation's own weights:  S_a += -w J_a / (rho_f V_cell dt_f)  [m/s^2]  (into the pads;
+    :func:`fold_exchange` moves them onto the faces)."""
     i = wp.tid()
     x = particle_x[i]
     J = particle_impulse[i]
     vol = grid.spacing[0] * grid.spacing[1] * grid.spacing[2]
     scale = -1.0 / (fluid_density * vol * fluid_dt_in[0])
-    for comp in range(3):
-        st = face_stencil(grid, origin, comp, x)
-        for c in range(8):
-            s = corner_weight(st, c) * J[comp] * scale
-            add_face(grid, comp, corner_index(st, c), s, face_source_u, face_source_v, face_source_w)
+    bu, tu = pad_stencil(grid, origin, x, 0)
+    bv, tv = pad_stencil(grid, origin, x, 1)
+    bw, tw = pad_stencil(grid, origin, x, 2)
+    scatter_trilinear(source_u_pad, bu, tu, J[0] * scale)
+    scatter_trilinear(source_v_pad, bv, tv, J[1] * scale)
+    scatter_trilinear(source_w_pad, bw, tw, J[2] * scale)
     particle_impulse[i] = wp.vec3(0.0)
+
+
+@wp.kernel
+def fold_exchange(
+    maps: PadMaps,
+    # In/out (flat views): the exchange pads, emptied
+    source_u_pad: wp.array(dtype=float),
+    source_v_pad: wp.array(dtype=float),
+    source_w_pad: wp.array(dtype=float),
+    # Out (flat, zero on entry):
+    face_source_u: wp.array(dtype=float),
+    face_source_v: wp.array(dtype=float),
+    face_source_w: wp.array(dtype=float),
+):
+    """Fold each face pad entry onto its face (:class:`PadMaps`: the nearest in-range face, or the
+    periodic image, whose twin face receives the same share) and empty the pad."""
+    t = wp.tid()
+    c, begin = pad_segment(maps, t)
+    s = face_load(source_u_pad, source_v_pad, source_w_pad, c, t - begin)
+    if s != 0.0:
+        face_store(source_u_pad, source_v_pad, source_w_pad, c, t - begin, 0.0)
+        face_atomic_add(face_source_u, face_source_v, face_source_w, c, maps.fold[t], s)
+        if maps.twin[t] >= 0:
+            face_atomic_add(face_source_u, face_source_v, face_source_w, c, maps.twin[t], s)
+
+
+GATE_ALL = wp.constant(0)  # volume source in every cell ("full")
+GATE_CONTACT = wp.constant(1)  # only where the contact-force sum rose ("gated")
+GATE_NONE = wp.constant(2)  # no volume source ("none")
 
 
 @wp.kernel
@@ -308,19 +379,24 @@ def porosity_from_solid(
     cell_volume: wp.float64,
     porosity_floor: float,
     fluid_dt_in: wp.array(dtype=float),
-    gate_source: int,
+    gate_mode: int,
     # State in:
     cell_solid: wp.array3d(dtype=wp.float64),
+    cell_force: wp.array3d(dtype=wp.float64),
+    # In/out: the values of the last fluid step in, this step's out
     cell_solid_prev: wp.array3d(dtype=wp.float64),
-    cell_gate: wp.array3d(dtype=int),
+    cell_force_prev: wp.array3d(dtype=wp.float64),
     # Out:
+    cell_gate_out: wp.array3d(dtype=int),
     cell_porosity_out: wp.array3d(dtype=float),
     cell_source_out: wp.array3d(dtype=float),
     cell_delta_porosity_out: wp.array3d(dtype=wp.float64),
     low_porosity_out: wp.array(dtype=int),
 ):
-    """eps = 1 - V_s / V_cell (float64, floored); the volume source s = -G d(eps)/dt_f of the continuity
-    (G = 1 everywhere unless ``gate_source``); d(eps) is kept in float64 for the pore-pressure stage."""
+    """eps = 1 - V_s / V_cell (float64, floored); the gate G (GATE_*: 1, or 1 where the sum of contact
+    normal forces in the cell rose since the last fluid step (SEED.md sec. 2), or 0); the volume
+    source s = -G d(eps)/dt_f of the continuity, d(eps) kept in float64 for the pore-pressure stage;
+    then this step's solid volume and force sum become the "last" ones."""
     i, j, k = wp.tid()
     solid = cell_solid[i, j, k]
     d_eps = (cell_solid_prev[i, j, k] - solid) / cell_volume
@@ -330,43 +406,50 @@ def porosity_from_solid(
         wp.atomic_add(low_porosity_out, 0, 1)
         eps32 = porosity_floor
     cell_porosity_out[i, j, k] = eps32
+    force = cell_force[i, j, k]
     gate = int(1)
-    if gate_source != 0:
-        gate = cell_gate[i, j, k]
+    if gate_mode == GATE_NONE:
+        gate = 0
+    elif gate_mode == GATE_CONTACT:
+        if force <= cell_force_prev[i, j, k]:
+            gate = 0
+    cell_gate_out[i, j, k] = gate
     cell_source_out[i, j, k] = -float(d_eps) / fluid_dt_in[0] * float(gate)
     cell_delta_porosity_out[i, j, k] = d_eps
+    cell_solid_prev[i, j, k] = solid
+    cell_force_prev[i, j, k] = force
 
 
-@wp.kernel
-def contact_force_gate(
-    cell_force: wp.array3d(dtype=wp.float64),
-    cell_force_prev: wp.array3d(dtype=wp.float64),
-    cell_gate_out: wp.array3d(dtype=int),
-):
-    """G = 1 where the sum of contact normal forces in the cell rose since the last fluid step (SEED.md sec. 2)."""
-    i, j, k = wp.tid()
-    g = int(0)
-    if cell_force[i, j, k] > cell_force_prev[i, j, k]:
-        g = 1
-    cell_gate_out[i, j, k] = g
-
-
-@wp.kernel
-def face_porosity_from_cells(
-    grid: MacGrid,
-    comp: int,
-    cell_porosity: wp.array3d(dtype=float),
-    face_porosity_out: wp.array3d(dtype=float),
-):
+@wp.func
+def face_porosity(grid: MacGrid, cell_porosity: wp.array(dtype=float), comp: int, idx: wp.vec3i):
     """eps on a face = mean of its two cells (the one cell on a boundary face)."""
-    i, j, k = wp.tid()
-    idx = wp.vec3i(i, j, k)
-    e = unit(comp)
     n = grid.shape[comp]
-    lo = idx - e
+    lo = idx - unit(comp)
     hi = idx
     if idx[comp] == 0:
         lo = idx
     if idx[comp] == n:
         hi = lo
-    face_porosity_out[i, j, k] = 0.5 * (cell_porosity[lo[0], lo[1], lo[2]] + cell_porosity[hi[0], hi[1], hi[2]])
+    return 0.5 * (cell_porosity[cell_flat(grid, lo)] + cell_porosity[cell_flat(grid, hi)])
+
+
+@wp.kernel
+def face_porosity_from_cells(
+    grid: MacGrid,
+    cell_porosity: wp.array(dtype=float),
+    # Out (flat):
+    eps_u_out: wp.array(dtype=float),
+    eps_v_out: wp.array(dtype=float),
+    eps_w_out: wp.array(dtype=float),
+):
+    """The face porosities of all three components (:func:`face_porosity`), launched over the
+    (n_x + 1)(n_y + 1)(n_z + 1) nodes."""
+    nx, ny, nz = grid.shape[0], grid.shape[1], grid.shape[2]
+    idx = unravel(wp.tid(), ny + 1, nz + 1)
+    i, j, k = idx[0], idx[1], idx[2]
+    if j < ny and k < nz:
+        eps_u_out[face_flat(grid, 0, idx)] = face_porosity(grid, cell_porosity, 0, idx)
+    if i < nx and k < nz:
+        eps_v_out[face_flat(grid, 1, idx)] = face_porosity(grid, cell_porosity, 1, idx)
+    if i < nx and j < ny:
+        eps_w_out[face_flat(grid, 2, idx)] = face_porosity(grid, cell_porosity, 2, idx)

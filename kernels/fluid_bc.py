@@ -374,6 +374,19 @@ def face_store(u: wp.array(dtype=float), v: wp.array(dtype=float), w: wp.array(d
 
 
 @wp.func(inline=True)
+def face_atomic_add(
+    u: wp.array(dtype=float), v: wp.array(dtype=float), w: wp.array(dtype=float), c: int, f: int, x: float
+):
+    """Entry ``f`` of the (flat) array of component ``c`` += x, atomically."""
+    if c == 0:
+        wp.atomic_add(u, f, x)
+    elif c == 1:
+        wp.atomic_add(v, f, x)
+    else:
+        wp.atomic_add(w, f, x)
+
+
+@wp.func(inline=True)
 def shifted(idx: wp.vec3i, b: int, x: int):
     """``idx`` with coordinate ``b`` replaced by ``x``."""
     m = wp.vec3i(idx[0], idx[1], idx[2])

@@ -21,10 +21,14 @@ from .kernels.coupling import (
     DRAG_DI_FELICE,
     DRAG_ERGUN_WEN_YU,
     DRAG_NONE,
-    contact_force_gate,
+    GATE_ALL,
+    GATE_CONTACT,
+    GATE_NONE,
+    PadMaps,
+    build_pad_maps,
     face_porosity_from_cells,
-    pad_cell_field,
-    pad_face_fields,
+    fold_exchange,
+    pad_fields,
     porosity_from_solid,
     sample_fluid,
     scatter_exchange,
@@ -100,11 +104,13 @@ class Coupling:
         self.low_porosity = wp.zeros(1, dtype=int, device=dev)
         nx, ny, nz = shape
         pads = [(nx + 3, ny + 2, nz + 2), (nx + 2, ny + 3, nz + 2), (nx + 2, ny + 2, nz + 3)]
-        #: face velocities and pressure gradients with a ghost layer, for the particle interpolation
+        #: face velocities and pressure gradients with a ghost layer, for the particle interpolation;
+        #: the exchanged momentum on the same pads before it is folded onto the faces
         self.velocity_pad = [wp.zeros(sh, dtype=float, device=dev) for sh in pads]
         self.pressure_gradient_pad = [wp.zeros(sh, dtype=float, device=dev) for sh in pads]
         self.porosity_pad = wp.zeros((nx + 2, ny + 2, nz + 2), dtype=float, device=dev)
-        self.gated = config.volume_source == "gated"
+        self.source_pad = [wp.zeros(sh, dtype=float, device=dev) for sh in pads]
+        self.pad_maps = self._make_pad_maps([int(np.prod(sh)) for sh in pads], (nx + 2) * (ny + 2) * (nz + 2))
         self.cell_force = SimpleNamespace(
             origin=self.origin,
             inv_spacing=wp.vec3(*[1.0 / h for h in grid.spacing]),
@@ -147,22 +153,30 @@ class Coupling:
         f, cfg = self.fluid.config, self.config
         return (DRAG_LAWS[cfg.drag], f.density, f.viscosity, cfg.added_mass_coefficient, int(cfg.pressure_force))
 
+    def _make_pad_maps(self, face_sizes: list[int], cell_size: int) -> PadMaps:
+        """The gather tables of the pads (kernels/coupling.py: PadMaps), built once on the device."""
+        dev = self.model.device
+        maps = PadMaps()
+        starts = np.cumsum([*face_sizes, cell_size])
+        maps.start = wp.vec4i(*[int(v) for v in starts])
+        total = int(starts[-1])
+        for name, dtype in (("src", int), ("hi", int), ("lo", int), ("fold", int), ("twin", int)):
+            setattr(maps, name, wp.zeros(total, dtype=dtype, device=dev))
+        for name in ("scale", "shift", "hi_scale", "lo_scale", "grad_shift"):
+            setattr(maps, name, wp.zeros(total, dtype=float, device=dev))
+        wp.launch(build_pad_maps, dim=total, inputs=[self.fluid.mac_grid, maps], device=dev)
+        self._pad_total, self._face_pad_total = total, int(starts[2])
+        return maps
+
     def sample(self, state, first: bool = False) -> None:
         """After a fluid step: the fluid velocity, acceleration, porosity and pressure force at each particle."""
         f, m = self.fluid, self.model
-        for a in range(3):
-            wp.launch(
-                pad_face_fields,
-                dim=self.velocity_pad[a].shape,
-                inputs=[f.mac_grid, a, *f.face_velocity, f.cell_p],
-                outputs=[self.velocity_pad[a], self.pressure_gradient_pad[a]],
-                device=m.device,
-            )
+        flat = f._flat
         wp.launch(
-            pad_cell_field,
-            dim=self.porosity_pad.shape,
-            inputs=[f.mac_grid, f.cell_porosity],
-            outputs=[self.porosity_pad],
+            pad_fields,
+            dim=self._pad_total,
+            inputs=[f.mac_grid, self.pad_maps, *flat(f.face_velocity), flat(f.cell_p), flat(f.cell_porosity)],
+            outputs=[*flat(self.velocity_pad), *flat(self.pressure_gradient_pad), flat(self.porosity_pad)],
             device=m.device,
         )
         wp.launch(
@@ -192,6 +206,7 @@ class Coupling:
     # ------------------------------------------------------------------ stage 5
     def _porosity(self) -> None:
         f, dev = self.fluid, self.model.device
+        mode = {"full": GATE_ALL, "gated": GATE_CONTACT, "none": GATE_NONE}[self.config.volume_source]
         wp.launch(
             porosity_from_solid,
             dim=tuple(self.grid.shape),
@@ -199,37 +214,35 @@ class Coupling:
                 wp.float64(self.cell_volume),
                 self.config.porosity_floor,
                 self.interval_dt,
-                int(self.config.volume_source != "full"),
+                mode,
                 self.cell_solid,
-                self.cell_solid_prev,
-                self.cell_gate,
+                self.cell_force.sum,
             ],
-            outputs=[f.cell_porosity, f.cell_source, self.cell_delta_porosity, self.low_porosity],
+            outputs=[
+                self.cell_solid_prev,
+                self.cell_force_prev,
+                self.cell_gate,
+                f.cell_porosity,
+                f.cell_source,
+                self.cell_delta_porosity,
+                self.low_porosity,
+            ],
             device=dev,
         )
-        for a in range(3):
-            wp.launch(
-                face_porosity_from_cells,
-                dim=f.face_porosity[a].shape,
-                inputs=[f.mac_grid, a, f.cell_porosity],
-                outputs=[f.face_porosity[a]],
-                device=dev,
-            )
+        nx, ny, nz = self.grid.shape
+        wp.launch(
+            face_porosity_from_cells,
+            dim=(nx + 1) * (ny + 1) * (nz + 1),
+            inputs=[f.mac_grid, f._flat(f.cell_porosity)],
+            outputs=f._flat(f.face_porosity),
+            device=dev,
+        )
 
     def before_fluid_step(self, state) -> None:
-        """Stage 5: porosity and volume source at the new positions; the interval's momentum exchange."""
+        """Stage 5: porosity, gate and volume source at the new positions (the solid volume and
+        contact-force sums of this step then become the "last" ones); the interval's momentum exchange."""
         f, m = self.fluid, self.model
         compute_solid_volume(self.grid, m, state, self.cell_solid, periodic=self.periodic)
-        if self.gated:
-            wp.launch(
-                contact_force_gate,
-                dim=tuple(self.grid.shape),
-                inputs=[self.cell_force.sum, self.cell_force_prev],
-                outputs=[self.cell_gate],
-                device=m.device,
-            )
-        elif self.config.volume_source == "none":
-            self.cell_gate.zero_()
         self._porosity()
         for a in range(3):
             f.face_source[a].zero_()
@@ -237,13 +250,18 @@ class Coupling:
             scatter_exchange,
             dim=m.particle_count,
             inputs=[f.mac_grid, self.origin, f.config.density, self.interval_dt, state.particle_x],
-            outputs=[state.particle_exchange_impulse, *f.face_source],
+            outputs=[state.particle_exchange_impulse, *self.source_pad],
+            device=m.device,
+        )
+        wp.launch(
+            fold_exchange,
+            dim=self._face_pad_total,
+            inputs=[self.pad_maps],
+            outputs=[*f._flat(self.source_pad), *f._flat(f.face_source)],
             device=m.device,
         )
 
     def after_fluid_step(self, state) -> None:
-        wp.copy(self.cell_solid_prev, self.cell_solid)
-        wp.copy(self.cell_force_prev, self.cell_force.sum)
         self.sample(state)
 
     def state_arrays(self) -> dict[str, wp.array]:

@@ -87,7 +87,10 @@ def boundary_cluster(cell, skin, r):
     return np.array(xs)
 
 
-def make_scene(device, seed, neighbor_capacity=32, speed=0.0):
+SEARCHES = ["hash_grid", "all_pairs"]
+
+
+def make_scene(device, seed, neighbor_capacity=32, speed=0.0, search="hash_grid"):
     """~510 polydisperse spheres in 40 x 20 x 20 mm (12 x 6 x 6 hash cells, so the 8^3 hash table
     aliases along x), a quarter of them fixed, some exactly on cell boundaries; random velocities
     of ``speed``."""
@@ -112,19 +115,22 @@ def make_scene(device, seed, neighbor_capacity=32, speed=0.0):
         v = None if fixed else speed * rng.normal(size=(len(x), 3)) / np.sqrt(3.0)
         b.add_particles(x, r, material=SOFT, velocities=v, fixed=fixed)
     model = b.finalize(device=device)
-    sim = wd.Simulation(model, dt=1e-5, gravity=(0.0, 0.0, 0.0), skin=skin, neighbor_capacity=neighbor_capacity)
+    sim = wd.Simulation(
+        model, dt=1e-5, gravity=(0.0, 0.0, 0.0), skin=skin, neighbor_capacity=neighbor_capacity, neighbor_search=search
+    )
     assert sim.neighbors.cell_size == pytest.approx(cell)
     return sim
 
 
+@pytest.mark.parametrize("search", SEARCHES)
 @pytest.mark.parametrize("neighbor_capacity", [32, 2])
-def test_verlet_list_equals_brute_force(device, neighbor_capacity):
+def test_verlet_list_equals_brute_force(device, neighbor_capacity, search):
     """List of every free i == {j != i : |x_j - x_i| < r_i + r_j + skin} at x_ref, exactly.
 
     Checked after the first build and again after the particles have moved more than skin/2 (so
     the list was rebuilt on the device). Capacity 2 forces the overflow -> grow -> repeat path.
     """
-    sim = make_scene(device, seed=1, neighbor_capacity=neighbor_capacity, speed=0.5)
+    sim = make_scene(device, seed=1, neighbor_capacity=neighbor_capacity, speed=0.5, search=search)
     m = sim.model
     r, fixed = m.host.radius.astype(np.float32).astype(np.float64), m.host.fixed
     skin = sim.neighbors.skin
@@ -149,7 +155,8 @@ def test_verlet_list_equals_brute_force(device, neighbor_capacity):
     assert got == expected, f"missing {sorted(expected - got)[:5]}, extra {sorted(got - expected)[:5]}"
 
 
-def test_contacts_complete_across_verlet_interval(device):
+@pytest.mark.parametrize("search", SEARCHES)
+def test_contacts_complete_across_verlet_interval(device, search):
     """Verlet criterion: while every particle has moved < skin/2 since the build, the contacts
     evaluated (from the stale list) equal the brute-force contacts |x_j - x_i| < r_i + r_j; once
     one has moved more than skin/2 the list is rebuilt, and the contacts still equal them.
@@ -176,7 +183,7 @@ def test_contacts_complete_across_verlet_interval(device):
     far = {(2 * k + a, 2 * k + 1 - a) for k in range(1, 64, 2) for a in (0, 1)}
     b = wd.SceneBuilder()
     b.add_particles(np.array(xs), np.array(rs), material=SOFT, velocities=np.array(vs))
-    sim = wd.Simulation(b.finalize(device=device), dt=dt, gravity=(0.0, 0.0, 0.0), skin=skin)
+    sim = wd.Simulation(b.finalize(device=device), dt=dt, gravity=(0.0, 0.0, 0.0), skin=skin, neighbor_search=search)
     r = sim.model.host.radius.astype(np.float32).astype(np.float64)
     free = np.zeros(len(r), int)
     x0 = sim.model.host.x0.astype(np.float32)
@@ -185,7 +192,7 @@ def test_contacts_complete_across_verlet_interval(device):
     sim.step(steps - 1)
     x_before = sim.state().x  # positions the last step's contacts are evaluated at
     sim.step(1)
-    if device == "cpu":  # on CUDA the list is rebuilt every step (kernels/neighbors.py)
+    if device == "cpu" or search == "all_pairs":  # on CUDA a hash-grid list is rebuilt every step
         np.testing.assert_array_equal(sim.neighbors.x_ref.numpy(), x0)  # no rebuild
     assert np.linalg.norm(x_before - x0, axis=1).max() < 0.5 * skin
     expected, closest = brute_force_pairs(x_before, r, free, 0.0)
@@ -204,3 +211,10 @@ def test_contacts_complete_across_verlet_interval(device):
     got = engine_contact_pairs(sim)
     assert got == expected, f"missing {sorted(expected - got)[:5]}, extra {sorted(got - expected)[:5]}"
     assert len(expected & far) >= 2 * 16  # far pairs that closed
+
+
+def test_unknown_neighbor_search_is_refused():
+    b = wd.SceneBuilder()
+    b.add_particles(np.zeros((1, 3)), np.array([1e-3]), material=SOFT)
+    with pytest.raises(wd.ConfigError, match="neighbor_search = 'octree' must be one of"):
+        wd.Simulation(b.finalize(device="cpu"), dt=1e-5, neighbor_search="octree")

@@ -14,7 +14,7 @@ from .errors import ConfigError, SimulationError, check_positive, check_positive
 from .kernels.contact import eval_contact_forces
 from .kernels.health import measure
 from .kernels.integrate import integrate, tick
-from .kernels.neighbors import build_neighbors, update_neighbors
+from .kernels.neighbors import ALL_PAIRS_MAX, build_neighbors, update_neighbors
 from .model import Model
 from .timestep import TimeStepReport, report_time_step, time_step_report
 
@@ -75,6 +75,9 @@ class Simulation:
     graph_steps        steps per captured graph (default 200)
     max_initial_overlap  largest initial overlap / smaller radius accepted (default 0.01); more is an error
     fluid_substeps     N: the fluid (if the model has one) advances once every N DEM steps, by N dt
+    neighbor_search    "auto" (default: "all_pairs" up to kernels.neighbors.ALL_PAIRS_MAX particles, else
+                       "hash_grid"), "all_pairs" (N tests per particle, rebuilt only when the skin
+                       demands, on every device) or "hash_grid" (wp.HashGrid; on CUDA rebuilt every step)
     """
 
     def __init__(
@@ -89,6 +92,7 @@ class Simulation:
         graph_steps: int = 200,
         fluid_substeps: int = 1,
         max_initial_overlap: float = 0.01,
+        neighbor_search: str = "auto",
     ) -> None:
         if not isinstance(model, Model):
             raise ConfigError(f"model must be a warpdem.Model (SceneBuilder.finalize()), got {type(model).__name__}")
@@ -116,7 +120,13 @@ class Simulation:
         skin = 0.2 * model.radius_min if skin is None else check_positive("skin", skin, "m")
         cell = 2.0 * model.radius_max + skin if n else 1.0
         dim = int(min(128, max(8, round(n ** (1.0 / 3.0)))))
+        searches = ("auto", "all_pairs", "hash_grid")
+        if neighbor_search not in searches:
+            raise ConfigError(f"neighbor_search = {neighbor_search!r} must be one of {searches}")
+        if neighbor_search == "auto":
+            neighbor_search = "all_pairs" if n <= ALL_PAIRS_MAX else "hash_grid"
         self.neighbors = SimpleNamespace(
+            all_pairs=neighbor_search == "all_pairs",
             grid=wp.HashGrid(dim, dim, dim, device=dev),
             cell_size=cell,
             skin=skin,

@@ -25,6 +25,8 @@ Equations (sources):
   1/R* = 1/R_i + 1/R_j,  1/m* = 1/m_i + 1/m_j                           (Di Renzo & Di Maio 2004, Table 1)
 * Pair friction  mu = min(mu_i, mu_j)  (a frictionless wall stays frictionless);
   pair damping ratio  h = (h_i + h_j) / 2.
+  E*, sqrt(4 G*/E*), mu and h of every material pair are tabulated once on the host
+  (warpdem.materials.contact_pair, Model.material_pair): the kernel reads one vec4 per contact.
 """
 
 import warp as wp
@@ -39,18 +41,6 @@ class ContactResult:
 
 
 @wp.func
-def effective_young(e_i: float, nu_i: float, e_j: float, nu_j: float):
-    """Hertz contact modulus E* [Pa]: 1/E* = (1-nu_i^2)/E_i + (1-nu_j^2)/E_j."""
-    return 1.0 / ((1.0 - nu_i * nu_i) / e_i + (1.0 - nu_j * nu_j) / e_j)
-
-
-@wp.func
-def effective_shear(e_i: float, nu_i: float, e_j: float, nu_j: float):
-    """Mindlin contact shear modulus G* [Pa]: 1/G* = sum 2(2-nu)(1+nu)/E."""
-    return 1.0 / (2.0 * (2.0 - nu_i) * (1.0 + nu_i) / e_i + 2.0 * (2.0 - nu_j) * (1.0 + nu_j) / e_j)
-
-
-@wp.func
 def hertz_mindlin(
     n: wp.vec3,
     delta: float,
@@ -58,7 +48,7 @@ def hertz_mindlin(
     lever: wp.vec3,
     xi_old: wp.vec3,
     e_star: float,
-    g_star: float,
+    tangent_ratio: float,
     r_star: float,
     m_star: float,
     friction: float,
@@ -72,6 +62,7 @@ def hertz_mindlin(
     v_rel     velocity of i's contact point relative to the partner's [m/s]
     lever     vector from i's centre to the contact point [m]
     xi_old    tangential spring displacement carried from the last step [m]
+    tangent_ratio  sqrt(k_t / k_n) = sqrt(4 G* / E*) of the material pair [-]
 
     Normal:      F_n = max(0, 4/3 E* sqrt(R*) delta^1.5 + c_n v_n),
                  k_n = 2 E* sqrt(R* delta),  c_n = 2 h sqrt(m* k_n)
@@ -80,6 +71,8 @@ def hertz_mindlin(
                  xi += v_t dt;  F_t = -k_t xi - c_t v_t,  k_t = 8 G* sqrt(R* delta),
                  c_t = 2 h sqrt(m* k_t); when |F_t| > mu F_n the force is cut to
                  the Coulomb limit and the spring is reset to xi = -F_t / k_t.
+    Since k_t / k_n = 4 G* / E* is a constant of the pair, k_t = s^2 k_n and c_t = s c_n with
+    s = ``tangent_ratio``; lengths are compared squared (a square root only to rescale).
     """
     sqrt_rd = wp.sqrt(r_star * delta)
     k_n = 2.0 * e_star * sqrt_rd
@@ -89,21 +82,19 @@ def hertz_mindlin(
 
     v_t = v_rel - v_n * n
     # rotate the stored spring onto the current tangent plane, keeping its length
-    xi_len = wp.length(xi_old)
     xi = xi_old - wp.dot(xi_old, n) * n
-    xi_proj_len = wp.length(xi)
-    if xi_proj_len > 0.0:
-        xi = xi * (xi_len / xi_proj_len)
+    xi_proj_sq = wp.dot(xi, xi)
+    if xi_proj_sq > 0.0:
+        xi = xi * wp.sqrt(wp.dot(xi_old, xi_old) / xi_proj_sq)
     xi = xi + v_t * dt
 
-    k_t = 8.0 * g_star * sqrt_rd
-    c_t = 2.0 * damping_ratio * wp.sqrt(m_star * k_t)
+    k_t = tangent_ratio * tangent_ratio * k_n
+    c_t = tangent_ratio * c_n
     f_t = -k_t * xi - c_t * v_t
-    f_t_len = wp.length(f_t)
+    f_t_sq = wp.dot(f_t, f_t)
     f_limit = friction * f_n
-    if f_t_len > f_limit:
-        if f_t_len > 0.0:
-            f_t = f_t * (f_limit / f_t_len)
+    if f_t_sq > f_limit * f_limit:
+        f_t = f_t * (f_limit / wp.sqrt(f_t_sq))
         xi = -f_t / k_t
 
     r = ContactResult()
@@ -156,10 +147,8 @@ def eval_contacts(
     particle_inv_mass: wp.array(dtype=float),
     particle_material: wp.array(dtype=int),
     particle_fixed: wp.array(dtype=int),
-    material_young: wp.array(dtype=float),
-    material_poisson: wp.array(dtype=float),
-    material_friction: wp.array(dtype=float),
-    material_damping: wp.array(dtype=float),
+    material_pair: wp.array(dtype=wp.vec4),
+    material_count: int,
     plane_point: wp.array(dtype=wp.vec3),
     plane_normal: wp.array(dtype=wp.vec3),
     plane_material: wp.array(dtype=int),
@@ -202,11 +191,7 @@ def eval_contacts(
         x_i = particle_x[i]
         res_i = particle_x_residual[i]
         r_i = particle_radius[i]
-        mat_i = particle_material[i]
-        e_i = material_young[mat_i]
-        nu_i = material_poisson[mat_i]
-        mu_i = material_friction[mat_i]
-        h_i = material_damping[mat_i]
+        pair_row = particle_material[i] * material_count
         inv_m_i = particle_inv_mass[i]
         v_i = particle_v[i]
         w_i = particle_omega[i]
@@ -223,9 +208,7 @@ def eval_contacts(
             delta = r_i + r_j - dist
             if delta > 0.0 and dist > 0.0:
                 n = d_vec / dist
-                mat_j = particle_material[j]
-                e_j = material_young[mat_j]
-                nu_j = material_poisson[mat_j]
+                pair = material_pair[pair_row + particle_material[j]]
                 lever_i = r_i * n
                 v_rel = (v_i + wp.cross(w_i, lever_i)) - (particle_v[j] - wp.cross(particle_omega[j], r_j * n))
                 xi_old = find_history(i, j, contact_capacity, contact_count_in, contact_partner_in, contact_xi_in)
@@ -235,12 +218,12 @@ def eval_contacts(
                     v_rel,
                     lever_i,
                     xi_old,
-                    effective_young(e_i, nu_i, e_j, nu_j),
-                    effective_shear(e_i, nu_i, e_j, nu_j),
+                    pair[0],
+                    pair[1],
                     r_i * r_j / (r_i + r_j),
                     1.0 / (inv_m_i + particle_inv_mass[j]),
-                    wp.min(mu_i, material_friction[mat_j]),
-                    0.5 * (h_i + material_damping[mat_j]),
+                    pair[2],
+                    pair[3],
                     dt,
                 )
                 f = f + res.force
@@ -268,26 +251,24 @@ def eval_contacts(
             delta = r_i - gap
             if delta > 0.0 and gap > -r_i:
                 n = -m
-                mat_k = plane_material[k]
+                pair = material_pair[pair_row + plane_material[k]]
                 lever_i = r_i * n
                 v_rel = v_i + wp.cross(w_i, lever_i)
                 xi_old = find_history(
                     i, particle_count + k, contact_capacity, contact_count_in, contact_partner_in, contact_xi_in
                 )
-                e_k = material_young[mat_k]
-                nu_k = material_poisson[mat_k]
                 res = hertz_mindlin(
                     n,
                     delta,
                     v_rel,
                     lever_i,
                     xi_old,
-                    effective_young(e_i, nu_i, e_k, nu_k),
-                    effective_shear(e_i, nu_i, e_k, nu_k),
+                    pair[0],
+                    pair[1],
                     r_i,
                     1.0 / inv_m_i,
-                    wp.min(mu_i, material_friction[mat_k]),
-                    0.5 * (h_i + material_damping[mat_k]),
+                    pair[2],
+                    pair[3],
                     dt,
                 )
                 f = f + res.force
@@ -335,10 +316,8 @@ def eval_contact_forces(model, state, contacts, neighbors, dt_array, parity: int
             model.particle_inv_mass,
             model.particle_material,
             model.particle_fixed,
-            model.material_young,
-            model.material_poisson,
-            model.material_friction,
-            model.material_damping,
+            model.material_pair,
+            model.material_count,
             model.plane_point,
             model.plane_normal,
             model.plane_material,

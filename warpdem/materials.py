@@ -35,3 +35,18 @@ class Material:
     def shear_modulus(self) -> float:
         """G = E / (2 (1 + nu)) [Pa]."""
         return self.young / (2.0 * (1.0 + self.poisson))
+
+
+def contact_pair(a: Material, b: Material) -> tuple[float, float, float, float]:
+    """Mixing rules of one contact between materials ``a`` and ``b``: (E* [Pa], G* [Pa], mu, h).
+
+    1/E* = (1 - nu_a^2)/E_a + (1 - nu_b^2)/E_b                (Hertz modulus; Johnson 1985, eq. 4.22)
+    1/G* = 2(2 - nu_a)(1 + nu_a)/E_a + 2(2 - nu_b)(1 + nu_b)/E_b  (Mindlin; Di Renzo & Di Maio 2004, Table 1)
+    mu = min(mu_a, mu_b) (a frictionless wall stays frictionless), h = (h_a + h_b) / 2.
+    Symmetric in a and b, so both sides of a contact see the same numbers.
+    """
+    e_star = 1.0 / ((1.0 - a.poisson**2) / a.young + (1.0 - b.poisson**2) / b.young)
+    g_star = 1.0 / (
+        2.0 * (2.0 - a.poisson) * (1.0 + a.poisson) / a.young + 2.0 * (2.0 - b.poisson) * (1.0 + b.poisson) / b.young
+    )
+    return e_star, g_star, min(a.friction, b.friction), 0.5 * (a.damping_ratio + b.damping_ratio)

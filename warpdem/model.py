@@ -10,7 +10,7 @@ import numpy as np
 import warp as wp
 
 from .errors import ConfigError, check_vec3
-from .materials import Material
+from .materials import Material, contact_pair
 
 
 @dataclass
@@ -132,6 +132,8 @@ class Model:
         particle_fixed       int, 1 for fixed (wall) particles
         particle_prescribed_velocity  vec3 [m/s], the given velocity of fixed particles (0 for free ones)
         material_young/poisson/friction/damping/density   float, one entry per material
+        material_pair        vec4, entry a * material_count + b: (E*, sqrt(4 G*/E*), mu, h) of an a--b
+                             contact (materials.contact_pair, evaluated in float64 once)
         plane_point, plane_normal (vec3 [m], unit), plane_material (int), one per plane
     ``host`` holds numpy copies (radius, mass, material, fixed, x0, v0, w0).
     """
@@ -166,6 +168,14 @@ class Model:
         self.material_friction = arr(np.array([m.friction for m in self.materials], np.float32), float)
         self.material_damping = arr(np.array([m.damping_ratio for m in self.materials], np.float32), float)
         self.material_density = arr(np.array([m.density for m in self.materials], np.float32), float)
+        self.material_count = len(self.materials)
+        pairs = []
+        for a in self.materials:
+            for b in self.materials:
+                e_star, g_star, mu, h = contact_pair(a, b)
+                pairs.append((e_star, math.sqrt(4.0 * g_star / e_star), mu, h))
+        pairs = np.array(pairs if pairs else [(1.0, 1.0, 0.0, 0.0)], np.float64)  # no zero-length arrays
+        self.material_pair = arr(pairs.astype(np.float32), wp.vec4)
         pp = np.array([p[0] for p in planes], np.float32).reshape(-1, 3)
         pn = np.array([p[1] for p in planes], np.float32).reshape(-1, 3)
         pm = np.array([p[2] for p in planes], np.int32)

@@ -1,0 +1,87 @@
+"""Per-stage cost of one step of the seed's slab case (the table of benchmarks/NOTES-step.md).
+
+Each stage's launches are captured ``--repeat`` times into one graph and replayed (best of 3), so
+a figure is the stage's cost inside a captured step loop, launch overhead included.  Stages
+replayed on their own do not advance a consistent state; the state is restored from a snapshot
+after each stage, and the whole step is timed first, from the settled packing.
+
+    python benchmarks/seed_stages.py --device cpu
+    python benchmarks/seed_stages.py --device cuda:0
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import warp as wp
+
+import warpdem as wd
+from warpdem.kernels.contact import eval_contact_forces
+from warpdem.kernels.fluid_advection import predict
+from warpdem.kernels.hsmac import hsmac_solve
+from warpdem.kernels.integrate import integrate, tick
+from warpdem.kernels.neighbors import update_neighbors
+from warpdem.kernels.porosity import compute_solid_volume
+from warpdem.scenes import seed_shaking
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--repeat", type=int, default=500, help="launches of a stage per captured graph")
+    args = ap.parse_args()
+    wp.init()
+    dev = args.device
+    p = seed_shaking.Params(fluid_substeps=1)
+    with tempfile.TemporaryDirectory() as tmp:
+        data, _ = seed_shaking.settled_packing(p, Path(tmp), dev, quiet=True)
+    sim = wd.Simulation(
+        seed_shaking.build(p, data["x"], data["radius"], dev).finalize(device=dev),
+        dt=p.dt,
+        gravity=(0.0, 0.0, -p.gravity),
+        fluid_substeps=1,
+    )
+    seed_shaking.start_from_packing(sim, data)
+    sim.set_body_acceleration(wd.Sinusoid(amplitude=p.amplitude, frequency=p.frequency, direction=(-1, 0, 0)))
+    sim.step(2 * sim.graph_steps)
+    m, s, c, f = sim.model, sim.state_data, sim.coupling, sim.fluid
+    snapshot = sim._snapshot()
+    print(f"device: {dev} ({wp.get_device(dev).name}); {m.particle_count} particles, grid {tuple(c.grid.shape)}")
+
+    def timeit(name: str, launch) -> None:
+        with wp.ScopedCapture(device=dev) as capture:
+            for k in range(args.repeat):
+                launch(k)
+        wp.capture_launch(capture.graph)
+        wp.synchronize_device(dev)
+        best = float("inf")
+        for _ in range(3):
+            t0 = time.perf_counter()
+            wp.capture_launch(capture.graph)
+            wp.synchronize_device(dev)
+            best = min(best, (time.perf_counter() - t0) / args.repeat)
+        sim._restore(snapshot)
+        print(f"{name:34s} {best * 1e6:8.2f} us")
+
+    def contacts(k: int) -> None:
+        c.cell_force.sum.zero_()
+        eval_contact_forces(m, s, sim.contacts, sim.neighbors, sim.clock.dt, k % 2, c.cell_force)
+
+    timeit("whole step", lambda k: sim._step(k))
+    timeit("1 neighbours (no rebuild)", lambda k: update_neighbors(m, s, sim.neighbors, sim.overflow))
+    timeit("2 contacts + cell force sums", contacts)
+    timeit("3-4 fluid forces + integrate", lambda k: integrate(m, s, sim.neighbors, sim.clock, sim.gravity, c))
+    timeit("5 porosity, gate, exchange", lambda k: c.before_fluid_step(s))
+    timeit("  solid volume", lambda k: compute_solid_volume(c.grid, m, s, c.cell_solid, periodic=c.periodic))
+    timeit("  porosity, gate, face porosity", lambda k: c._porosity())
+    timeit("6 predictor", lambda k: predict(f, f.face_porosity_prev))
+    timeit("7 HSMAC", lambda k: hsmac_solve(f, commit_porosity=True))
+    timeit("fluid sample (pads + kernel)", lambda k: c.sample(s))
+    timeit("clock", lambda k: tick(sim.clock))
+
+
+if __name__ == "__main__":
+    main()

@@ -219,11 +219,23 @@ def pad_fields(
 
 
 @wp.func
+def pad_strides(grid: MacGrid, staggered_axis: int):
+    """Element strides (of i, of j) of the flat pad of the faces normal to ``staggered_axis`` (or of
+    the cells, -1): (n_x + 2, n_y + 2, n_z + 2), one more along the staggered axis."""
+    dims = wp.vec3i(grid.shape[0] + 2, grid.shape[1] + 2, grid.shape[2] + 2)
+    if staggered_axis >= 0:
+        dims[staggered_axis] = dims[staggered_axis] + 1
+    return wp.vec2i(dims[1] * dims[2], dims[2])
+
+
+@wp.func
 def pad_stencil(grid: MacGrid, origin: wp.vec3, x: wp.vec3, staggered_axis: int):
-    """Lower pad corner and weights of the trilinear stencil around ``x`` of the faces normal to
-    ``staggered_axis`` (0..2: they sit at integer positions along it, at cell centres across), or of
-    the cell centres (-1).  ``x`` is clamped into the grid, so a particle outside uses the boundary."""
-    base = wp.vec3i(0, 0, 0)
+    """Flat pad index of the lower corner, and weights, of the trilinear stencil around ``x`` of the
+    faces normal to ``staggered_axis`` (0..2: they sit at integer positions along it, at cell centres
+    across), or of the cell centres (-1).  ``x`` is clamped into the grid, so a particle outside uses
+    the boundary."""
+    stride = pad_strides(grid, staggered_axis)
+    base = int(0)
     t = wp.vec3(0.0)
     for b in range(3):
         s = (x[b] - origin[b]) * grid.inv_spacing[b]
@@ -231,27 +243,33 @@ def pad_stencil(grid: MacGrid, origin: wp.vec3, x: wp.vec3, staggered_axis: int)
         if b != staggered_axis:
             s = s - 0.5
         f = wp.floor(s)
-        base[b] = int(f) + 1
+        corner = int(f) + 1
+        if b == 0:
+            base += corner * stride[0]
+        elif b == 1:
+            base += corner * stride[1]
+        else:
+            base += corner
         t[b] = s - f
-    return base, t
+    return base, stride, t
 
 
 @wp.func
-def trilinear(field_pad: wp.array3d(dtype=float), base: wp.vec3i, t: wp.vec3):
-    """Trilinear value of a padded field from its stencil (:func:`pad_stencil`)."""
-    i, j, k = base[0], base[1], base[2]
-    c00 = field_pad[i, j, k] * (1.0 - t[0]) + field_pad[i + 1, j, k] * t[0]
-    c10 = field_pad[i, j + 1, k] * (1.0 - t[0]) + field_pad[i + 1, j + 1, k] * t[0]
-    c01 = field_pad[i, j, k + 1] * (1.0 - t[0]) + field_pad[i + 1, j, k + 1] * t[0]
-    c11 = field_pad[i, j + 1, k + 1] * (1.0 - t[0]) + field_pad[i + 1, j + 1, k + 1] * t[0]
+def trilinear(field_pad: wp.array(dtype=float), base: int, stride: wp.vec2i, t: wp.vec3):
+    """Trilinear value of a (flat) padded field from its stencil (:func:`pad_stencil`)."""
+    si, sj = stride[0], stride[1]
+    c00 = field_pad[base] * (1.0 - t[0]) + field_pad[base + si] * t[0]
+    c10 = field_pad[base + sj] * (1.0 - t[0]) + field_pad[base + si + sj] * t[0]
+    c01 = field_pad[base + 1] * (1.0 - t[0]) + field_pad[base + si + 1] * t[0]
+    c11 = field_pad[base + sj + 1] * (1.0 - t[0]) + field_pad[base + si + sj + 1] * t[0]
     c0 = c00 * (1.0 - t[1]) + c10 * t[1]
     c1 = c01 * (1.0 - t[1]) + c11 * t[1]
     return c0 * (1.0 - t[2]) + c1 * t[2]
 
 
 @wp.func
-def scatter_trilinear(field_pad: wp.array3d(dtype=float), base: wp.vec3i, t: wp.vec3, value: float):
-    """Add ``value`` to a pad with the weights of :func:`trilinear` (its transpose)."""
+def scatter_trilinear(field_pad: wp.array(dtype=float), base: int, stride: wp.vec2i, t: wp.vec3, value: float):
+    """Add ``value`` to a (flat) pad with the weights of :func:`trilinear` (its transpose)."""
     for c in range(8):
         bx = c & 1
         by = (c >> 1) & 1
@@ -265,7 +283,7 @@ def scatter_trilinear(field_pad: wp.array3d(dtype=float), base: wp.vec3i, t: wp.
         wz = 1.0 - t[2]
         if bz == 1:
             wz = t[2]
-        wp.atomic_add(field_pad, base[0] + bx, base[1] + by, base[2] + bz, wx * wy * wz * value)
+        wp.atomic_add(field_pad, base + bx * stride[0] + by * stride[1] + bz, wx * wy * wz * value)
 
 
 @wp.kernel
@@ -277,15 +295,15 @@ def sample_fluid(
     fluid_dt_in: wp.array(dtype=float),
     first: int,
     pressure_force: int,
-    # State in (padded fields, see pad_fields):
+    # State in (flat padded fields, see pad_fields):
     particle_x: wp.array(dtype=wp.vec3),
-    u_pad: wp.array3d(dtype=float),
-    v_pad: wp.array3d(dtype=float),
-    w_pad: wp.array3d(dtype=float),
-    gx_pad: wp.array3d(dtype=float),
-    gy_pad: wp.array3d(dtype=float),
-    gz_pad: wp.array3d(dtype=float),
-    porosity_pad: wp.array3d(dtype=float),
+    u_pad: wp.array(dtype=float),
+    v_pad: wp.array(dtype=float),
+    w_pad: wp.array(dtype=float),
+    gx_pad: wp.array(dtype=float),
+    gy_pad: wp.array(dtype=float),
+    gz_pad: wp.array(dtype=float),
+    porosity_pad: wp.array(dtype=float),
     # Out (particle_fluid_velocity is read first: the value of the last sample):
     particle_fluid_velocity: wp.array(dtype=wp.vec3),
     particle_fluid_acceleration_out: wp.array(dtype=wp.vec3),
@@ -297,19 +315,19 @@ def sample_fluid(
     i = wp.tid()
     x = particle_x[i]
     r = particle_radius[i]
-    bu, tu = pad_stencil(grid, origin, x, 0)
-    bv, tv = pad_stencil(grid, origin, x, 1)
-    bw, tw = pad_stencil(grid, origin, x, 2)
-    uf = wp.vec3(trilinear(u_pad, bu, tu), trilinear(v_pad, bv, tv), trilinear(w_pad, bw, tw))
-    grad_p = wp.vec3(trilinear(gx_pad, bu, tu), trilinear(gy_pad, bv, tv), trilinear(gz_pad, bw, tw))
+    bu, su, tu = pad_stencil(grid, origin, x, 0)
+    bv, sv, tv = pad_stencil(grid, origin, x, 1)
+    bw, sw, tw = pad_stencil(grid, origin, x, 2)
+    uf = wp.vec3(trilinear(u_pad, bu, su, tu), trilinear(v_pad, bv, sv, tv), trilinear(w_pad, bw, sw, tw))
+    grad_p = wp.vec3(trilinear(gx_pad, bu, su, tu), trilinear(gy_pad, bv, sv, tv), trilinear(gz_pad, bw, sw, tw))
     a_f = wp.vec3(0.0)
     if first == 0:
         a_f = (uf - particle_fluid_velocity[i]) / fluid_dt_in[0]
     particle_fluid_velocity[i] = uf
     particle_fluid_acceleration_out[i] = a_f
     particle_pressure_force_out[i] = -float(pressure_force) * (4.0 / 3.0 * wp.pi * r * r * r) * grad_p
-    bc, tc = pad_stencil(grid, origin, x, -1)
-    particle_porosity_out[i] = trilinear(porosity_pad, bc, tc)
+    bc, sc, tc = pad_stencil(grid, origin, x, -1)
+    particle_porosity_out[i] = trilinear(porosity_pad, bc, sc, tc)
 
 
 @wp.kernel
@@ -322,10 +340,10 @@ def scatter_exchange(
     # State in:
     particle_x: wp.array(dtype=wp.vec3),
     particle_impulse: wp.array(dtype=wp.vec3),
-    # Out (pads of the face shapes, zero on entry; fold_exchange empties them):
-    source_u_pad: wp.array3d(dtype=float),
-    source_v_pad: wp.array3d(dtype=float),
-    source_w_pad: wp.array3d(dtype=float),
+    # Out (flat pads of the face shapes, zero on entry; fold_exchange empties them):
+    source_u_pad: wp.array(dtype=float),
+    source_v_pad: wp.array(dtype=float),
+    source_w_pad: wp.array(dtype=float),
 ):
     """Return minus each particle's exchanged impulse J [N s] to the faces of its stencil, with the
     interpolation's own weights:  S_a += -w J_a / (rho_f V_cell dt_f)  [m/s^2]  (into the pads;
@@ -335,12 +353,12 @@ def scatter_exchange(
     J = particle_impulse[i]
     vol = grid.spacing[0] * grid.spacing[1] * grid.spacing[2]
     scale = -1.0 / (fluid_density * vol * fluid_dt_in[0])
-    bu, tu = pad_stencil(grid, origin, x, 0)
-    bv, tv = pad_stencil(grid, origin, x, 1)
-    bw, tw = pad_stencil(grid, origin, x, 2)
-    scatter_trilinear(source_u_pad, bu, tu, J[0] * scale)
-    scatter_trilinear(source_v_pad, bv, tv, J[1] * scale)
-    scatter_trilinear(source_w_pad, bw, tw, J[2] * scale)
+    bu, su, tu = pad_stencil(grid, origin, x, 0)
+    bv, sv, tv = pad_stencil(grid, origin, x, 1)
+    bw, sw, tw = pad_stencil(grid, origin, x, 2)
+    scatter_trilinear(source_u_pad, bu, su, tu, J[0] * scale)
+    scatter_trilinear(source_v_pad, bv, sv, tv, J[1] * scale)
+    scatter_trilinear(source_w_pad, bw, sw, tw, J[2] * scale)
     particle_impulse[i] = wp.vec3(0.0)
 
 
@@ -351,7 +369,7 @@ def fold_exchange(
     source_u_pad: wp.array(dtype=float),
     source_v_pad: wp.array(dtype=float),
     source_w_pad: wp.array(dtype=float),
-    # Out (flat, zero on entry):
+    # Out (flat, zero on entry: face_porosity_from_cells clears them):
     face_source_u: wp.array(dtype=float),
     face_source_v: wp.array(dtype=float),
     face_source_w: wp.array(dtype=float),
@@ -441,15 +459,24 @@ def face_porosity_from_cells(
     eps_u_out: wp.array(dtype=float),
     eps_v_out: wp.array(dtype=float),
     eps_w_out: wp.array(dtype=float),
+    source_u_out: wp.array(dtype=float),
+    source_v_out: wp.array(dtype=float),
+    source_w_out: wp.array(dtype=float),
 ):
-    """The face porosities of all three components (:func:`face_porosity`), launched over the
-    (n_x + 1)(n_y + 1)(n_z + 1) nodes."""
+    """The face porosities of all three components (:func:`face_porosity`), and the faces' momentum
+    sources cleared for :func:`fold_exchange`; launched over the (n_x + 1)(n_y + 1)(n_z + 1) nodes."""
     nx, ny, nz = grid.shape[0], grid.shape[1], grid.shape[2]
     idx = unravel(wp.tid(), ny + 1, nz + 1)
     i, j, k = idx[0], idx[1], idx[2]
     if j < ny and k < nz:
-        eps_u_out[face_flat(grid, 0, idx)] = face_porosity(grid, cell_porosity, 0, idx)
+        f = face_flat(grid, 0, idx)
+        eps_u_out[f] = face_porosity(grid, cell_porosity, 0, idx)
+        source_u_out[f] = 0.0
     if i < nx and k < nz:
-        eps_v_out[face_flat(grid, 1, idx)] = face_porosity(grid, cell_porosity, 1, idx)
+        f = face_flat(grid, 1, idx)
+        eps_v_out[f] = face_porosity(grid, cell_porosity, 1, idx)
+        source_v_out[f] = 0.0
     if i < nx and j < ny:
-        eps_w_out[face_flat(grid, 2, idx)] = face_porosity(grid, cell_porosity, 2, idx)
+        f = face_flat(grid, 2, idx)
+        eps_w_out[f] = face_porosity(grid, cell_porosity, 2, idx)
+        source_w_out[f] = 0.0

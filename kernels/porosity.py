@@ -31,14 +31,16 @@ import warp as wp
 
 
 @wp.func
-def cap_fraction(a: wp.float64, c: wp.float64, r: wp.float64):
-    """Fraction of a sphere (centre c, radius r) on the side x < a of a plane: (2 + 3t - t^3)/4."""
-    t = wp.clamp((a - c) / r, wp.float64(-1.0), wp.float64(1.0))
+def cap_fraction(a: wp.float64, c: wp.float64, inv_r: wp.float64):
+    """Fraction of a sphere (centre c, radius 1 / inv_r) on the side x < a of a plane: (2 + 3t - t^3)/4."""
+    t = wp.clamp((a - c) * inv_r, wp.float64(-1.0), wp.float64(1.0))
     return (wp.float64(2.0) + wp.float64(3.0) * t - t * t * t) * wp.float64(0.25)
 
 
 @wp.func
-def axis_fraction(i: int, n: int, periodic: int, origin: wp.float64, h: wp.float64, c: wp.float64, r: wp.float64):
+def axis_fraction(
+    i: int, n: int, periodic: int, origin: wp.float64, h: wp.float64, c: wp.float64, r: wp.float64, inv_r: wp.float64
+):
     """Fraction of the sphere (centre c, radius r) in slab i of an axis.  On a non-periodic axis, for a
     sphere whose centre is inside the grid, the first and last slabs extend to infinity: what pokes
     through a wall on the grid's face stays in the boundary cell.  A sphere centred outside (a
@@ -51,14 +53,14 @@ def axis_fraction(i: int, n: int, periodic: int, origin: wp.float64, h: wp.float
             a_lo = c - wp.float64(2.0) * r
         if i == n - 1:
             a_hi = c + wp.float64(2.0) * r
-    return cap_fraction(a_hi, c, r) - cap_fraction(a_lo, c, r)
+    return cap_fraction(a_hi, c, inv_r) - cap_fraction(a_lo, c, inv_r)
 
 
 @wp.func
-def axis_range(n: int, periodic: int, origin: wp.float64, h: wp.float64, c: wp.float64, r: wp.float64):
-    """First and last slab the sphere touches (clamped to the grid unless the axis is periodic)."""
-    lo = int(wp.floor((c - r - origin) / h))
-    hi = int(wp.floor((c + r - origin) / h))
+def axis_range(n: int, periodic: int, origin: wp.float64, inv_h: wp.float64, c: wp.float64, r: wp.float64):
+    """First and last slab (of width 1 / inv_h) the sphere touches (clamped to the grid unless the axis is periodic)."""
+    lo = int(wp.floor((c - r - origin) * inv_h))
+    hi = int(wp.floor((c + r - origin) * inv_h))
     if periodic == 0:
         lo = wp.max(lo, 0)
         hi = wp.min(hi, n - 1)
@@ -78,6 +80,7 @@ def accumulate_solid_volume(
     # Model:
     grid_origin: wp.vec3d,
     grid_spacing: wp.vec3d,
+    grid_inv_spacing: wp.vec3d,
     grid_shape: wp.vec3i,
     grid_periodic: wp.vec3i,
     particle_radius: wp.array(dtype=float),
@@ -97,15 +100,16 @@ def accumulate_solid_volume(
         volume = volume * wp.float64(particle_weight[p])
     nx, ny, nz = grid_shape[0], grid_shape[1], grid_shape[2]
     px, py, pz = grid_periodic[0], grid_periodic[1], grid_periodic[2]
-    rx = axis_range(nx, px, grid_origin[0], grid_spacing[0], x[0], r)
-    ry = axis_range(ny, py, grid_origin[1], grid_spacing[1], x[1], r)
-    rz = axis_range(nz, pz, grid_origin[2], grid_spacing[2], x[2], r)
+    inv_r = wp.float64(1.0) / r
+    rx = axis_range(nx, px, grid_origin[0], grid_inv_spacing[0], x[0], r)
+    ry = axis_range(ny, py, grid_origin[1], grid_inv_spacing[1], x[1], r)
+    rz = axis_range(nz, pz, grid_origin[2], grid_inv_spacing[2], x[2], r)
     for i in range(rx[0], rx[1] + 1):
-        fx = axis_fraction(i, nx, px, grid_origin[0], grid_spacing[0], x[0], r)
+        fx = axis_fraction(i, nx, px, grid_origin[0], grid_spacing[0], x[0], r, inv_r)
         for j in range(ry[0], ry[1] + 1):
-            fy = axis_fraction(j, ny, py, grid_origin[1], grid_spacing[1], x[1], r)
+            fy = axis_fraction(j, ny, py, grid_origin[1], grid_spacing[1], x[1], r, inv_r)
             for k in range(rz[0], rz[1] + 1):
-                fz = axis_fraction(k, nz, pz, grid_origin[2], grid_spacing[2], x[2], r)
+                fz = axis_fraction(k, nz, pz, grid_origin[2], grid_spacing[2], x[2], r, inv_r)
                 share = volume * fx * fy * fz
                 if share != wp.float64(0.0):
                     wp.atomic_add(cell_solid_out, wrap_index(i, nx), wrap_index(j, ny), wrap_index(k, nz), share)
@@ -123,6 +127,7 @@ def compute_solid_volume(grid, model, state, cell_solid, weight=None, periodic=(
         inputs=[
             wp.vec3d(*grid.origin),
             wp.vec3d(*grid.spacing),
+            wp.vec3d(*[1.0 / h for h in grid.spacing]),
             wp.vec3i(*grid.shape),
             wp.vec3i(*[int(v) for v in periodic]),
             model.particle_radius,

@@ -155,7 +155,7 @@ def fluid_config(
         velocity_scale=velocity_scale,
         boundaries=bcs,
         inverse_bulk_modulus=0.0 if bulk_modulus is None else 1.0 / bulk_modulus,
-        check_interval=2,
+        check_interval=1,  # on these few cells a residual check costs about one sweep: check every sweep
         tolerance_rel=tolerance_rel,
     )
 

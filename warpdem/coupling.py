@@ -190,9 +190,9 @@ class Coupling:
                 int(first),
                 int(self.config.pressure_force),
                 state.particle_x,
-                *self.velocity_pad,
-                *self.pressure_gradient_pad,
-                self.porosity_pad,
+                *flat(self.velocity_pad),
+                *flat(self.pressure_gradient_pad),
+                flat(self.porosity_pad),
             ],
             outputs=[
                 state.particle_fluid_velocity,
@@ -205,6 +205,8 @@ class Coupling:
 
     # ------------------------------------------------------------------ stage 5
     def _porosity(self) -> None:
+        """Porosity of cells and faces, gate and volume source from ``cell_solid``; the solid volume and
+        contact-force sums become the "last" ones; the faces' momentum sources are cleared."""
         f, dev = self.fluid, self.model.device
         mode = {"full": GATE_ALL, "gated": GATE_CONTACT, "none": GATE_NONE}[self.config.volume_source]
         wp.launch(
@@ -234,7 +236,7 @@ class Coupling:
             face_porosity_from_cells,
             dim=(nx + 1) * (ny + 1) * (nz + 1),
             inputs=[f.mac_grid, f._flat(f.cell_porosity)],
-            outputs=f._flat(f.face_porosity),
+            outputs=[*f._flat(f.face_porosity), *f._flat(f.face_source)],
             device=dev,
         )
 
@@ -243,14 +245,12 @@ class Coupling:
         contact-force sums of this step then become the "last" ones); the interval's momentum exchange."""
         f, m = self.fluid, self.model
         compute_solid_volume(self.grid, m, state, self.cell_solid, periodic=self.periodic)
-        self._porosity()
-        for a in range(3):
-            f.face_source[a].zero_()
+        self._porosity()  # (and the faces' momentum sources cleared)
         wp.launch(
             scatter_exchange,
             dim=m.particle_count,
             inputs=[f.mac_grid, self.origin, f.config.density, self.interval_dt, state.particle_x],
-            outputs=[state.particle_exchange_impulse, *self.source_pad],
+            outputs=[state.particle_exchange_impulse, *f._flat(self.source_pad)],
             device=m.device,
         )
         wp.launch(

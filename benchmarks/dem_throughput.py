@@ -10,8 +10,12 @@ Both run the same particle count on the same device in the same process:
   no history, no rotation), driven as that example drives them -- hash grid built once
   per frame, 64 substeps captured in one graph -- on the same lattice size.
 
-    python benchmarks/dem_throughput.py --device cuda:0 --sizes 65536 262144 1048576 4194304
+    python benchmarks/dem_throughput.py --device cuda:0 --sizes 65536 262144 1048576 4194304 --bandwidth 3010
     python benchmarks/dem_throughput.py --device cpu --sizes 4096 32768
+
+The floor (``--bandwidth`` GB/s, e.g. the measured device copy bandwidth) is the ideal DRAM traffic of
+one warpdem step (:func:`bytes_per_particle_step`) over that bandwidth; "% of floor" = floor time /
+measured time.
 """
 
 from __future__ import annotations
@@ -31,6 +35,25 @@ def lattice(count: int, spacing: float, rng, jitter: float = 0.01) -> np.ndarray
     idx = np.arange(side**3)[:count]
     ijk = np.stack([idx % side, (idx // side) % side, idx // (side * side)], axis=1).astype(np.float64)
     return (ijk + 0.5) * spacing + rng.uniform(-jitter, jitter, (count, 3)) * spacing
+
+
+def bytes_per_particle_step(neighbors: float, contacts: float, rebuild_every_step: bool) -> float:
+    """Ideal DRAM bytes one particle moves per step: every per-particle array element read or written
+    once (float32 / int32), a partner's data counted as cache hits (so this is a lower bound).
+
+    contacts   x, x_residual, v, omega (48), radius, inv_mass, material, fixed (16), neighbour count
+               and indices (4 + 4 n), history in (4 + 16 c), overlap (4) read; history out (4 + 16 c),
+               force, torque (24), overlap (4) written
+    integrate  f, torque, v, omega, x, x_residual, x_ref (84), inv_mass, inv_inertia, fixed (12) read;
+               x, x_residual, v, omega (48) written
+    neighbours (CUDA: every step) cell keys from x (12 + 8), a radix sort of 8-byte pairs (two passes,
+               read + write: 32), cell ranges (8), the list pass: x, radius, fixed (20), sorted index
+               (4), count, indices, x_ref written (16 + 4 n)
+    """
+    contact = 48 + 16 + 4 + 4 * neighbors + 4 + 16 * contacts + 4 + 4 + 16 * contacts + 24 + 4
+    integrate = 84 + 12 + 48
+    rebuild = (12 + 8 + 32 + 8 + 20 + 4 + 16 + 4 * neighbors) if rebuild_every_step else 0.0
+    return contact + integrate + rebuild
 
 
 def bench_warpdem(count: int, device: str, steps: int) -> dict:
@@ -60,12 +83,16 @@ def bench_warpdem(count: int, device: str, steps: int) -> dict:
     wp.synchronize_device(device)
     wall = time.perf_counter() - t0
     contacts = float(sim.contact_count().mean())
+    neighbors = float(sim.neighbors.count.numpy().mean())
+    rebuild = wp.get_device(device).is_cuda and not sim.neighbors.all_pairs
     return {
         "particles": count,
         "steps": steps,
         "seconds": wall,
         "particle_steps_per_s": count * steps / wall,
         "mean_contacts": contacts,
+        "mean_neighbors": neighbors,
+        "bytes_per_particle_step": bytes_per_particle_step(neighbors, contacts, rebuild),
     }
 
 
@@ -111,12 +138,16 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--sizes", type=int, nargs="+", default=[4096, 32768])
     ap.add_argument("--steps", type=int, default=None, help="warpdem steps per size (default: scaled to size)")
+    ap.add_argument("--bandwidth", type=float, default=0.0, help="memory bandwidth [GB/s] for the floor")
     ap.add_argument("--json", default=None, help="also write the results to this file")
     args = ap.parse_args()
     wp.init()
     name = wp.get_device(args.device).name
     print(f"device: {args.device} ({name}), warp {wp.__version__}")
-    print(f"{'particles':>10} {'warpdem p-steps/s':>18} {'example_dem p-steps/s':>22} {'ratio':>6} {'contacts':>9}")
+    print(
+        f"{'particles':>10} {'warpdem p-steps/s':>18} {'example_dem p-steps/s':>22} {'ratio':>6} {'contacts':>9}"
+        f" {'B/p-step':>9} {'% of floor':>10}"
+    )
     rows = []
     for count in args.sizes:
         budget = 2e8 if args.device.startswith("cuda") else 2e6
@@ -124,9 +155,14 @@ def main() -> None:
         ours = bench_warpdem(count, args.device, steps)
         theirs = bench_example_dem(count, args.device, max(1, steps // 64))
         ratio = ours["particle_steps_per_s"] / theirs["particle_steps_per_s"]
+        floor = ""
+        if args.bandwidth > 0.0:
+            ideal = args.bandwidth * 1e9 / ours["bytes_per_particle_step"]  # particle-steps/s at the floor
+            ours["percent_of_floor"] = 100.0 * ours["particle_steps_per_s"] / ideal
+            floor = f"{ours['percent_of_floor']:>10.1f}"
         print(
             f"{count:>10} {ours['particle_steps_per_s']:>18.3e} {theirs['particle_steps_per_s']:>22.3e} "
-            f"{ratio:>6.2f} {ours['mean_contacts']:>9.2f}"
+            f"{ratio:>6.2f} {ours['mean_contacts']:>9.2f} {ours['bytes_per_particle_step']:>9.0f} {floor}"
         )
         rows.append({"warpdem": ours, "example_dem": theirs, "ratio": ratio})
     if args.json:

@@ -20,6 +20,7 @@ import warp as wp
 
 import warpdem as wd
 from warpdem.kernels.contact import eval_contact_forces
+from warpdem.kernels.coupling import pad_fields
 from warpdem.kernels.fluid_advection import predict
 from warpdem.kernels.hsmac import hsmac_solve
 from warpdem.kernels.integrate import integrate, tick
@@ -80,6 +81,17 @@ def main() -> None:
     timeit("6 predictor", lambda k: predict(f, f.face_porosity_prev))
     timeit("7 HSMAC", lambda k: hsmac_solve(f, commit_porosity=True))
     timeit("fluid sample (pads + kernel)", lambda k: c.sample(s))
+    flat = f._flat
+    timeit(
+        "  pads",
+        lambda k: wp.launch(
+            pad_fields,
+            dim=c._pad_total,
+            inputs=[f.mac_grid, c.pad_maps, *flat(f.face_velocity), flat(f.cell_p), flat(f.cell_porosity)],
+            outputs=[*flat(c.velocity_pad), *flat(c.pressure_gradient_pad), flat(c.porosity_pad)],
+            device=dev,
+        ),
+    )
     timeit("clock", lambda k: tick(sim.clock))
 
 

@@ -104,26 +104,24 @@ def fold_face(grid: MacGrid, comp: int, idx: wp.vec3i):
 # at run time a pad entry is one multiply-add of one field entry, whatever the boundary.
 
 
+vec5i = wp.types.vector(length=5, dtype=int)
+vec5 = wp.types.vector(length=5, dtype=float)
+
+
 @wp.struct
 class PadMaps:
     """Tables of :func:`build_pad_maps`.  Entry t runs over the pads of the u, v, w faces and then
     the cell pad, concatenated (flat, row-major each); ``start`` = (start of v, of w, of the cells,
-    total).  Faces: velocity = scale u[src] + shift (the fluid's ghost rule);
+    total).  ``index[t]`` = (src, hi, lo, fold, twin), ``weight[t]`` = (scale, shift, hi_scale,
+    lo_scale, grad_shift).  Faces: velocity = scale u[src] + shift (the fluid's ghost rule);
     grad p = hi_scale p[hi] - lo_scale p[lo] + grad_shift (the gradient across the nearest
     in-range face); the scatter folds the entry onto face ``fold`` (and its periodic ``twin``,
-    -1: none).  Cells: porosity = eps[src] (zero gradient beyond the domain)."""
+    -1: none).  Cells: porosity = eps[src] (zero gradient beyond the domain).  Two arrays, not ten:
+    a CPU kernel copies every array argument per thread."""
 
     start: wp.vec4i
-    src: wp.array(dtype=int)
-    scale: wp.array(dtype=float)
-    shift: wp.array(dtype=float)
-    hi: wp.array(dtype=int)
-    lo: wp.array(dtype=int)
-    hi_scale: wp.array(dtype=float)
-    lo_scale: wp.array(dtype=float)
-    grad_shift: wp.array(dtype=float)
-    fold: wp.array(dtype=int)
-    twin: wp.array(dtype=int)
+    index: wp.array(dtype=vec5i)
+    weight: wp.array(dtype=vec5)
 
 
 @wp.func
@@ -160,31 +158,24 @@ def build_pad_maps(grid: MacGrid, maps: PadMaps):
         m = wp.vec3i(0, 0, 0)
         for b in range(3):
             m[b] = wp.clamp(idx[b], 0, grid.shape[b] - 1)
-        maps.src[t] = cell_flat(grid, m)
-        maps.scale[t] = 1.0
-        maps.fold[t] = -1
-        maps.twin[t] = -1
+        maps.index[t] = vec5i(cell_flat(grid, m), 0, 0, -1, -1)
+        maps.weight[t] = vec5(1.0, 0.0, 0.0, 0.0, 0.0)
         return
     comp = seg
     m, scale, offset = ghost_face(grid, comp, idx)
-    maps.src[t] = face_flat(grid, comp, m)
-    maps.scale[t] = scale
-    maps.shift[t] = offset
     f = fold_face(grid, comp, idx)
     mh, sh, oh = cell_ghost(grid, f)
     ml, sl, ol = cell_ghost(grid, f - unit(comp))
     inv = grid.inv_spacing[comp]
-    maps.hi[t] = cell_flat(grid, mh)
-    maps.lo[t] = cell_flat(grid, ml)
-    maps.hi_scale[t] = sh * inv
-    maps.lo_scale[t] = sl * inv
-    maps.grad_shift[t] = (oh - ol) * inv
-    maps.fold[t] = face_flat(grid, comp, f)
-    maps.twin[t] = -1
+    twin = int(-1)
     if f[comp] == 0 and grid.bc_type[2 * comp] == BC_PERIODIC:
         g = wp.vec3i(f[0], f[1], f[2])
         g[comp] = grid.shape[comp]
-        maps.twin[t] = face_flat(grid, comp, g)
+        twin = face_flat(grid, comp, g)
+    maps.index[t] = vec5i(
+        face_flat(grid, comp, m), cell_flat(grid, mh), cell_flat(grid, ml), face_flat(grid, comp, f), twin
+    )
+    maps.weight[t] = vec5(scale, offset, sh * inv, sl * inv, (oh - ol) * inv)
 
 
 @wp.kernel
@@ -210,11 +201,13 @@ def pad_fields(
     launch over every pad entry; :class:`PadMaps`)."""
     t = wp.tid()
     c, begin = pad_segment(maps, t)
+    e = maps.index[t]
     if c == 3:
-        porosity_pad[t - begin] = cell_porosity[maps.src[t]]
+        porosity_pad[t - begin] = cell_porosity[e[0]]
         return
-    grad = maps.hi_scale[t] * cell_p[maps.hi[t]] - maps.lo_scale[t] * cell_p[maps.lo[t]] + maps.grad_shift[t]
-    face_store(u_pad, v_pad, w_pad, c, t - begin, maps.scale[t] * face_load(u, v, w, c, maps.src[t]) + maps.shift[t])
+    wt = maps.weight[t]
+    grad = wt[2] * cell_p[e[1]] - wt[3] * cell_p[e[2]] + wt[4]
+    face_store(u_pad, v_pad, w_pad, c, t - begin, wt[0] * face_load(u, v, w, c, e[0]) + wt[1])
     face_store(gx_pad, gy_pad, gz_pad, c, t - begin, grad)
 
 
@@ -381,9 +374,10 @@ def fold_exchange(
     s = face_load(source_u_pad, source_v_pad, source_w_pad, c, t - begin)
     if s != 0.0:
         face_store(source_u_pad, source_v_pad, source_w_pad, c, t - begin, 0.0)
-        face_atomic_add(face_source_u, face_source_v, face_source_w, c, maps.fold[t], s)
-        if maps.twin[t] >= 0:
-            face_atomic_add(face_source_u, face_source_v, face_source_w, c, maps.twin[t], s)
+        e = maps.index[t]
+        face_atomic_add(face_source_u, face_source_v, face_source_w, c, e[3], s)
+        if e[4] >= 0:
+            face_atomic_add(face_source_u, face_source_v, face_source_w, c, e[4], s)
 
 
 GATE_ALL = wp.constant(0)  # volume source in every cell ("full")

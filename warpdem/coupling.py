@@ -32,6 +32,8 @@ from .kernels.coupling import (
     porosity_from_solid,
     sample_fluid,
     scatter_exchange,
+    vec5,
+    vec5i,
 )
 from .kernels.porosity import compute_solid_volume
 
@@ -160,10 +162,8 @@ class Coupling:
         starts = np.cumsum([*face_sizes, cell_size])
         maps.start = wp.vec4i(*[int(v) for v in starts])
         total = int(starts[-1])
-        for name, dtype in (("src", int), ("hi", int), ("lo", int), ("fold", int), ("twin", int)):
-            setattr(maps, name, wp.zeros(total, dtype=dtype, device=dev))
-        for name in ("scale", "shift", "hi_scale", "lo_scale", "grad_shift"):
-            setattr(maps, name, wp.zeros(total, dtype=float, device=dev))
+        maps.index = wp.zeros(total, dtype=vec5i, device=dev)
+        maps.weight = wp.zeros(total, dtype=vec5, device=dev)
         wp.launch(build_pad_maps, dim=total, inputs=[self.fluid.mac_grid, maps], device=dev)
         self._pad_total, self._face_pad_total = total, int(starts[2])
         return maps

@@ -12,6 +12,7 @@ Both run the same particle count on the same device in the same process:
 
     python benchmarks/dem_throughput.py --device cuda:0 --sizes 65536 262144 1048576 4194304 --bandwidth 3010
     python benchmarks/dem_throughput.py --device cpu --sizes 4096 32768
+    python benchmarks/dem_throughput.py --device cuda:0 --sizes 1048576 4194304 --locality
 
 The floor (``--bandwidth`` GB/s, e.g. the measured device copy bandwidth) is the ideal DRAM traffic of
 one warpdem step (:func:`bytes_per_particle_step`) over that bandwidth; "% of floor" = floor time /
@@ -56,7 +57,9 @@ def bytes_per_particle_step(neighbors: float, contacts: float, rebuild_every_ste
     return contact + integrate + rebuild
 
 
-def bench_warpdem(count: int, device: str, steps: int) -> dict:
+def bench_warpdem(count: int, device: str, steps: int, order: str = "lattice") -> dict:
+    """``order``: "lattice" (particles listed along the lattice, as built), "shuffled" (listed in random
+    order: the memory order of a well-mixed packing), "reordered" (shuffled, then Simulation.reorder)."""
     rng = np.random.default_rng(0)
     radius = 1.0e-3
     mat = wd.Material(young=1.0e8, poisson=0.3, density=2500.0, friction=0.3, damping_ratio=0.3)
@@ -64,6 +67,8 @@ def bench_warpdem(count: int, device: str, steps: int) -> dict:
     # agitated packing in which every particle keeps colliding
     x = lattice(count, 2.0 * radius * 0.99975, rng, jitter=0.0)
     v = rng.uniform(-0.05, 0.05, (count, 3))
+    if order != "lattice":
+        x = x[rng.permutation(count)]
     side = float(x.max()) + radius
     b = wd.SceneBuilder()
     b.add_particles(x, radius, mat, velocities=v)
@@ -76,6 +81,8 @@ def bench_warpdem(count: int, device: str, steps: int) -> dict:
     ):
         b.add_plane(point, normal, mat)
     sim = wd.Simulation(b.finalize(device=device), dt=2.0e-6, gravity=(0, 0, -9.81), graph_steps=100)
+    if order == "reordered":
+        sim.reorder()
     sim.step(200)  # compile, capture, grow buffers
     wp.synchronize_device(device)
     t0 = time.perf_counter()
@@ -139,11 +146,19 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[4096, 32768])
     ap.add_argument("--steps", type=int, default=None, help="warpdem steps per size (default: scaled to size)")
     ap.add_argument("--bandwidth", type=float, default=0.0, help="memory bandwidth [GB/s] for the floor")
+    ap.add_argument(
+        "--locality",
+        action="store_true",
+        help="instead: warpdem with the particles in lattice, shuffled, and shuffled-then-reordered memory order",
+    )
     ap.add_argument("--json", default=None, help="also write the results to this file")
     args = ap.parse_args()
     wp.init()
     name = wp.get_device(args.device).name
     print(f"device: {args.device} ({name}), warp {wp.__version__}")
+    if args.locality:
+        locality(args)
+        return
     print(
         f"{'particles':>10} {'warpdem p-steps/s':>18} {'example_dem p-steps/s':>22} {'ratio':>6} {'contacts':>9}"
         f" {'B/p-step':>9} {'% of floor':>10}"
@@ -168,6 +183,23 @@ def main() -> None:
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"device": name, "rows": rows}, fh, indent=2)
+
+
+def locality(args) -> None:
+    """The gain of Simulation.reorder: one row per size, particle-steps/s for each memory order."""
+    budget = 2e8 if args.device.startswith("cuda") else 2e6
+    orders = ("lattice", "shuffled", "reordered")
+    print(f"{'particles':>10} " + " ".join(f"{o + ' p-steps/s':>22}" for o in orders) + f" {'reordered/shuffled':>19}")
+    rows = []
+    for count in args.sizes:
+        steps = args.steps or max(100, int(budget / count) // 100 * 100)
+        rates = {o: bench_warpdem(count, args.device, steps, o)["particle_steps_per_s"] for o in orders}
+        gain = rates["reordered"] / rates["shuffled"]
+        print(f"{count:>10} " + " ".join(f"{rates[o]:>22.3e}" for o in orders) + f" {gain:>19.2f}")
+        rows.append({"particles": count, **rates, "gain": gain})
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"device": wp.get_device(args.device).name, "locality": rows}, fh, indent=2)
 
 
 if __name__ == "__main__":

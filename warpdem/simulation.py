@@ -75,6 +75,12 @@ class Simulation:
     graph_steps        steps per captured graph (default 200)
     max_initial_overlap  largest initial overlap / smaller radius accepted (default 0.01); more is an error
     fluid_substeps     N: the fluid (if the model has one) advances once every N DEM steps, by N dt
+    reorder_interval   steps between reorderings of the particle arrays by grid cell (Morton order of
+                       the hash cells), for memory locality; 0 (default): never.  Done on the host at
+                       the start of a step() call once due; ids seen by the user never change
+                       (state(), particle_state(), health(), checkpoints and outputs are in the
+                       scene's order).  The Model's device arrays are permuted with the state, so
+                       the Model then belongs to this Simulation alone.
     neighbor_search    "auto" (default: "all_pairs" up to kernels.neighbors.ALL_PAIRS_MAX particles, else
                        "hash_grid"), "all_pairs" (N tests per particle, rebuilt only when the skin
                        demands, on every device) or "hash_grid" (wp.HashGrid; on CUDA rebuilt every step)
@@ -93,6 +99,7 @@ class Simulation:
         fluid_substeps: int = 1,
         max_initial_overlap: float = 0.01,
         neighbor_search: str = "auto",
+        reorder_interval: int = 0,
     ) -> None:
         if not isinstance(model, Model):
             raise ConfigError(f"model must be a warpdem.Model (SceneBuilder.finalize()), got {type(model).__name__}")
@@ -175,6 +182,14 @@ class Simulation:
         self._steps = 0
         self._last_snapshot = None
         self._graphs: dict[tuple[int, int], object] = {}
+        if isinstance(reorder_interval, bool) or not isinstance(reorder_interval, (int, np.integer)):
+            raise ConfigError(f"reorder_interval = {reorder_interval!r} must be an integer >= 0 (steps; 0: never)")
+        if reorder_interval < 0:
+            raise ConfigError(f"reorder_interval = {reorder_interval} must be >= 0 (steps; 0: never)")
+        self.reorder_interval = int(reorder_interval)
+        #: _order[k] = scene id of the particle stored at position k of every per-particle device array
+        self._order = np.arange(n)
+        self._last_reorder = 0
 
         if reference_speed is None:
             speed0 = float(np.linalg.norm(model.host.v0, axis=1).max()) if n else 0.0
@@ -268,6 +283,8 @@ class Simulation:
             raise ConfigError(f"steps = {steps} must be >= 0")
         if steps == 0:
             return
+        if self.reorder_interval and self._steps - self._last_reorder >= self.reorder_interval:
+            self.reorder()
         snapshot = self._last_snapshot = self._snapshot()
         for _attempt in range(8):
             self._run(steps)
@@ -277,6 +294,76 @@ class Simulation:
             self._restore(snapshot)
             self._grow(int(need[0]), int(need[1]))
         raise SimulationError("neighbour/contact buffers kept overflowing after 8 enlargements")
+
+    # ------------------------------------------------------------------ memory order
+    def reorder(self) -> None:
+        """Sort the particle arrays by the Morton code of their hash cell (host, between steps).
+
+        Particles near each other in space then sit near each other in memory, so the contact gather
+        reads its partners from the same cache lines.  Contact history moves with its particles and
+        its partner ids are renumbered; the neighbour list is rebuilt.
+        """
+        self._last_reorder = self._steps
+        n = self.model.particle_count
+        if n < 2:
+            return
+        x = self.state_data.particle_x.numpy().astype(np.float64)
+        cell = np.floor((x - x.min(axis=0)) / self.neighbors.cell_size).astype(np.int64)
+        cell = np.minimum(cell, (1 << 21) - 1)
+        key = np.zeros(n, np.int64)
+        for bit in range(21):  # interleave the bits of the three cell coordinates
+            for axis in range(3):
+                key |= ((cell[:, axis] >> bit) & 1) << (3 * bit + axis)
+        order = np.argsort(key, kind="stable")
+        if np.array_equal(order, np.arange(n)):
+            return
+        self._permute(order)
+
+    def _permute(self, order: np.ndarray) -> None:
+        """Move every per-particle device array so that position k holds what position order[k] held."""
+        n = self.model.particle_count
+        new_position = np.empty(n, np.int64)
+        new_position[order] = np.arange(n)
+        m = self.model
+        arrays = [
+            m.particle_radius,
+            m.particle_mass,
+            m.particle_inv_mass,
+            m.particle_inv_inertia,
+            m.particle_material,
+            m.particle_fixed,
+            m.particle_prescribed_velocity,
+            self.neighbors.x_ref,
+        ]
+        arrays += [a for name, a in self._named_arrays().items() if name.startswith("particle_")]
+        for a in arrays:
+            a.assign(a.numpy()[order])
+        cap = self.contacts.capacity
+        for b in self.contacts.buffers:
+            partner = b.partner.numpy().reshape(n, cap)[order]
+            real = (partner >= 0) & (partner < n)  # other particles (planes are n + k, free slots -1)
+            partner = np.where(real, new_position[np.clip(partner, 0, n - 1)], partner)
+            b.count.assign(b.count.numpy()[order])
+            b.partner.assign(partner.reshape(-1).astype(np.int32))
+            b.xi.assign(b.xi.numpy().reshape(n, cap, 3)[order].reshape(-1, 3))
+        self._order = self._order[order]
+        self.neighbors.rebuild_flag.fill_(1)
+
+    def _to_ids(self, a: np.ndarray) -> np.ndarray:
+        """A per-particle host array in the scene's order (from the device's memory order)."""
+        out = np.empty_like(a)
+        out[self._order] = a
+        return out
+
+    def _history_to_ids(self, count, partner, xi):
+        """Contact history (count, partner, xi) in the scene's order, partner ids renumbered."""
+        n, cap = self.model.particle_count, self.contacts.capacity
+        partner = partner.reshape(n, cap)
+        real = (partner >= 0) & (partner < n)
+        partner = np.where(real, self._order[np.clip(partner, 0, n - 1)], partner).astype(np.int32)
+        rows = np.empty(n, np.int64)
+        rows[self._order] = np.arange(n)
+        return count[rows], partner[rows].reshape(-1), xi.reshape(n, cap, 3)[rows].reshape(-1, 3)
 
     def health(self) -> SimpleNamespace:
         """Per-particle health at the current positions (host copies; for output frames, not the step).
@@ -294,9 +381,9 @@ class Simulation:
         overlap = wp.empty(m.particle_count, dtype=float, device=self.device)
         finite = wp.empty(m.particle_count, dtype=int, device=self.device)
         measure(m, s, self.neighbors, overlap, finite)
-        peak = s.particle_overlap.numpy().copy()
+        peak = self._to_ids(s.particle_overlap.numpy())
         s.particle_overlap.zero_()
-        return SimpleNamespace(overlap=overlap.numpy().copy(), peak=peak, finite=finite.numpy().copy())
+        return SimpleNamespace(overlap=self._to_ids(overlap.numpy()), peak=peak, finite=self._to_ids(finite.numpy()))
 
     def rewind(self) -> None:
         """Go back to the state at the start of the last :meth:`step` call (the last good frame)."""
@@ -399,21 +486,24 @@ class Simulation:
         """The particles' state with their contact history (host copies), for :meth:`load_particle_state`
         of another simulation of the same particles -- e.g. a settled packing in a new fluid set-up."""
         s, b = self.state_data, self.contacts.buffers[self._steps % 2]
+        count, partner, xi = self._history_to_ids(b.count.numpy(), b.partner.numpy(), b.xi.numpy())
         return {
-            "x": s.particle_x.numpy().copy(),
-            "x_residual": s.particle_x_residual.numpy().copy(),
-            "v": s.particle_v.numpy().copy(),
-            "omega": s.particle_omega.numpy().copy(),
+            "x": self._to_ids(s.particle_x.numpy()),
+            "x_residual": self._to_ids(s.particle_x_residual.numpy()),
+            "v": self._to_ids(s.particle_v.numpy()),
+            "omega": self._to_ids(s.particle_omega.numpy()),
             "contact_capacity": np.array(self.contacts.capacity),
-            "contact_count": b.count.numpy().copy(),
-            "contact_partner": b.partner.numpy().copy(),
-            "contact_xi": b.xi.numpy().copy(),
+            "contact_count": count,
+            "contact_partner": partner,
+            "contact_xi": xi,
         }
 
     def load_particle_state(self, data: dict[str, np.ndarray]) -> None:
         """Start from another simulation's :meth:`particle_state` (same particles, in the same order)."""
         if self._steps:
             raise SimulationError("load_particle_state must be called before the first step")
+        if not np.array_equal(self._order, np.arange(self.model.particle_count)):
+            raise SimulationError("load_particle_state must be called before the particles are reordered")
         n = self.model.particle_count
         if data["x"].shape != (n, 3):
             raise ConfigError(f"particle state holds {data['x'].shape[0]} particles, the scene has {n}")
@@ -450,6 +540,8 @@ class Simulation:
         data["meta_dt"] = np.array(self.dt)
         data["meta_capacity"] = np.array([self.neighbors.capacity, self.contacts.capacity], np.int64)
         data["meta_particle_count"] = np.array(self.model.particle_count, np.int64)
+        data["meta_order"] = self._order.astype(np.int64)  # memory order of the arrays (reorder())
+        data["meta_last_reorder"] = np.array(self._last_reorder, np.int64)
         for k, v in (extra or {}).items():
             data[f"extra_{k}"] = np.asarray(v)
         atomic_save_npz(path, **data)
@@ -470,6 +562,12 @@ class Simulation:
         need_nb, need_c = (int(v) for v in data["meta_capacity"])
         if need_nb != self.neighbors.capacity or need_c != self.contacts.capacity:
             self._set_capacity(need_nb, need_c)
+        order = data.get("meta_order", np.arange(self.model.particle_count))
+        if not np.array_equal(order, self._order):  # bring the model's arrays into the file's memory order
+            position = np.empty(len(order), np.int64)
+            position[self._order] = np.arange(len(order))
+            self._permute(position[order])
+        self._last_reorder = int(data.get("meta_last_reorder", 0))
         for name, dst in self._named_arrays().items():
             src = data.get(f"state_{name}")
             if src is None or src.shape != tuple(dst.shape) + tuple(getattr(dst.dtype, "_shape_", ())):
@@ -514,16 +612,16 @@ class Simulation:
     def state(self) -> SimpleNamespace:
         """Host copies: x (float32 position + compensated remainder), v, omega (N, 3) [m, m/s, rad/s];
         force (N, 3) [N] of the last contact evaluation; time [s]; step."""
-        s = self.state_data
+        s, ids = self.state_data, self._to_ids
         return SimpleNamespace(
-            x=s.particle_x.numpy().astype(np.float64) + s.particle_x_residual.numpy(),
-            v=s.particle_v.numpy().astype(np.float64),
-            omega=s.particle_omega.numpy().astype(np.float64),
-            force=s.particle_f.numpy().astype(np.float64),
+            x=ids(s.particle_x.numpy().astype(np.float64) + s.particle_x_residual.numpy()),
+            v=ids(s.particle_v.numpy().astype(np.float64)),
+            omega=ids(s.particle_omega.numpy().astype(np.float64)),
+            force=ids(s.particle_f.numpy().astype(np.float64)),
             time=self.time,
             step=self._steps,
         )
 
     def contact_count(self) -> np.ndarray:
         """Number of contacts of each particle after the last step (host copy)."""
-        return self.contacts.buffers[self._steps % 2].count.numpy().copy()
+        return self._to_ids(self.contacts.buffers[self._steps % 2].count.numpy())

@@ -16,9 +16,10 @@ import warpdem as wd
 MAT = wd.Material(young=1e7, poisson=0.3, density=2500.0, friction=0.4, damping_ratio=0.3)
 
 
-def shuffled_block(device, reorder_interval=0, seed=3):
+def shuffled_block(device, reorder_interval=0, seed=3, fluid=False, fluid_substeps=1):
     """A jittered 8 x 8 x 8 block of touching 1 mm spheres in a box, listed in random order (so a
-    reorder really moves them), with random velocities: every particle keeps colliding."""
+    reorder really moves them), with random velocities: every particle keeps colliding.  With
+    ``fluid``: in water on 4 x 4 x 5 closed cells of 2 mm, two-way coupled."""
     rng = np.random.default_rng(seed)
     r = 0.5e-3
     ijk = np.stack(np.meshgrid(*[np.arange(8)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
@@ -31,8 +32,19 @@ def shuffled_block(device, reorder_interval=0, seed=3):
     side = 16 * r
     for point, normal in (((0, 0, 0), (0, 0, 1)), ((0, 0, 0), (1, 0, 0)), ((side, 0, 0), (-1, 0, 0))):
         b.add_plane(point, normal, MAT)
+    if fluid:
+        from warpdem.coupling import CouplingConfig
+        from warpdem.fluid import FluidConfig, FluidGrid
+
+        grid = FluidGrid(shape=(4, 4, 5), spacing=(2e-3, 2e-3, 2e-3), origin=(0.0, 0.0, 0.0))
+        b.set_fluid(grid, FluidConfig(density=1000.0, viscosity=1e-6, velocity_scale=0.05), CouplingConfig())
     return wd.Simulation(
-        b.finalize(device=device), dt=2e-6, gravity=(0, 0, -9.81), reorder_interval=reorder_interval, graph_steps=20
+        b.finalize(device=device),
+        dt=2e-6,
+        gravity=(0, 0, -9.81),
+        reorder_interval=reorder_interval,
+        graph_steps=20,
+        fluid_substeps=fluid_substeps,
     )
 
 
@@ -62,6 +74,25 @@ def test_reordered_run_follows_the_plain_run(device):
     np.testing.assert_allclose(b.x, a.x, rtol=0, atol=1e-9)
     np.testing.assert_allclose(b.v, a.v, rtol=0, atol=1e-5 * np.abs(a.v).max())
     np.testing.assert_array_equal(moved.contact_count(), plain.contact_count())
+
+
+def test_reordered_coupled_run_follows_the_plain_run():
+    """With the fluid: porosity, drag and the momentum returned to the fluid are sums over
+    particles, so the fluid sees the same particles in another order (round-off only).  The fluid
+    advances every 3 steps, so the reorders (at steps 20 and 40) fall inside fluid intervals, with
+    impulse still to be returned to the fluid."""
+    plain = shuffled_block("cpu", fluid=True, fluid_substeps=3)
+    moved = shuffled_block("cpu", reorder_interval=20, fluid=True, fluid_substeps=3)
+    for _ in range(3):
+        plain.step(20)
+        moved.step(20)
+    assert moved._last_reorder == 40
+    a, b = plain.state(), moved.state()
+    np.testing.assert_allclose(b.x, a.x, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(b.v, a.v, rtol=0, atol=1e-5 * np.abs(a.v).max())
+    pa, pb = plain.fluid.pressure(), moved.fluid.pressure()
+    np.testing.assert_allclose(pb, pa, rtol=0, atol=1e-4 * np.abs(pa).max())
+    assert np.abs(pa).max() > 0.0
 
 
 def test_checkpoint_after_reorder_resumes_bit_for_bit(tmp_path):

@@ -348,6 +348,7 @@ class Simulation:
             b.xi.assign(b.xi.numpy().reshape(n, cap, 3)[order].reshape(-1, 3))
         self._order = self._order[order]
         self.neighbors.rebuild_flag.fill_(1)
+        self._last_snapshot = None  # a snapshot holds the old memory order: no rewind across a reorder
 
     def _to_ids(self, a: np.ndarray) -> np.ndarray:
         """A per-particle host array in the scene's order (from the device's memory order)."""
@@ -388,7 +389,7 @@ class Simulation:
     def rewind(self) -> None:
         """Go back to the state at the start of the last :meth:`step` call (the last good frame)."""
         if self._last_snapshot is None:
-            raise SimulationError("nothing to rewind to: step() has not run yet")
+            raise SimulationError("nothing to rewind to: no step() call since the start or the last reorder")
         self._restore(self._last_snapshot)
 
     # ------------------------------------------------------------------ capacity

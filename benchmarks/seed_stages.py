@@ -1,4 +1,4 @@
-"""Per-stage cost of one step of the seed's slab case (the table of benchmarks/NOTES-step.md).
+"""Per-stage cost of one step of the seed's case, slab or 3-D (the tables of benchmarks/NOTES-step.md).
 
 Each stage's launches are captured ``--repeat`` times into one graph and replayed (best of 3), so
 a figure is the stage's cost inside a captured step loop, launch overhead included.  Stages
@@ -7,6 +7,7 @@ after each stage, and the whole step is timed first, from the settled packing.
 
     python benchmarks/seed_stages.py --device cpu
     python benchmarks/seed_stages.py --device cuda:0
+    python benchmarks/seed_stages.py --device cpu --case 3d
 """
 
 from __future__ import annotations
@@ -25,18 +26,18 @@ from warpdem.kernels.fluid_advection import predict
 from warpdem.kernels.hsmac import hsmac_solve
 from warpdem.kernels.integrate import integrate, tick
 from warpdem.kernels.neighbors import update_neighbors
-from warpdem.kernels.porosity import compute_solid_volume
-from warpdem.scenes import seed_shaking
+from warpdem.scenes import seed_shaking, seed_shaking_3d
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--case", choices=("slab", "3d"), default="slab")
     ap.add_argument("--repeat", type=int, default=500, help="launches of a stage per captured graph")
     args = ap.parse_args()
     wp.init()
     dev = args.device
-    p = seed_shaking.Params(fluid_substeps=1)
+    p = (seed_shaking if args.case == "slab" else seed_shaking_3d).Params(fluid_substeps=1)
     with tempfile.TemporaryDirectory() as tmp:
         data, _ = seed_shaking.settled_packing(p, Path(tmp), dev, quiet=True)
     sim = wd.Simulation(
@@ -76,7 +77,7 @@ def main() -> None:
     timeit("2 contacts + cell force sums", contacts)
     timeit("3-4 fluid forces + integrate", lambda k: integrate(m, s, sim.neighbors, sim.clock, sim.gravity, c))
     timeit("5 porosity, gate, exchange", lambda k: c.before_fluid_step(s))
-    timeit("  solid volume", lambda k: compute_solid_volume(c.grid, m, s, c.cell_solid, periodic=c.periodic))
+    timeit("  solid volume", lambda k: c._solid_volume(s))
     timeit("  porosity, gate, face porosity", lambda k: c._porosity())
     timeit("6 predictor", lambda k: predict(f, f.face_porosity_prev))
     timeit("7 HSMAC", lambda k: hsmac_solve(f, commit_porosity=True))

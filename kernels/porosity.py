@@ -21,6 +21,10 @@ given to a cell is V_p times the product of the three axes' fractions.  Properti
   or corner the share is approximate -- tests/test_porosity.py measures the error
   against numerical quadrature of the true sphere--box intersection.
 
+Fixed particles without a prescribed velocity never move (unless the table moves them): their
+volume is added once into a static base (SELECT_STATIC) and each fluid step starts from a copy
+of it, adding only the other particles (SELECT_MOVING).
+
 The solid volume is accumulated in float64 (``atomic_add`` from each particle onto the
 at most (span)^3 cells it touches), so a packing at rest gives bit-identical volumes on
 the CPU and changes below 1e-16 relative on CUDA (atomic ordering): with K_w = 2.04e9
@@ -28,6 +32,10 @@ Pa the porosity noise is far below a pascal.
 """
 
 import warp as wp
+
+SELECT_ALL = wp.constant(0)  # every particle
+SELECT_STATIC = wp.constant(1)  # fixed particles with no prescribed velocity (their volume never changes)
+SELECT_MOVING = wp.constant(2)  # all the others
 
 
 @wp.func
@@ -84,7 +92,10 @@ def accumulate_solid_volume(
     grid_shape: wp.vec3i,
     grid_periodic: wp.vec3i,
     particle_radius: wp.array(dtype=float),
+    particle_fixed: wp.array(dtype=int),
+    particle_prescribed_velocity: wp.array(dtype=wp.vec3),
     weighted: int,
+    select: int,
     # State in:
     particle_x: wp.array(dtype=wp.vec3),
     particle_weight: wp.array(dtype=float),
@@ -92,6 +103,13 @@ def accumulate_solid_volume(
     cell_solid_out: wp.array3d(dtype=wp.float64),
 ):
     p = wp.tid()
+    if select != SELECT_ALL:
+        static = int(0)
+        if particle_fixed[p] != 0:
+            if wp.length_sq(particle_prescribed_velocity[p]) == 0.0:
+                static = 1
+        if (select == SELECT_STATIC) != (static == 1):
+            return
     r = wp.float64(particle_radius[p])
     xf = particle_x[p]
     x = wp.vec3d(wp.float64(xf[0]), wp.float64(xf[1]), wp.float64(xf[2]))
@@ -115,12 +133,17 @@ def accumulate_solid_volume(
                     wp.atomic_add(cell_solid_out, wrap_index(i, nx), wrap_index(j, ny), wrap_index(k, nz), share)
 
 
-def compute_solid_volume(grid, model, state, cell_solid, weight=None, periodic=(0, 0, 0)) -> None:
-    """Zero ``cell_solid`` (float64 [m^3], shape of the grid) and add every particle's share;
-    with ``weight`` (one float per particle) each share is multiplied by the particle's weight;
-    ``periodic`` (3 flags) marks the axes whose volume wraps round instead of folding into the
-    boundary cells."""
-    cell_solid.zero_()
+def compute_solid_volume(
+    grid, model, state, cell_solid, weight=None, periodic=(0, 0, 0), select=SELECT_ALL, base=None
+) -> None:
+    """Set ``cell_solid`` (float64 [m^3], shape of the grid) to zero, or to a copy of ``base``, and add
+    the share of every particle of ``select`` (SELECT_*); with ``weight`` (one float per particle)
+    each share is multiplied by the particle's weight; ``periodic`` (3 flags) marks the axes whose
+    volume wraps round instead of folding into the boundary cells."""
+    if base is None:
+        cell_solid.zero_()
+    else:
+        wp.copy(cell_solid, base)
     wp.launch(
         accumulate_solid_volume,
         dim=model.particle_count,
@@ -131,7 +154,10 @@ def compute_solid_volume(grid, model, state, cell_solid, weight=None, periodic=(
             wp.vec3i(*grid.shape),
             wp.vec3i(*[int(v) for v in periodic]),
             model.particle_radius,
+            model.particle_fixed,
+            model.particle_prescribed_velocity,
             int(weight is not None),
+            int(select),
             state.particle_x,
             model.particle_radius if weight is None else weight,
         ],

@@ -139,7 +139,7 @@ def effective_stress(sim, p: Params) -> np.ndarray:
     """Initial vertical effective stress sigma'_v0 [Pa] at each cell centre: the buoyant weight of the
     free particles' solid above it (half of the cell's own), per unit horizontal area."""
     c = sim.coupling
-    free = wp.array((sim.model.host.fixed == 0).astype(np.float32), dtype=float, device=sim.device)
+    free = wp.array((sim.model.particle_fixed.numpy() == 0).astype(np.float32), dtype=float, device=sim.device)
     solid = wp.zeros(tuple(c.grid.shape), dtype=wp.float64, device=sim.device)
     compute_solid_volume(c.grid, sim.model, sim.state_data, solid, free, periodic=c.periodic)
     v = solid.numpy()

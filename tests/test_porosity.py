@@ -134,3 +134,39 @@ def test_volume_beyond_a_face_folds_or_wraps(device):
     cap = np.pi * depth**2 * (3 * r - depth) / 3.0
     assert cells.numpy()[2, 0, 0] == pytest.approx(cap, rel=1e-5)
     assert cells.numpy().sum() == pytest.approx(v, rel=1e-12)
+
+
+@pytest.mark.parametrize("table_motion", [False, True])
+def test_static_base_plus_moving_particles_equals_the_full_sum(device, table_motion):
+    """The coupling adds the volume of fixed, unmoving particles once (a static base) and only the
+    other particles each fluid step.  Reference: the full sum over every particle at the same
+    positions (relative 1e-12).  With the table moving the fixed particles (kinematic shaking) there
+    is no static base: checked after they have moved by more than a tenth of a cell."""
+    from warpdem.coupling import CouplingConfig
+    from warpdem.fluid import FluidConfig, FluidGrid
+
+    rng = np.random.default_rng(5)
+    h = 4e-3
+    grid = FluidGrid(shape=(4, 1, 4), spacing=(h, 3e-3, h), origin=(0.0, 0.0, 0.0))
+    b = wd.SceneBuilder()
+    # a column of fixed particles on the face between cells 0 and 1 (a shift changes their split);
+    # free particles clear of it even after the table has moved it by 1 mm
+    wall = np.array([[h, 1.5e-3, z] for z in np.arange(1e-3, 15e-3, 2e-3)])
+    b.add_particles(wall, 1e-3, MAT, fixed=True)
+    free = np.array([[x, 1.5e-3, z] for x in (7.5e-3, 9.5e-3, 11.5e-3) for z in (3e-3, 8e-3)])
+    b.add_particles(free, 0.9e-3, MAT, velocities=rng.uniform(-0.05, 0.05, free.shape))
+    b.set_fluid(grid, FluidConfig(density=1000.0, viscosity=1e-6, velocity_scale=0.05), CouplingConfig())
+    sim = wd.Simulation(b.finalize(device=device), dt=1e-5, gravity=(0.0, 0.0, -9.81))
+    if table_motion:
+        sim.set_table_motion(wd.Sinusoid(amplitude=20.0, frequency=5.0, direction=(1, 0, 0), phase=np.pi / 2))
+    sim.step(1000)
+    c = sim.coupling
+    sim.step(1)  # the last step is a fluid step: cell_solid is at the current positions
+    full = wp.zeros(grid.shape, dtype=wp.float64, device=device)
+    compute_solid_volume(grid, sim.model, sim.state_data, full, periodic=c.periodic)
+    np.testing.assert_allclose(c.cell_solid.numpy(), full.numpy(), rtol=1e-12, atol=0.0)
+    moved = np.abs(sim.state().x[: len(wall), 0] - wall[:, 0]).max()
+    if table_motion:
+        assert moved > 0.1 * h
+    else:
+        assert moved < 1e-12 and c.cell_solid_static.numpy().sum() > 0.0

@@ -35,7 +35,7 @@ from .kernels.coupling import (
     vec5,
     vec5i,
 )
-from .kernels.porosity import compute_solid_volume
+from .kernels.porosity import SELECT_MOVING, SELECT_STATIC, compute_solid_volume
 
 DRAG_LAWS = {"ergun_wen_yu": DRAG_ERGUN_WEN_YU, "di_felice": DRAG_DI_FELICE, "none": DRAG_NONE}
 VOLUME_SOURCES = ("full", "gated", "none")
@@ -99,6 +99,9 @@ class Coupling:
         #: axes whose solid volume wraps round (periodic fluid boundaries)
         self.periodic = tuple(int(fluid.config.boundary(f"{a}-").kind == "periodic") for a in "xyz")
         self.cell_solid = wp.zeros(shape, dtype=wp.float64, device=dev)
+        #: solid volume of the fixed particles that never move (no prescribed velocity, no table motion)
+        self.cell_solid_static = wp.zeros(shape, dtype=wp.float64, device=dev)
+        self.fixed_particles_move = False
         self.cell_solid_prev = wp.zeros(shape, dtype=wp.float64, device=dev)
         self.cell_delta_porosity = wp.zeros(shape, dtype=wp.float64, device=dev)
         self.cell_gate = wp.ones(shape, dtype=int, device=dev)
@@ -126,7 +129,12 @@ class Coupling:
     def reset(self, state) -> None:
         """Porosity, fluid samples and no source from the particles' current positions (a new start)."""
         fluid = self.fluid
-        compute_solid_volume(self.grid, self.model, state, self.cell_solid, periodic=self.periodic)
+        self.cell_solid_static.zero_()
+        if not self.fixed_particles_move:
+            compute_solid_volume(
+                self.grid, self.model, state, self.cell_solid_static, periodic=self.periodic, select=SELECT_STATIC
+            )
+        self._solid_volume(state)
         wp.copy(self.cell_solid_prev, self.cell_solid)
         self._porosity()
         for a in range(3):
@@ -240,11 +248,31 @@ class Coupling:
             device=dev,
         )
 
+    def set_fixed_particles_move(self, state) -> None:
+        """The table moves the fixed particles (Simulation.set_table_motion): no static solid volume."""
+        self.fixed_particles_move = True
+        self.reset(state)
+
+    def _solid_volume(self, state) -> None:
+        """cell_solid at the current positions: the static base plus the particles that move."""
+        if self.fixed_particles_move:
+            compute_solid_volume(self.grid, self.model, state, self.cell_solid, periodic=self.periodic)
+            return
+        compute_solid_volume(
+            self.grid,
+            self.model,
+            state,
+            self.cell_solid,
+            periodic=self.periodic,
+            select=SELECT_MOVING,
+            base=self.cell_solid_static,
+        )
+
     def before_fluid_step(self, state) -> None:
         """Stage 5: porosity, gate and volume source at the new positions (the solid volume and
         contact-force sums of this step then become the "last" ones); the interval's momentum exchange."""
         f, m = self.fluid, self.model
-        compute_solid_volume(self.grid, m, state, self.cell_solid, periodic=self.periodic)
+        self._solid_volume(state)
         self._porosity()  # (and the faces' momentum sources cleared)
         wp.launch(
             scatter_exchange,

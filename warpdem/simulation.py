@@ -600,6 +600,8 @@ class Simulation:
         a0, amp, omega, phi = acceleration.vectors()
         self.clock.table_vectors.assign(np.array([a0, amp], np.float32))
         self.clock.table_scalars.assign(np.array([omega, phi], np.float64))
+        if self.coupling is not None:  # the fixed particles' solid volume now changes every step
+            self.coupling.set_fixed_particles_move(self.state_data)
 
     @property
     def time(self) -> float:

@@ -76,6 +76,8 @@ class Coupling:
 
     Device arrays:
         cell_solid, cell_solid_prev   float64 (nx, ny, nz) [m^3], solid volume now / at the last fluid step
+        cell_solid_static             float64 (nx, ny, nz) [m^3], the part of cell_solid from fixed particles
+                                      that never move (added once; zero while the table moves them)
         cell_delta_porosity           float64 (nx, ny, nz) [-], eps change over the last fluid interval
         cell_gate                     int (nx, ny, nz), 1 where the volume source is applied ("gated")
         cell_force.sum, cell_force_prev  float64 (nx, ny, nz) [N], sum of the normal forces of the contacts
@@ -129,8 +131,9 @@ class Coupling:
     def reset(self, state) -> None:
         """Porosity, fluid samples and no source from the particles' current positions (a new start)."""
         fluid = self.fluid
-        self.cell_solid_static.zero_()
-        if not self.fixed_particles_move:
+        if self.fixed_particles_move:
+            self.cell_solid_static.zero_()
+        else:
             compute_solid_volume(
                 self.grid, self.model, state, self.cell_solid_static, periodic=self.periodic, select=SELECT_STATIC
             )

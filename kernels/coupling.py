@@ -137,16 +137,36 @@ def pad_segment(maps: PadMaps, t: int):
 
 
 @wp.func
+def pad_dims(grid: MacGrid, staggered_axis: int):
+    """Shape of the pad of the faces normal to ``staggered_axis`` (or of the cells, -1): n + 2 along
+    each axis, one more along the staggered one, and a single layer (coordinate 0, no ghosts) along
+    an inert axis (MacGrid.inert_axes: there every ghost equals its interior value, or both faces
+    are walls with zero velocity, so the interpolation along it is constant)."""
+    dims = wp.vec3i(grid.shape[0] + 2, grid.shape[1] + 2, grid.shape[2] + 2)
+    if staggered_axis >= 0:
+        dims[staggered_axis] = dims[staggered_axis] + 1
+    for b in range(3):
+        if grid.inert_axes[b] != 0:
+            dims[b] = 1
+    return dims
+
+
+@wp.func
 def pad_entry(grid: MacGrid, maps: PadMaps, t: int):
     """(segment, grid index) of pad entry t (:func:`pad_segment`)."""
     seg, begin = pad_segment(maps, t)
     local = t - begin
-    dims = wp.vec3i(grid.shape[0] + 2, grid.shape[1] + 2, grid.shape[2] + 2)
-    if seg < 3:
-        dims[seg] = dims[seg] + 1
+    axis = seg
+    if seg == 3:
+        axis = -1
+    dims = pad_dims(grid, axis)
     k = local % dims[2]
     r = local // dims[2]
-    return seg, wp.vec3i(r // dims[1] - 1, r % dims[1] - 1, k - 1)
+    idx = wp.vec3i(r // dims[1], r % dims[1], k)
+    for b in range(3):
+        if grid.inert_axes[b] == 0:
+            idx[b] = idx[b] - 1  # the ghost layer
+    return seg, idx
 
 
 @wp.kernel
@@ -213,12 +233,14 @@ def pad_fields(
 
 @wp.func
 def pad_strides(grid: MacGrid, staggered_axis: int):
-    """Element strides (of i, of j) of the flat pad of the faces normal to ``staggered_axis`` (or of
-    the cells, -1): (n_x + 2, n_y + 2, n_z + 2), one more along the staggered axis."""
-    dims = wp.vec3i(grid.shape[0] + 2, grid.shape[1] + 2, grid.shape[2] + 2)
-    if staggered_axis >= 0:
-        dims[staggered_axis] = dims[staggered_axis] + 1
-    return wp.vec2i(dims[1] * dims[2], dims[2])
+    """Element strides (of i, j, k) of the flat pad of :func:`pad_dims`; 0 along an inert axis, so
+    the stencil's two corners along it are the same entry."""
+    dims = pad_dims(grid, staggered_axis)
+    stride = wp.vec3i(dims[1] * dims[2], dims[2], 1)
+    for b in range(3):
+        if grid.inert_axes[b] != 0:
+            stride[b] = 0
+    return stride
 
 
 @wp.func
@@ -231,38 +253,34 @@ def pad_stencil(grid: MacGrid, origin: wp.vec3, x: wp.vec3, staggered_axis: int)
     base = int(0)
     t = wp.vec3(0.0)
     for b in range(3):
-        s = (x[b] - origin[b]) * grid.inv_spacing[b]
-        s = wp.clamp(s, 0.0, float(grid.shape[b]))
-        if b != staggered_axis:
-            s = s - 0.5
-        f = wp.floor(s)
-        corner = int(f) + 1
-        if b == 0:
-            base += corner * stride[0]
-        elif b == 1:
-            base += corner * stride[1]
-        else:
-            base += corner
-        t[b] = s - f
+        if grid.inert_axes[b] == 0:
+            s = (x[b] - origin[b]) * grid.inv_spacing[b]
+            s = wp.clamp(s, 0.0, float(grid.shape[b]))
+            if b != staggered_axis:
+                s = s - 0.5
+            f = wp.floor(s)
+            base += (int(f) + 1) * stride[b]
+            t[b] = s - f
     return base, stride, t
 
 
 @wp.func
-def trilinear(field_pad: wp.array(dtype=float), base: int, stride: wp.vec2i, t: wp.vec3):
+def trilinear(field_pad: wp.array(dtype=float), base: int, stride: wp.vec3i, t: wp.vec3):
     """Trilinear value of a (flat) padded field from its stencil (:func:`pad_stencil`)."""
-    si, sj = stride[0], stride[1]
+    si, sj, sk = stride[0], stride[1], stride[2]
     c00 = field_pad[base] * (1.0 - t[0]) + field_pad[base + si] * t[0]
     c10 = field_pad[base + sj] * (1.0 - t[0]) + field_pad[base + si + sj] * t[0]
-    c01 = field_pad[base + 1] * (1.0 - t[0]) + field_pad[base + si + 1] * t[0]
-    c11 = field_pad[base + sj + 1] * (1.0 - t[0]) + field_pad[base + si + sj + 1] * t[0]
+    c01 = field_pad[base + sk] * (1.0 - t[0]) + field_pad[base + si + sk] * t[0]
+    c11 = field_pad[base + sj + sk] * (1.0 - t[0]) + field_pad[base + si + sj + sk] * t[0]
     c0 = c00 * (1.0 - t[1]) + c10 * t[1]
     c1 = c01 * (1.0 - t[1]) + c11 * t[1]
     return c0 * (1.0 - t[2]) + c1 * t[2]
 
 
 @wp.func
-def scatter_trilinear(field_pad: wp.array(dtype=float), base: int, stride: wp.vec2i, t: wp.vec3, value: float):
-    """Add ``value`` to a (flat) pad with the weights of :func:`trilinear` (its transpose)."""
+def scatter_trilinear(field_pad: wp.array(dtype=float), base: int, stride: wp.vec3i, t: wp.vec3, value: float):
+    """Add ``value`` to a (flat) pad with the weights of :func:`trilinear` (its transpose); corners of
+    zero weight (all the far corners along an inert axis) are skipped."""
     for c in range(8):
         bx = c & 1
         by = (c >> 1) & 1
@@ -276,7 +294,9 @@ def scatter_trilinear(field_pad: wp.array(dtype=float), base: int, stride: wp.ve
         wz = 1.0 - t[2]
         if bz == 1:
             wz = t[2]
-        wp.atomic_add(field_pad, base + bx * stride[0] + by * stride[1] + bz, wx * wy * wz * value)
+        w = wx * wy * wz
+        if w != 0.0:
+            wp.atomic_add(field_pad, base + bx * stride[0] + by * stride[1] + bz * stride[2], w * value)
 
 
 @wp.kernel

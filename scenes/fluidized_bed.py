@@ -41,10 +41,10 @@ sets the overlaps (~0.1 % of the radius under the bed's weight) and the time ste
 of the Rayleigh step).
 It must not be much softer: as the drag unloads the skeleton the bed expands elastically, the
 particles' upward speed v_p lowers the relative flux U - v_p and with it the fixed-bed dP; with
-E = 1e7 (dt = 1e-5 s) U_mf came out 18 % above Ergun instead of 4 %.
+E = 1e7 (dt = 1e-5 s) U_mf came out 18 % above Ergun instead of 4–6 %.
 
-Grid dependence (defaults otherwise, CPU): U_mf / Ergun = 1.037 at dz = d, 1.098 at dz = 2 d,
-1.144 at dz = 4 d; plateau / (W_b/A) = 0.994, 0.977, 0.959.  The excess comes from the bed's edges:
+Grid dependence (defaults otherwise, CPU, 2026-12-13 code): U_mf / Ergun = 1.064 at dz = d, 1.094 at
+dz = 2 d, 1.171 at dz = 4 d; plateau / (W_b/A) = 0.995, 0.980, 0.970.  The excess comes from the bed's edges:
 the particle-interpolated porosity blends the bed with the clear water over half a cell at the
 distributor and at the surface, where the particles see a higher porosity and less drag than
 the packing has (60 % and 35 % of the interior drag at dz = 2 d; the bottom layer then keeps resting

@@ -7,8 +7,10 @@ settled bed.  E = 1e8 Pa (dt = 4e-6 s) instead of glass's 6e10: the balance of d
 not involve the stiffness, which only has to keep the bed's elastic expansion under the unloading
 drag slow against U (see the scene's docstring: with 1e7, U_mf comes out 18 % high).
 
-Measured on the CPU: plateau 143.5 Pa against W_b/A = 144.5 Pa (ratio 0.994); U_mf 2.128 mm/s
-against Ergun's 2.052 mm/s at the bed's eps_mf = 0.4785 (ratio 1.037).  About 45 s on the CPU.
+Measured on the CPU: plateau 143.8 Pa against W_b/A = 144.5 Pa (ratio 0.995); U_mf 2.207 mm/s
+against Ergun's 2.074 mm/s at the bed's eps_mf = 0.4799 (ratio 1.064).  The settled packing, and
+with it eps_mf and U_mf, moves with round-off-level changes of the code (the morning's code gave
+1.037 at eps_mf = 0.4785).  About 45 s on the CPU.
 """
 
 import math
@@ -22,7 +24,7 @@ from warpdem.scenes import fluidized_bed
 def test_bed_fluidizes_at_ergun_velocity(device):
     """The pressure drop plateaus at the buoyant weight per area within 5 %, and the minimum
     fluidisation velocity (fixed-bed fit meets the plateau) is within 10 % of Ergun's at the bed's own
-    eps_mf (the edges' smeared porosity and the elastic unloading make it ~4 % high at these cells)."""
+    eps_mf (the edges' smeared porosity and the elastic unloading make it 4–6 % high at these cells)."""
     p = fluidized_bed.Params()
     r = fluidized_bed.simulate(p, device)
     u, dp = r.levels["superficial_velocity"], r.levels["pressure_drop"]

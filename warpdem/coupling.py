@@ -109,15 +109,20 @@ class Coupling:
         self.cell_gate = wp.ones(shape, dtype=int, device=dev)
         self.interval_dt = wp.array([interval_dt], dtype=float, device=dev)
         self.low_porosity = wp.zeros(1, dtype=int, device=dev)
-        nx, ny, nz = shape
-        pads = [(nx + 3, ny + 2, nz + 2), (nx + 2, ny + 3, nz + 2), (nx + 2, ny + 2, nz + 3)]
+        inert = [fluid._inert_axis(a) for a in range(3)]  # a single pad layer along these (pad_dims)
+
+        def pad_shape(staggered_axis: int) -> tuple[int, ...]:
+            dims = [n + 2 + (a == staggered_axis) for a, n in enumerate(shape)]
+            return tuple(1 if inert[a] else d for a, d in enumerate(dims))
+
+        pads = [pad_shape(a) for a in range(3)]
         #: face velocities and pressure gradients with a ghost layer, for the particle interpolation;
         #: the exchanged momentum on the same pads before it is folded onto the faces
         self.velocity_pad = [wp.zeros(sh, dtype=float, device=dev) for sh in pads]
         self.pressure_gradient_pad = [wp.zeros(sh, dtype=float, device=dev) for sh in pads]
-        self.porosity_pad = wp.zeros((nx + 2, ny + 2, nz + 2), dtype=float, device=dev)
+        self.porosity_pad = wp.zeros(pad_shape(-1), dtype=float, device=dev)
         self.source_pad = [wp.zeros(sh, dtype=float, device=dev) for sh in pads]
-        self.pad_maps = self._make_pad_maps([int(np.prod(sh)) for sh in pads], (nx + 2) * (ny + 2) * (nz + 2))
+        self.pad_maps = self._make_pad_maps([int(np.prod(sh)) for sh in pads], int(np.prod(pad_shape(-1))))
         self.cell_force = SimpleNamespace(
             origin=self.origin,
             inv_spacing=wp.vec3(*[1.0 / h for h in grid.spacing]),

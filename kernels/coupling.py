@@ -269,11 +269,14 @@ def trilinear(field_pad: wp.array(dtype=float), base: int, stride: wp.vec3i, t: 
     """Trilinear value of a (flat) padded field from its stencil (:func:`pad_stencil`)."""
     si, sj, sk = stride[0], stride[1], stride[2]
     c00 = field_pad[base] * (1.0 - t[0]) + field_pad[base + si] * t[0]
-    c10 = field_pad[base + sj] * (1.0 - t[0]) + field_pad[base + si + sj] * t[0]
     c01 = field_pad[base + sk] * (1.0 - t[0]) + field_pad[base + si + sk] * t[0]
-    c11 = field_pad[base + sj + sk] * (1.0 - t[0]) + field_pad[base + si + sj + sk] * t[0]
-    c0 = c00 * (1.0 - t[1]) + c10 * t[1]
-    c1 = c01 * (1.0 - t[1]) + c11 * t[1]
+    c0 = c00
+    c1 = c01
+    if sj != 0:  # an inert axis (stride 0) reads its one layer once
+        c10 = field_pad[base + sj] * (1.0 - t[0]) + field_pad[base + si + sj] * t[0]
+        c11 = field_pad[base + sj + sk] * (1.0 - t[0]) + field_pad[base + si + sj + sk] * t[0]
+        c0 = c00 * (1.0 - t[1]) + c10 * t[1]
+        c1 = c01 * (1.0 - t[1]) + c11 * t[1]
     return c0 * (1.0 - t[2]) + c1 * t[2]
 
 

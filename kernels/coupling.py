@@ -98,7 +98,8 @@ def fold_face(grid: MacGrid, comp: int, idx: wp.vec3i):
 # ---------------------------------------------------------------------- padded fields
 # The particles read the fluid from copies of its fields with one ghost layer all round ("pads":
 # (n_a + 3, n_b + 2, n_c + 2) for the faces of component a, (n_x + 2, n_y + 2, n_z + 2) for the
-# cells; pad entry [i + 1, j + 1, k + 1] is face or cell (i, j, k)), so the interpolation needs no
+# cells, a single layer along an inert axis (pad_dims); pad entry [i + 1, j + 1, k + 1] is face or
+# cell (i, j, k), with no + 1 along an inert axis), so the interpolation needs no
 # boundary logic, and they return their momentum into pads of the same shape that are then folded
 # onto the faces.  The boundary rules are resolved once, at set-up, into gather tables (PadMaps):
 # at run time a pad entry is one multiply-add of one field entry, whatever the boundary.

@@ -19,7 +19,6 @@ from pathlib import Path
 
 import warp as wp
 
-import warpdem as wd
 from warpdem.scenes import seed_shaking, seed_shaking_3d
 
 
@@ -41,14 +40,7 @@ def main() -> None:
         p = module.Params(fluid_substeps=n)
         with tempfile.TemporaryDirectory() as tmp:
             data, _ = seed_shaking.settled_packing(p, Path(tmp), args.device, quiet=True)
-        sim = wd.Simulation(
-            seed_shaking.build(p, data["x"], data["radius"], args.device).finalize(device=args.device),
-            dt=p.dt,
-            gravity=(0.0, 0.0, -p.gravity),
-            fluid_substeps=n,
-        )
-        seed_shaking.start_from_packing(sim, data)
-        sim.set_body_acceleration(wd.Sinusoid(amplitude=p.amplitude, frequency=p.frequency, direction=(-1, 0, 0)))
+        sim, _table = seed_shaking.shaking_simulation(p, data, args.device)
         sim.step(2 * sim.graph_steps)  # capture both parities
         wp.synchronize_device(args.device)
         steps = round(args.measure / p.dt)

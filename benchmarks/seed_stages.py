@@ -19,7 +19,6 @@ from pathlib import Path
 
 import warp as wp
 
-import warpdem as wd
 from warpdem.kernels.contact import eval_contact_forces
 from warpdem.kernels.coupling import pad_fields
 from warpdem.kernels.fluid_advection import predict
@@ -40,14 +39,7 @@ def main() -> None:
     p = (seed_shaking if args.case == "slab" else seed_shaking_3d).Params(fluid_substeps=1)
     with tempfile.TemporaryDirectory() as tmp:
         data, _ = seed_shaking.settled_packing(p, Path(tmp), dev, quiet=True)
-    sim = wd.Simulation(
-        seed_shaking.build(p, data["x"], data["radius"], dev).finalize(device=dev),
-        dt=p.dt,
-        gravity=(0.0, 0.0, -p.gravity),
-        fluid_substeps=1,
-    )
-    seed_shaking.start_from_packing(sim, data)
-    sim.set_body_acceleration(wd.Sinusoid(amplitude=p.amplitude, frequency=p.frequency, direction=(-1, 0, 0)))
+    sim, _table = seed_shaking.shaking_simulation(p, data, dev)
     sim.step(2 * sim.graph_steps)
     m, s, c, f = sim.model, sim.state_data, sim.coupling, sim.fluid
     snapshot = sim._snapshot()

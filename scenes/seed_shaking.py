@@ -154,9 +154,9 @@ def outside_container(x: np.ndarray, lo, hi) -> np.ndarray:
     return (x[:, 0] < lo[0]) | (x[:, 0] > hi[0]) | (x[:, 1] < lo[1]) | (x[:, 1] > hi[1]) | (x[:, 2] > hi[2])
 
 
-def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | None = None) -> dict:
-    p.validate()
-    data, packing = settled_packing(p, out, device, quiet)
+def shaking_simulation(p: Params, data: dict, device: str):
+    """The shaking run's Simulation, started from the settled packing ``data``, with the shaking set
+    (in the table frame or kinematic, ``p.shaking``); returns (sim, the table's acceleration a(t))."""
     b = build(p, data["x"], data["radius"], device)
     sim = wd.Simulation(
         b.finalize(device=device), dt=p.dt, gravity=(0.0, 0.0, -p.gravity), fluid_substeps=p.fluid_substeps
@@ -168,6 +168,13 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
         sim.set_body_acceleration(wd.Sinusoid(amplitude=p.amplitude, frequency=p.frequency, direction=(-1.0, 0, 0)))
     else:
         sim.set_table_motion(table)
+    return sim, table
+
+
+def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | None = None) -> dict:
+    p.validate()
+    data, packing = settled_packing(p, out, device, quiet)
+    sim, table = shaking_simulation(p, data, device)
     model = sim.model
     free = model.host.fixed == 0
     mass = model.host.mass[free]

@@ -324,31 +324,24 @@ class Simulation:
         n = self.model.particle_count
         new_position = np.empty(n, np.int64)
         new_position[order] = np.arange(n)
-        m = self.model
-        arrays = [
-            m.particle_radius,
-            m.particle_mass,
-            m.particle_inv_mass,
-            m.particle_inv_inertia,
-            m.particle_material,
-            m.particle_fixed,
-            m.particle_prescribed_velocity,
-            self.neighbors.x_ref,
-        ]
-        arrays += [a for name, a in self._named_arrays().items() if name.startswith("particle_")]
-        for a in arrays:
+        model = [a for name, a in vars(self.model).items() if name.startswith("particle_") and isinstance(a, wp.array)]
+        state = [a for name, a in self._named_arrays().items() if name.startswith("particle_")]
+        for a in [*model, *state, self.neighbors.x_ref]:
             a.assign(a.numpy()[order])
         cap = self.contacts.capacity
         for b in self.contacts.buffers:
-            partner = b.partner.numpy().reshape(n, cap)[order]
-            real = (partner >= 0) & (partner < n)  # other particles (planes are n + k, free slots -1)
-            partner = np.where(real, new_position[np.clip(partner, 0, n - 1)], partner)
             b.count.assign(b.count.numpy()[order])
-            b.partner.assign(partner.reshape(-1).astype(np.int32))
+            b.partner.assign(self._renumber(b.partner.numpy().reshape(n, cap)[order], new_position).reshape(-1))
             b.xi.assign(b.xi.numpy().reshape(n, cap, 3)[order].reshape(-1, 3))
         self._order = self._order[order]
         self.neighbors.rebuild_flag.fill_(1)
         self._last_snapshot = None  # a snapshot holds the old memory order: no rewind across a reorder
+
+    def _renumber(self, partner: np.ndarray, mapping: np.ndarray) -> np.ndarray:
+        """Contact partner ids through ``mapping``: other particles only (planes are n + k, free slots -1)."""
+        n = self.model.particle_count
+        real = (partner >= 0) & (partner < n)
+        return np.where(real, mapping[np.clip(partner, 0, n - 1)], partner).astype(np.int32)
 
     def _to_ids(self, a: np.ndarray) -> np.ndarray:
         """A per-particle host array in the scene's order (from the device's memory order)."""
@@ -359,9 +352,7 @@ class Simulation:
     def _history_to_ids(self, count, partner, xi):
         """Contact history (count, partner, xi) in the scene's order, partner ids renumbered."""
         n, cap = self.model.particle_count, self.contacts.capacity
-        partner = partner.reshape(n, cap)
-        real = (partner >= 0) & (partner < n)
-        partner = np.where(real, self._order[np.clip(partner, 0, n - 1)], partner).astype(np.int32)
+        partner = self._renumber(partner.reshape(n, cap), self._order)
         rows = np.empty(n, np.int64)
         rows[self._order] = np.arange(n)
         return count[rows], partner[rows].reshape(-1), xi.reshape(n, cap, 3)[rows].reshape(-1, 3)

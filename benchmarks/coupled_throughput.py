@@ -39,8 +39,10 @@ import warp as wp
 import warpdem as wd
 import warpdem.fluid as wd_fluid
 import warpdem.simulation as wd_simulation
+from warpdem import precision
 from warpdem.coupling import CouplingConfig
 from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid
+from warpdem.scene import select_precision
 
 DIAMETER = 1.0e-3
 DT = 1.0e-5
@@ -191,6 +193,7 @@ def stage_shares(sim: wd.Simulation, steps: int) -> tuple[list, float]:
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--precision", default=None, choices=precision.CHOICES, help="build of the kernels (float32)")
     ap.add_argument("--particles", type=int, default=None, help="sphere count (default: cuda 1048576, cpu 20000)")
     ap.add_argument("--grid", type=int, default=None, help="n of the n^3 fluid cells (default: cuda 128, cpu 16)")
     ap.add_argument("--fluid-substeps", type=int, nargs="+", default=[1, 10], help="fluid intervals N to measure")
@@ -198,6 +201,7 @@ def main(argv=None) -> None:
     ap.add_argument("--warmup", type=int, default=None, help="steps before measuring (default: cuda 200, cpu 20)")
     ap.add_argument("--json", default=None, help="also write the results to this file")
     args = ap.parse_args(argv)
+    select_precision(args.precision, command_line=True)
     wp.init()
     cuda = wp.get_device(args.device).is_cuda
     count = args.particles or (1 << 20 if cuda else 20000)
@@ -205,7 +209,7 @@ def main(argv=None) -> None:
     steps = args.steps or (500 if cuda else 40)
     warmup = args.warmup or (200 if cuda else 20)
     name = wp.get_device(args.device).name
-    print(f"device: {args.device} ({name}), warp {wp.__version__}")
+    print(f"device: {args.device} ({name}), warp {wp.__version__}, {precision.PRECISION}")
     side = max(1.5 * DIAMETER * cells, (2.0 * count) ** (1.0 / 3.0) * DIAMETER)
     print(
         f"{count} spheres of {DIAMETER * 1e3:g} mm in a {side * 1e3:.4g} mm box of {cells}^3 fluid cells "

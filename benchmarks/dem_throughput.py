@@ -29,6 +29,8 @@ import numpy as np
 import warp as wp
 
 import warpdem as wd
+from warpdem import precision
+from warpdem.scene import select_precision
 
 
 def lattice(count: int, spacing: float, rng, jitter: float = 0.01) -> np.ndarray:
@@ -38,22 +40,30 @@ def lattice(count: int, spacing: float, rng, jitter: float = 0.01) -> np.ndarray
     return (ijk + 0.5) * spacing + rng.uniform(-jitter, jitter, (count, 3)) * spacing
 
 
-def bytes_per_particle_step(neighbors: float, contacts: float, rebuild_every_step: bool) -> float:
+def bytes_per_particle_step(neighbors: float, contacts: float, rebuild_every_step: bool, real: int = 4) -> float:
     """Ideal DRAM bytes one particle moves per step: every per-particle array element read or written
-    once (float32 / int32), a partner's data counted as cache hits (so this is a lower bound).
+    once (``real`` bytes a float: 4 in the float32 build, 8 in float64; 4 an int), a partner's data
+    counted as cache hits (so this is a lower bound).
 
-    contacts   x, x_residual, v, omega (48), radius, inv_mass, material, fixed (16), neighbour count
-               and indices (4 + 4 n), history in (4 + 16 c), overlap (4) read; history out (4 + 16 c),
-               force, torque (24), overlap (4) written
-    integrate  f, torque, v, omega, x, x_residual, x_ref (84), inv_mass, inv_inertia, fixed (12) read;
-               x, x_residual, v, omega (48) written
-    neighbours (CUDA: every step) cell keys from x (12 + 8), a radix sort of 8-byte pairs (two passes,
-               read + write: 32), cell ranges (8), the list pass: x, radius, fixed (20), sorted index
-               (4), count, indices, x_ref written (16 + 4 n)
+    contacts   x, x_residual, v, omega (12 reals), radius, inv_mass (2 reals), material, fixed (8),
+               neighbour count and indices (4 + 4 n), history in (count 4, per contact 3 reals + a
+               partner id), overlap (1 real) read; history out (the same), force, torque (6 reals),
+               overlap (1 real) written
+    integrate  f, torque, v, omega, x, x_residual, x_ref (21 reals), inv_mass, inv_inertia (2 reals),
+               fixed (4) read; x, x_residual, v, omega (12 reals) written
+    neighbours (CUDA: every step) cell keys from float32 points (12 + 8), a radix sort of 8-byte pairs
+               (two passes, read + write: 32), cell ranges (8), the list pass: x, radius (4 reals),
+               fixed (4), sorted index (4), count, indices (4 + 4 n), x_ref (3 reals) written; the
+               float64 build first copies x to float32 for wp.HashGrid (3 reals + 12)
     """
-    contact = 48 + 16 + 4 + 4 * neighbors + 4 + 16 * contacts + 4 + 4 + 16 * contacts + 24 + 4
-    integrate = 84 + 12 + 48
-    rebuild = (12 + 8 + 32 + 8 + 20 + 4 + 16 + 4 * neighbors) if rebuild_every_step else 0.0
+    f = real
+    contact = 14 * f + 8 + 4 + 4 * neighbors + 2 * (4 + contacts * (3 * f + 4)) + f + 6 * f + f
+    integrate = 23 * f + 4 + 12 * f
+    rebuild = 0.0
+    if rebuild_every_step:
+        rebuild = 12 + 8 + 32 + 8 + 4 * f + 4 + 4 + 4 + 4 * neighbors + 3 * f
+        if f != 4:
+            rebuild += 3 * f + 12
     return contact + integrate + rebuild
 
 
@@ -99,7 +109,9 @@ def bench_warpdem(count: int, device: str, steps: int, order: str = "lattice") -
         "particle_steps_per_s": count * steps / wall,
         "mean_contacts": contacts,
         "mean_neighbors": neighbors,
-        "bytes_per_particle_step": bytes_per_particle_step(neighbors, contacts, rebuild),
+        "bytes_per_particle_step": bytes_per_particle_step(
+            neighbors, contacts, rebuild, wp.types.type_size_in_bytes(wd.precision.real)
+        ),
     }
 
 
@@ -143,6 +155,7 @@ def bench_example_dem(count: int, device: str, frames: int) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--precision", default=None, choices=precision.CHOICES, help="build of the kernels (float32)")
     ap.add_argument("--sizes", type=int, nargs="+", default=[4096, 32768])
     ap.add_argument("--steps", type=int, default=None, help="warpdem steps per size (default: scaled to size)")
     ap.add_argument("--bandwidth", type=float, default=0.0, help="memory bandwidth [GB/s] for the floor")
@@ -153,9 +166,10 @@ def main() -> None:
     )
     ap.add_argument("--json", default=None, help="also write the results to this file")
     args = ap.parse_args()
+    select_precision(args.precision, command_line=True)
     wp.init()
     name = wp.get_device(args.device).name
-    print(f"device: {args.device} ({name}), warp {wp.__version__}")
+    print(f"device: {args.device} ({name}), warp {wp.__version__}, {precision.PRECISION}")
     if args.locality:
         locality(args)
         return

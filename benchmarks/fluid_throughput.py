@@ -11,8 +11,9 @@ once in a graph (``wp.ScopedCapture``) and replayed, so launch overhead is not m
 * HSMAC sweep: one red--black sweep (2 launches) and one Jacobi sweep (cell pass + one pass over the
   faces of all components); sweeps/s and cell-updates/s.
 * bytes per pass: the DRAM traffic if every array element a kernel touches moved exactly once per
-  kernel (float32; cache lines fully used), so ``bytes / bandwidth`` is the memory floor of the pass
-  and ``achieved GB/s = bytes / time`` says how close a pass comes to it:
+  kernel (counted for float32, doubled for the float64 build; cache lines fully used), so
+  ``bytes / bandwidth`` is the memory floor of the pass and ``achieved GB/s = bytes / time`` says
+  how close a pass comes to it:
 
     predictor   u, v, w and their old face porosities read (24 B/cell), new face porosities and
                 coupling sources read (24), pressure read (4), u*, v*, w* written (12); then the
@@ -55,9 +56,11 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
+from warpdem import precision
 from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid, FluidSolver, stable_time_step
 from warpdem.kernels.fluid_advection import predict
 from warpdem.kernels.hsmac import hsmac_sweep
+from warpdem.scene import select_precision
 
 BYTES_PER_CELL = {"predictor": 88, "red_black": 96, "jacobi": 68}
 
@@ -152,7 +155,7 @@ def bench(n: int, device: str, bandwidth: float, cuda: bool) -> dict:
     t = time_per_call(device, lambda: hsmac_sweep(solver), reps * 5, replays)
     row["jacobi"] = {"seconds": t, "sweeps_per_s": 1.0 / t, "cell_updates_per_s": cells / t}
     for key, per_cell in BYTES_PER_CELL.items():
-        moved = per_cell * cells
+        moved = per_cell * cells * wp.types.type_size_in_bytes(precision.real) / 4  # the table counts float32
         row[key]["bytes"] = moved
         row[key]["achieved_GB_s"] = moved / row[key]["seconds"] / 1e9
         if bandwidth:
@@ -162,7 +165,7 @@ def bench(n: int, device: str, bandwidth: float, cuda: bool) -> dict:
 
 
 def run_tiny(device: str, cuda: bool, json_path: str | None) -> None:
-    print(f"device: {device} ({wp.get_device(device).name}), warp {wp.__version__}")
+    print(f"device: {device} ({wp.get_device(device).name}), warp {wp.__version__}, {precision.PRECISION}")
     print("us per fluid step (mean sweeps per solve):")
     print(f"{'grid':>7} | {'red-black conv':>16} {'rb 10 sweeps':>13} | {'jacobi conv':>16} {'jac 10 sweeps':>13}")
     rows = []
@@ -190,7 +193,7 @@ def ptxas_report(arch: int) -> None:
     if ptxas is None:
         print("ptxas not found (CUDA toolkit): no resource report")
         return
-    print(f"sm_{arch} resources (ptxas -v), warp {wp.__version__}")
+    print(f"sm_{arch} resources (ptxas -v), warp {wp.__version__}, {precision.PRECISION}")
     print(f"{'kernel':>24} {'registers':>9} {'stack B':>8} {'spill st B':>10} {'spill ld B':>10}")
     with tempfile.TemporaryDirectory() as tmp:
         for module in (fluid_advection, hsmac):
@@ -225,12 +228,14 @@ def ptxas_report(arch: int) -> None:
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--precision", default=None, choices=precision.CHOICES, help="build of the kernels (float32)")
     ap.add_argument("--sizes", type=int, nargs="+", default=None, help="n of n^3 (default: cpu 16 32; cuda 64 128 256)")
     ap.add_argument("--bandwidth", type=float, default=0.0, help="peak memory bandwidth [GB/s] for the floor")
     ap.add_argument("--ptxas", type=int, default=0, metavar="ARCH", help="resource report for sm_ARCH (e.g. 90)")
     ap.add_argument("--tiny", action="store_true", help="time whole fluid steps on the 5x1x5 and 5x5x5 grids")
     ap.add_argument("--json", default=None, help="also write the results to this file")
     args = ap.parse_args(argv)
+    select_precision(args.precision, command_line=True)
     wp.init()
     cuda = wp.get_device(args.device).is_cuda
     if args.ptxas:
@@ -241,7 +246,7 @@ def main(argv=None) -> None:
         return
     sizes = args.sizes or ([64, 128, 256] if cuda else [16, 32])
     name = wp.get_device(args.device).name
-    print(f"device: {args.device} ({name}), warp {wp.__version__}")
+    print(f"device: {args.device} ({name}), warp {wp.__version__}, {precision.PRECISION}")
     head = (
         f"{'n^3':>6} {'predictor cell-upd/s':>21} {'GB/s':>7} | {'red-black sweeps/s':>18} {'cell-upd/s':>11} "
         f"{'GB/s':>7} | {'jacobi sweeps/s':>15} {'cell-upd/s':>11} {'GB/s':>7}"

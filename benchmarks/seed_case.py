@@ -19,22 +19,26 @@ from pathlib import Path
 
 import warp as wp
 
+from warpdem import precision
+from warpdem.scene import select_precision
 from warpdem.scenes import seed_shaking, seed_shaking_3d
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--precision", default=None, choices=precision.CHOICES, help="build of the kernels (float32)")
     ap.add_argument("--case", choices=("slab", "3d"), default="slab")
     ap.add_argument("--substeps", type=int, nargs="+", default=[1, 10], help="fluid sub-cycling N values")
     ap.add_argument("--measure", type=float, default=0.02, help="simulated seconds timed per variant")
     ap.add_argument("--duration", type=float, default=1.0, help="simulated seconds to extrapolate to")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
+    select_precision(args.precision, command_line=True)
     wp.init()
     module = seed_shaking if args.case == "slab" else seed_shaking_3d
     rows = []
-    print(f"device: {args.device} ({wp.get_device(args.device).name}), case {args.case}")
+    print(f"device: {args.device} ({wp.get_device(args.device).name}), case {args.case}, {precision.PRECISION}")
     print(f"{'N':>4} {'steps/s':>10} {'us/step':>9} {'1-s case [s]':>13}")
     for n in args.substeps:
         p = module.Params(fluid_substeps=n)

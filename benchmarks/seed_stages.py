@@ -19,21 +19,25 @@ from pathlib import Path
 
 import warp as wp
 
+from warpdem import precision
 from warpdem.kernels.contact import eval_contact_forces
 from warpdem.kernels.coupling import pad_fields
 from warpdem.kernels.fluid_advection import predict
 from warpdem.kernels.hsmac import hsmac_solve
 from warpdem.kernels.integrate import integrate, tick
 from warpdem.kernels.neighbors import update_neighbors
+from warpdem.scene import select_precision
 from warpdem.scenes import seed_shaking, seed_shaking_3d
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--precision", default=None, choices=precision.CHOICES, help="build of the kernels (float32)")
     ap.add_argument("--case", choices=("slab", "3d"), default="slab")
     ap.add_argument("--repeat", type=int, default=500, help="launches of a stage per captured graph")
     args = ap.parse_args()
+    select_precision(args.precision, command_line=True)
     wp.init()
     dev = args.device
     p = (seed_shaking if args.case == "slab" else seed_shaking_3d).Params(fluid_substeps=1)
@@ -43,7 +47,8 @@ def main() -> None:
     sim.step(2 * sim.graph_steps)
     m, s, c, f = sim.model, sim.state_data, sim.coupling, sim.fluid
     snapshot = sim._snapshot()
-    print(f"device: {dev} ({wp.get_device(dev).name}); {m.particle_count} particles, grid {tuple(c.grid.shape)}")
+    name = wp.get_device(dev).name
+    print(f"device: {dev} ({name}); {m.particle_count} particles, grid {tuple(c.grid.shape)}; {precision.PRECISION}")
 
     def timeit(name: str, launch) -> None:
         with wp.ScopedCapture(device=dev) as capture:

@@ -205,7 +205,7 @@ def predict_face(
     u_out: wp.array(dtype=float),
     v_out: wp.array(dtype=float),
     w_out: wp.array(dtype=float),
-    max_speed_in: wp.array(dtype=float),
+    max_speed_in: wp.array(dtype=wp.float32),
     max_speed_bits: wp.array(dtype=wp.int32),
 ):
     """u_a* of the free a-face ``idx`` (module docstring) into the out array; |u_a| into the speed maximum."""
@@ -228,8 +228,9 @@ def predict_face(
         u1 = q1 / eps1
     face_store(u_out, v_out, w_out, a, f, u1)
     # largest |u_a| for the Courant check: speeds are >= 0, so their bit patterns order like the values
-    # and the maximum is an integer atomic (no compare-and-swap loop); read before, so it is rare
-    speed = wp.abs(u0)
+    # and the maximum is an integer atomic (no compare-and-swap loop); read before, so it is rare.
+    # A float32 diagnostic in either build (the bit trick needs 32 bits)
+    speed = wp.float32(wp.abs(u0))
     if speed > max_speed_in[a]:
         wp.atomic_max(max_speed_bits, a, wp.cast(speed, wp.int32))
 
@@ -259,7 +260,7 @@ def predict_interior(
     source_v: wp.array(dtype=float),
     source_w: wp.array(dtype=float),
     p_in: wp.array(dtype=float),
-    max_speed_in: wp.array(dtype=float),
+    max_speed_in: wp.array(dtype=wp.float32),
     # Out:
     u_out: wp.array(dtype=float),
     v_out: wp.array(dtype=float),
@@ -323,7 +324,7 @@ def predict_listed(
     source_v: wp.array(dtype=float),
     source_w: wp.array(dtype=float),
     p_in: wp.array(dtype=float),
-    max_speed_in: wp.array(dtype=float),
+    max_speed_in: wp.array(dtype=wp.float32),
     # Out:
     u_out: wp.array(dtype=float),
     v_out: wp.array(dtype=float),

@@ -159,9 +159,10 @@ def residual_norm(residual: float, eps_mean: float):
 @wp.func(inline=True)
 def record_residual(value: float, residual_bits: wp.array(dtype=wp.int32), thread: int, slots: int):
     """Slot maximum = max(slot, value) for value >= 0 (bit patterns order like the values); the slot of
-    ``thread`` is that of its group of 32, modulo ``slots``."""
+    ``thread`` is that of its group of 32, modulo ``slots``.  The maximum is kept in float32 in either
+    build (the bit trick needs 32 bits; 7 digits are plenty for a convergence test)."""
     slot = ((thread // 32) % slots) * RESIDUAL_SLOT_STRIDE
-    bits = wp.cast(value, wp.int32)
+    bits = wp.cast(wp.float32(value), wp.int32)
     if bits > residual_bits[slot]:
         wp.atomic_max(residual_bits, slot, bits)
 
@@ -433,7 +434,7 @@ def hsmac_check(
     for s in range(slots):
         bits = wp.max(bits, residual_bits[s * RESIDUAL_SLOT_STRIDE])
         residual_bits[s * RESIDUAL_SLOT_STRIDE] = 0
-    r = wp.cast(bits, float)
+    r = float(wp.cast(bits, wp.float32))
     residuals_out[RES_LAST] = r
     go = int(1)
     if r <= tolerance:

@@ -73,12 +73,21 @@ def build_neighbor_list(
                 if j != i and wp.length(particle_x[j] - x_i) < r_i + particle_radius[j]:
                     count = list_partner(i, j, count, capacity, neighbor_list_out)
         else:
-            query = wp.hash_grid_query(grid, x_i, r_i + radius_max)
+            # the hash grid holds float32 points (a no-op cast in the float32 build); its cells only
+            # propose candidates, the test below is in the build's precision
+            query = wp.hash_grid_query(grid, wp.vec3f(x_i), wp.float32(r_i + radius_max))
             j = int(0)
             while wp.hash_grid_query_next(query, j):
                 if j != i and wp.length(particle_x[j] - x_i) < r_i + particle_radius[j]:
                     count = list_partner(i, j, count, capacity, neighbor_list_out)
     close_list(i, count, capacity, neighbor_count_out, overflow_out)
+
+
+@wp.kernel
+def points_to_float32(particle_x: wp.array(dtype=wp.vec3), points_out: wp.array(dtype=wp.vec3f)):
+    """The hash grid's float32 copy of the positions (float64 build only)."""
+    i = wp.tid()
+    points_out[i] = wp.vec3f(particle_x[i])
 
 
 @wp.func
@@ -96,7 +105,17 @@ def flag_rebuild(
 def build_neighbors(model, state, neighbors, overflow):
     """Rebuild the Verlet list (from all pairs, or the hash grid and then the list: ``neighbors.all_pairs``)."""
     if not neighbors.all_pairs:
-        neighbors.grid.build(state.particle_x, neighbors.cell_size)
+        points = state.particle_x
+        if points.dtype != wp.vec3f:  # the float64 build: wp.HashGrid takes float32 points
+            wp.launch(
+                points_to_float32,
+                dim=points.shape[0],
+                inputs=[points],
+                outputs=[neighbors.grid_points],
+                device=model.device,
+            )
+            points = neighbors.grid_points
+        neighbors.grid.build(points, neighbors.cell_size)
     wp.launch(
         build_neighbor_list,
         dim=model.particle_count,

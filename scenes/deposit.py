@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 import warpdem as wd
+from warpdem import precision
 from warpdem.errors import ConfigError, check_nonnegative, check_positive
 from warpdem.geometry import container_particles, loose_array
 from warpdem.runner import History, run_frames
@@ -188,6 +189,8 @@ def packing_key(p: Params) -> dict:
     skip = {"frame_interval", "max_duration"}
     key = {k: v for k, v in dataclasses.asdict(p).items() if k not in skip}
     key["packing_format"] = PACKING_FORMAT
+    if precision.FLOAT64:  # the float64 build deposits its own packing (float32 keys stay as they were)
+        key["precision"] = precision.PRECISION
     return key
 
 

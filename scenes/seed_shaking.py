@@ -40,6 +40,7 @@ import warpdem as wd
 from warpdem.coupling import CouplingConfig
 from warpdem.errors import ConfigError, check_positive
 from warpdem.kernels.porosity import compute_solid_volume
+from warpdem.precision import np_real, real
 from warpdem.runner import History, run_frames
 from warpdem.scene import atomic_save_npz, param, scene_main
 from warpdem.scenes import deposit
@@ -139,7 +140,7 @@ def effective_stress(sim, p: Params) -> np.ndarray:
     """Initial vertical effective stress sigma'_v0 [Pa] at each cell centre: the buoyant weight of the
     free particles' solid above it (half of the cell's own), per unit horizontal area."""
     c = sim.coupling
-    free = wp.array((sim.model.particle_fixed.numpy() == 0).astype(np.float32), dtype=float, device=sim.device)
+    free = wp.array((sim.model.particle_fixed.numpy() == 0).astype(np_real), dtype=real, device=sim.device)
     solid = wp.zeros(tuple(c.grid.shape), dtype=wp.float64, device=sim.device)
     compute_solid_volume(c.grid, sim.model, sim.state_data, solid, free, periodic=c.periodic)
     v = solid.numpy()

@@ -6,7 +6,8 @@ Liquids*, 2nd ed., sec. 5.3): the list of a free particle i holds exactly the j 
 x_ref; as long as no particle has moved more than skin/2 since, every pair in contact
 (|x_j - x_i| < r_i + r_j) is in the list, so the contacts found equal the brute-force contacts.
 
-The brute force runs in float64 on the float32 positions; the engine compares in float32. A pair
+The brute force runs in float64 on the engine's positions; the engine compares in its build's precision
+(float32 by default; in the float64 build the hash grid still proposes candidates from float32 copies). A pair
 whose distance lies within a relative 1e-5 of the cut-off could legitimately go either way, so
 every scene is checked to have none there (pairs placed "just inside/outside" sit 0.1 % away).
 """
@@ -15,6 +16,7 @@ import numpy as np
 import pytest
 
 import warpdem as wd
+from warpdem.precision import np_real
 
 # a soft material: the list is geometry only, contacts just must not fling particles far
 SOFT = wd.Material(young=1e6, poisson=0.3, density=1000.0, friction=0.3, damping_ratio=0.5)
@@ -132,11 +134,11 @@ def test_verlet_list_equals_brute_force(device, neighbor_capacity, search):
     """
     sim = make_scene(device, seed=1, neighbor_capacity=neighbor_capacity, speed=0.5, search=search)
     m = sim.model
-    r, fixed = m.host.radius.astype(np.float32).astype(np.float64), m.host.fixed
+    r, fixed = m.host.radius.astype(np_real).astype(np.float64), m.host.fixed
     skin = sim.neighbors.skin
     sim.step(1)
     x_ref0 = sim.neighbors.x_ref.numpy().copy()  # numpy() may alias device memory
-    np.testing.assert_array_equal(x_ref0, m.host.x0.astype(np.float32))
+    np.testing.assert_array_equal(x_ref0, m.host.x0.astype(np_real))
     expected, closest = brute_force_pairs(x_ref0, r, fixed, skin)
     assert closest > BAND
     got = engine_neighbor_pairs(sim)
@@ -184,9 +186,9 @@ def test_contacts_complete_across_verlet_interval(device, search):
     b = wd.SceneBuilder()
     b.add_particles(np.array(xs), np.array(rs), material=SOFT, velocities=np.array(vs))
     sim = wd.Simulation(b.finalize(device=device), dt=dt, gravity=(0.0, 0.0, 0.0), skin=skin, neighbor_search=search)
-    r = sim.model.host.radius.astype(np.float32).astype(np.float64)
+    r = sim.model.host.radius.astype(np_real).astype(np.float64)
     free = np.zeros(len(r), int)
-    x0 = sim.model.host.x0.astype(np.float32)
+    x0 = sim.model.host.x0.astype(np_real)
 
     # phase 1: no rebuild
     sim.step(steps - 1)

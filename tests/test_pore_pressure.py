@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 import warpdem as wd
+from warpdem import precision
 from warpdem.coupling import CouplingConfig
 from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid
 
@@ -143,9 +144,10 @@ def test_packing_at_rest_keeps_zero_excess_pressure(device, tmp_path, request):
     them the contact forces jitter and the gate rectifies the jitter into ~500 Pa).
 
     The rest phase runs at dt = 2.5e-7 s = 0.3 dt_R, the safe fraction of the Rayleigh step.  At the
-    seed's dt = 1e-6 s (1.23 dt_R) the resting contacts keep a jitter of ~3e-6 m/s and the gate
-    rectifies it into 8-15 Pa over 1e4 steps (measured, 2026-12-13): a cost of running at the
-    Rayleigh limit, reported in the README."""
+    seed's dt = 1e-6 s (1.23 dt_R) the float32 build's resting contacts keep a jitter of ~3e-6 m/s and
+    the gate rectifies it into 8-22 Pa over 1e4 steps (measured, 2026-12-13): a cost of running at the
+    Rayleigh limit in float32, reported in the README.  The float64 build (warpdem.precision) comes to
+    rest exactly, and is held to the same bound at the seed's dt as well (measured: 0 Pa at both)."""
     from warpdem.scenes import deposit, seed_shaking
 
     if device != "cpu":
@@ -163,12 +165,13 @@ def test_packing_at_rest_keeps_zero_excess_pressure(device, tmp_path, request):
     sim.step(20_000)
     settled = sim.particle_state()
     p = seed_shaking.Params(particle_count=15, gate=True)
-    sim = wd.Simulation(seed_shaking.build(p, d["x"], d["radius"], device).finalize(device), dt=2.5e-7)
-    sim.load_particle_state(settled)
-    sigma = seed_shaking.effective_stress(sim, p).max()
-    assert 5.0 < sigma < 20.0
-    peak = 0.0
-    for _ in range(10):
-        sim.step(1000)
-        peak = max(peak, float(np.abs(sim.fluid.pressure()).max()))
-    assert peak < 0.05 * sigma, peak
+    for dt in [2.5e-7] + ([1e-6] if precision.FLOAT64 else []):
+        sim = wd.Simulation(seed_shaking.build(p, d["x"], d["radius"], device).finalize(device), dt=dt)
+        sim.load_particle_state(settled)
+        sigma = seed_shaking.effective_stress(sim, p).max()
+        assert 5.0 < sigma < 20.0
+        peak = 0.0
+        for _ in range(10):
+            sim.step(1000)
+            peak = max(peak, float(np.abs(sim.fluid.pressure()).max()))
+        assert peak < 0.05 * sigma, (dt, peak)

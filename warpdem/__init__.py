@@ -2,10 +2,14 @@
 
 import warp as wp
 
-from .errors import ConfigError, SimulationError
-from .materials import Material
-from .model import Model, SceneBuilder, State
-from .simulation import Simulation, Sinusoid
+from . import precision
+
+precision.install()  # before any kernel module is imported: the float64 build rewrites them
+
+from .errors import ConfigError, SimulationError  # noqa: E402
+from .materials import Material  # noqa: E402
+from .model import Model, SceneBuilder, State  # noqa: E402
+from .simulation import Simulation, Sinusoid  # noqa: E402
 
 wp.config.log_level = wp.LOG_WARNING
 

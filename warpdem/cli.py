@@ -1,6 +1,7 @@
 """The ``warpdem`` command: run, list and inspect scenes.
 
-warpdem run SCENE [--device D] [--out DIR] [--set k=v ...] [--config F.toml] [--force] [--quiet]
+warpdem run SCENE [--device D] [--precision float32|float64] [--out DIR] [--set k=v ...] [--config F.toml]
+            [--force] [--quiet]
 warpdem list
 warpdem info DIR
 """
@@ -19,7 +20,7 @@ from pathlib import Path
 
 from .errors import ConfigError, SimulationError
 from .runner import Interrupted
-from .scene import add_common_arguments, load_toml, run_scene
+from .scene import add_common_arguments, load_toml, run_scene, select_precision
 
 log = logging.getLogger("warpdem")
 
@@ -83,6 +84,18 @@ def _cmd_run(args) -> int:
     summary = run_scene(module, name, args, overrides, resume=resume)
     print(json.dumps(summary, indent=2, default=str))
     return 0
+
+
+def run_precision(args) -> str | None:
+    """The build a run asks for: --precision, else that of the config.toml it repeats or resumes
+    (a resumed run continues in the build it started in)."""
+    cfg = args.config
+    if args.resume:
+        cfg = str(Path(args.resume).parent / "config.toml")
+    recorded = load_toml_value(cfg, "precision") if cfg and Path(cfg).exists() else None
+    if args.resume and args.precision and recorded and args.precision != recorded:
+        raise ConfigError(f"--precision {args.precision}: the checkpoint was written by the {recorded} build")
+    return args.precision or recorded
 
 
 def load_toml_value(path: str, key: str):
@@ -162,6 +175,8 @@ def main(argv: list[str] | None = None) -> int:
     quiet = getattr(args, "quiet", False)
     logging.basicConfig(level=logging.WARNING if quiet else logging.INFO, format="%(levelname)s %(message)s")
     try:
+        if args.command == "run":
+            select_precision(run_precision(args), command_line=argv is None)
         return args.func(args)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -36,6 +36,7 @@ from .kernels.coupling import (
     vec5i,
 )
 from .kernels.porosity import SELECT_MOVING, SELECT_STATIC, compute_solid_volume
+from .precision import real, vec3
 
 DRAG_LAWS = {"ergun_wen_yu": DRAG_ERGUN_WEN_YU, "di_felice": DRAG_DI_FELICE, "none": DRAG_NONE}
 VOLUME_SOURCES = ("full", "gated", "none")
@@ -96,7 +97,7 @@ class Coupling:
         self.grid = grid
         self.gravity = gravity
         shape = tuple(grid.shape)
-        self.origin = wp.vec3(*grid.origin)
+        self.origin = vec3(*grid.origin)
         self.cell_volume = float(np.prod(grid.spacing))
         #: axes whose solid volume wraps round (periodic fluid boundaries)
         self.periodic = tuple(int(fluid.config.boundary(f"{a}-").kind == "periodic") for a in "xyz")
@@ -107,7 +108,7 @@ class Coupling:
         self.cell_solid_prev = wp.zeros(shape, dtype=wp.float64, device=dev)
         self.cell_delta_porosity = wp.zeros(shape, dtype=wp.float64, device=dev)
         self.cell_gate = wp.ones(shape, dtype=int, device=dev)
-        self.interval_dt = wp.array([interval_dt], dtype=float, device=dev)
+        self.interval_dt = wp.array([interval_dt], dtype=real, device=dev)
         self.low_porosity = wp.zeros(1, dtype=int, device=dev)
         inert = [fluid._inert_axis(a) for a in range(3)]  # a single pad layer along these (pad_dims)
 
@@ -118,14 +119,14 @@ class Coupling:
         pads = [pad_shape(a) for a in range(3)]
         #: face velocities and pressure gradients with a ghost layer, for the particle interpolation;
         #: the exchanged momentum on the same pads before it is folded onto the faces
-        self.velocity_pad = [wp.zeros(sh, dtype=float, device=dev) for sh in pads]
-        self.pressure_gradient_pad = [wp.zeros(sh, dtype=float, device=dev) for sh in pads]
-        self.porosity_pad = wp.zeros(pad_shape(-1), dtype=float, device=dev)
-        self.source_pad = [wp.zeros(sh, dtype=float, device=dev) for sh in pads]
+        self.velocity_pad = [wp.zeros(sh, dtype=real, device=dev) for sh in pads]
+        self.pressure_gradient_pad = [wp.zeros(sh, dtype=real, device=dev) for sh in pads]
+        self.porosity_pad = wp.zeros(pad_shape(-1), dtype=real, device=dev)
+        self.source_pad = [wp.zeros(sh, dtype=real, device=dev) for sh in pads]
         self.pad_maps = self._make_pad_maps([int(np.prod(sh)) for sh in pads], int(np.prod(pad_shape(-1))))
         self.cell_force = SimpleNamespace(
             origin=self.origin,
-            inv_spacing=wp.vec3(*[1.0 / h for h in grid.spacing]),
+            inv_spacing=vec3(*[1.0 / h for h in grid.spacing]),
             shape=wp.vec3i(*grid.shape),
             sum=wp.zeros(shape, dtype=wp.float64, device=dev),
         )
@@ -331,7 +332,7 @@ class Coupling:
         tmp = wp.zeros(tuple(self.grid.shape), dtype=wp.float64, device=self.model.device)
         out = np.zeros((*self.grid.shape, 3))
         for a in range(3):
-            weight = wp.array(np.ascontiguousarray(v[:, a]), dtype=float, device=self.model.device)
+            weight = wp.array(np.ascontiguousarray(v[:, a]), dtype=real, device=self.model.device)
             compute_solid_volume(self.grid, self.model, state, tmp, weight, periodic=self.periodic)
             out[..., a] = np.divide(tmp.numpy(), vol, out=np.zeros_like(vol), where=vol > 0)
         return out

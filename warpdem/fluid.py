@@ -86,6 +86,7 @@ from .kernels.hsmac import (
     STAT_TOTAL_ITERATIONS,
     hsmac_solve,
 )
+from .precision import np_real, real, vec3
 
 log = logging.getLogger("warpdem")
 
@@ -445,10 +446,10 @@ class FluidSolver:
         self.face_shapes = shapes
 
         def zeros(shape):
-            return wp.zeros(shape, dtype=float, device=dev)
+            return wp.zeros(shape, dtype=real, device=dev)
 
         def ones(shape):
-            return wp.ones(shape, dtype=float, device=dev)
+            return wp.ones(shape, dtype=real, device=dev)
 
         self.face_velocity = [zeros(s) for s in shapes]
         self.face_u, self.face_v, self.face_w = self.face_velocity
@@ -458,10 +459,10 @@ class FluidSolver:
         self.face_porosity_prev = [ones(s) for s in shapes]
         self.face_source = [zeros(s) for s in shapes]
         self.cell_source = zeros(self.cell_shape)
-        self.dt = wp.zeros(1, dtype=float, device=dev)
+        self.dt = wp.zeros(1, dtype=real, device=dev)
         self.solver_stats = wp.zeros(STAT_COUNT, dtype=int, device=dev)
-        self.solver_residuals = wp.zeros(RES_COUNT, dtype=float, device=dev)
-        self.max_speed = wp.zeros(3, dtype=float, device=dev)
+        self.solver_residuals = wp.zeros(RES_COUNT, dtype=real, device=dev)
+        self.max_speed = wp.zeros(3, dtype=wp.float32, device=dev)  # float32 in both builds
         # the same memory as int32 bit patterns: the predictor's integer atomic maximum (speeds >= 0)
         self._max_speed_bits = self.max_speed.view(wp.int32)
         # scratch
@@ -477,8 +478,8 @@ class FluidSolver:
 
         self.mac_grid = MacGrid()
         self.mac_grid.shape = wp.vec3i(*grid.shape)
-        self.mac_grid.spacing = wp.vec3(*grid.spacing)
-        self.mac_grid.inv_spacing = wp.vec3(*[1.0 / h for h in grid.spacing])
+        self.mac_grid.spacing = vec3(*grid.spacing)
+        self.mac_grid.inv_spacing = vec3(*[1.0 / h for h in grid.spacing])
         self.mac_grid.bc_type = vec6i(*[_BC_ID[b.kind] for b in self._bcs])
         self.mac_grid.bc_velocity = mat63(*[c for b in self._bcs for c in b.velocity])
         self.mac_grid.bc_pressure = vec6(*[b.pressure for b in self._bcs])
@@ -632,7 +633,7 @@ class FluidSolver:
             report = self.time_step_report(dt, substeps)
         self.substeps = substeps
         self.time_step = report
-        self.dt.assign(np.array([report.dt_sub], np.float32))
+        self.dt.assign(np.array([report.dt_sub], np_real))
         if self.config.relaxation is None:
             self.relaxation = self.auto_relaxation(report.dt_sub)
         log.info("%s", report)
@@ -691,21 +692,21 @@ class FluidSolver:
             arrays.append(a)
         self._impose_boundary_velocity(arrays)
         for dst, a in zip(self.face_velocity, arrays, strict=True):
-            dst.assign(a.astype(np.float32))
+            dst.assign(a.astype(np_real))
 
     def set_pressure(self, p) -> None:
         """Set the relative pressure [Pa] (broadcast to (nx, ny, nz))."""
         a = np.broadcast_to(np.asarray(p, np.float64), self.cell_shape)
         if not np.all(np.isfinite(a)):
             raise ConfigError("set_pressure: non-finite values")
-        self.cell_p.assign(a.astype(np.float32))
+        self.cell_p.assign(a.astype(np_real))
 
     def set_volume_source(self, s) -> None:
         """Set the per-cell volume source s [1/s] (broadcast to (nx, ny, nz))."""
         a = np.broadcast_to(np.asarray(s, np.float64), self.cell_shape)
         if not np.all(np.isfinite(a)):
             raise ConfigError("set_volume_source: non-finite values")
-        self.cell_source.assign(a.astype(np.float32))
+        self.cell_source.assign(a.astype(np_real))
 
     def set_porosity(self, cell=None, faces=None) -> None:
         """Set porosities in (0, 1] on the host: ``cell`` (nx, ny, nz) and/or ``faces`` (eps_u, eps_v, eps_w).
@@ -723,10 +724,10 @@ class FluidSolver:
         faces = [np.broadcast_to(np.asarray(f, np.float64), s) for f, s in zip(faces, self.face_shapes, strict=True)]
         for axis, f in enumerate(faces):
             self._check_porosity(f"face {'uvw'[axis]}", f)
-        self.cell_porosity.assign(cell.astype(np.float32))
+        self.cell_porosity.assign(cell.astype(np_real))
         for axis in range(3):
-            self.face_porosity[axis].assign(faces[axis].astype(np.float32))
-            self.face_porosity_prev[axis].assign(faces[axis].astype(np.float32))
+            self.face_porosity[axis].assign(faces[axis].astype(np_real))
+            self.face_porosity_prev[axis].assign(faces[axis].astype(np_real))
 
     @staticmethod
     def _check_porosity(name: str, a: np.ndarray) -> None:

@@ -11,6 +11,7 @@ import warp as wp
 
 from .errors import ConfigError, check_vec3
 from .materials import Material, contact_pair
+from .precision import np_real, real, vec3, vec4
 
 
 @dataclass
@@ -156,18 +157,18 @@ class Model:
         def arr(a, dtype):
             return wp.array(np.ascontiguousarray(a), dtype=dtype, device=device)
 
-        self.particle_radius = arr(r.astype(np.float32), float)
-        self.particle_mass = arr(mass.astype(np.float32), float)
-        self.particle_inv_mass = arr(inv_mass.astype(np.float32), float)
-        self.particle_inv_inertia = arr(inv_inertia.astype(np.float32), float)
+        self.particle_radius = arr(r.astype(np_real), real)
+        self.particle_mass = arr(mass.astype(np_real), real)
+        self.particle_inv_mass = arr(inv_mass.astype(np_real), real)
+        self.particle_inv_inertia = arr(inv_inertia.astype(np_real), real)
         self.particle_material = arr(mat.astype(np.int32), int)
         self.particle_fixed = arr(fixed.astype(np.int32), int)
-        self.particle_prescribed_velocity = arr(np.where(fixed[:, None] == 1, v, 0.0).astype(np.float32), wp.vec3)
-        self.material_young = arr(np.array([m.young for m in self.materials], np.float32), float)
-        self.material_poisson = arr(np.array([m.poisson for m in self.materials], np.float32), float)
-        self.material_friction = arr(np.array([m.friction for m in self.materials], np.float32), float)
-        self.material_damping = arr(np.array([m.damping_ratio for m in self.materials], np.float32), float)
-        self.material_density = arr(np.array([m.density for m in self.materials], np.float32), float)
+        self.particle_prescribed_velocity = arr(np.where(fixed[:, None] == 1, v, 0.0).astype(np_real), vec3)
+        self.material_young = arr(np.array([m.young for m in self.materials], np_real), real)
+        self.material_poisson = arr(np.array([m.poisson for m in self.materials], np_real), real)
+        self.material_friction = arr(np.array([m.friction for m in self.materials], np_real), real)
+        self.material_damping = arr(np.array([m.damping_ratio for m in self.materials], np_real), real)
+        self.material_density = arr(np.array([m.density for m in self.materials], np_real), real)
         self.material_count = len(self.materials)
         pairs = []
         for a in self.materials:
@@ -175,13 +176,13 @@ class Model:
                 e_star, g_star, mu, h = contact_pair(a, b)
                 pairs.append((e_star, math.sqrt(4.0 * g_star / e_star), mu, h))
         pairs = np.array(pairs if pairs else [(1.0, 1.0, 0.0, 0.0)], np.float64)  # no zero-length arrays
-        self.material_pair = arr(pairs.astype(np.float32), wp.vec4)
-        pp = np.array([p[0] for p in planes], np.float32).reshape(-1, 3)
-        pn = np.array([p[1] for p in planes], np.float32).reshape(-1, 3)
+        self.material_pair = arr(pairs.astype(np_real), vec4)
+        pp = np.array([p[0] for p in planes], np_real).reshape(-1, 3)
+        pn = np.array([p[1] for p in planes], np_real).reshape(-1, 3)
         pm = np.array([p[2] for p in planes], np.int32)
         # zero-length arrays cannot be launched as kernel arguments on every backend: keep one dummy entry
-        self.plane_point = arr(pp if len(planes) else np.zeros((1, 3), np.float32), wp.vec3)
-        self.plane_normal = arr(pn if len(planes) else np.array([[0, 0, 1]], np.float32), wp.vec3)
+        self.plane_point = arr(pp if len(planes) else np.zeros((1, 3), np_real), vec3)
+        self.plane_normal = arr(pn if len(planes) else np.array([[0, 0, 1]], np_real), vec3)
         self.plane_material = arr(pm if len(planes) else np.zeros(1, np.int32), int)
         self.host.plane_point, self.host.plane_normal, self.host.plane_material = pp, pn, pm
         self.fluid = fluid
@@ -195,8 +196,8 @@ class Model:
 class State:
     """Time-varying particle state (device arrays, shape (particle_count,)).
 
-    particle_x        vec3 [m], centre positions (float32)
-    particle_x_residual  vec3 [m], the part of x below float32 resolution (compensated summation)
+    particle_x        vec3 [m], centre positions (the build's real type: float32 by default)
+    particle_x_residual  vec3 [m], the part of x below that resolution (compensated summation; 0 in float64)
     particle_v        vec3 [m/s], velocities at the last half step (leapfrog)
     particle_omega    vec3 [rad/s], angular velocities at the last half step
     particle_f        vec3 [N], force of the last contact evaluation (contacts + fluid)
@@ -227,20 +228,20 @@ class State:
 
     def __post_init__(self) -> None:
         m, dev = self.model, self.model.device
-        x32 = m.host.x0.astype(np.float32)
-        self.particle_x = wp.array(x32, dtype=wp.vec3, device=dev)
-        self.particle_x_residual = wp.array((m.host.x0 - x32).astype(np.float32), dtype=wp.vec3, device=dev)
-        self.particle_v = wp.array(m.host.v0.astype(np.float32), dtype=wp.vec3, device=dev)
-        self.particle_omega = wp.array(m.host.w0.astype(np.float32), dtype=wp.vec3, device=dev)
-        self.particle_f = wp.zeros(m.particle_count, dtype=wp.vec3, device=dev)
-        self.particle_torque = wp.zeros(m.particle_count, dtype=wp.vec3, device=dev)
-        self.particle_overlap = wp.zeros(m.particle_count, dtype=float, device=dev)
+        x_real = m.host.x0.astype(np_real)
+        self.particle_x = wp.array(x_real, dtype=vec3, device=dev)
+        self.particle_x_residual = wp.array((m.host.x0 - x_real).astype(np_real), dtype=vec3, device=dev)
+        self.particle_v = wp.array(m.host.v0.astype(np_real), dtype=vec3, device=dev)
+        self.particle_omega = wp.array(m.host.w0.astype(np_real), dtype=vec3, device=dev)
+        self.particle_f = wp.zeros(m.particle_count, dtype=vec3, device=dev)
+        self.particle_torque = wp.zeros(m.particle_count, dtype=vec3, device=dev)
+        self.particle_overlap = wp.zeros(m.particle_count, dtype=real, device=dev)
         n = m.particle_count if m.fluid is not None else 1  # unread without a fluid
-        self.particle_fluid_velocity = wp.zeros(n, dtype=wp.vec3, device=dev)
-        self.particle_fluid_acceleration = wp.zeros(n, dtype=wp.vec3, device=dev)
-        self.particle_pressure_force = wp.zeros(n, dtype=wp.vec3, device=dev)
-        self.particle_porosity = wp.ones(n, dtype=float, device=dev)
-        self.particle_exchange_impulse = wp.zeros(n, dtype=wp.vec3, device=dev)
+        self.particle_fluid_velocity = wp.zeros(n, dtype=vec3, device=dev)
+        self.particle_fluid_acceleration = wp.zeros(n, dtype=vec3, device=dev)
+        self.particle_pressure_force = wp.zeros(n, dtype=vec3, device=dev)
+        self.particle_porosity = wp.ones(n, dtype=real, device=dev)
+        self.particle_exchange_impulse = wp.zeros(n, dtype=vec3, device=dev)
 
 
 __all__ = ["Model", "SceneBuilder", "State"]

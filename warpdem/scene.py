@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import tomllib
 
+from . import precision
 from .errors import ConfigError
 
 log = logging.getLogger("warpdem")
@@ -193,6 +194,31 @@ def add_common_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--config", default=None, help="TOML file of parameters (e.g. a run's config.toml)")
     ap.add_argument("--force", action="store_true", help="reuse a non-empty output folder")
     ap.add_argument("--quiet", action="store_true", help="no progress output")
+    ap.add_argument(
+        "--precision",
+        default=None,
+        choices=precision.CHOICES,
+        help="floating-point build of the kernels (default: $WARPDEM_PRECISION, else float32)",
+    )
+
+
+def select_precision(requested: str | None, command_line: bool) -> None:
+    """Make this process run the ``requested`` build of the kernels.
+
+    The build is fixed when warpdem is imported (``WARPDEM_PRECISION``). From the command line a
+    different request restarts the same command with the variable set; a call from Python cannot
+    switch, and is refused."""
+    if requested is None or requested == precision.PRECISION:
+        return
+    if not command_line:
+        raise ConfigError(
+            f"precision = {requested!r}, but this process imported the {precision.PRECISION} build: "
+            f"set WARPDEM_PRECISION={requested} before importing warpdem"
+        )
+    os.environ["WARPDEM_PRECISION"] = requested
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execv(sys.executable, sys.orig_argv)
 
 
 def run_scene(
@@ -213,13 +239,16 @@ def run_scene(
         out = prepare_out(args.out or Path("runs") / name, args.force)
     device = args.device or default_device()
     log.info("scene %s on device %s, output in %s", name, device, out)
-    atomic_write_text(out / "config.toml", params_to_toml(name, params, {"device": device}))
+    atomic_write_text(
+        out / "config.toml", params_to_toml(name, params, {"device": device, "precision": precision.PRECISION})
+    )
     start = time.perf_counter()
     kwargs = {"resume": Path(resume)} if resume is not None else {}
     summary = module.run(params, out, device=device, quiet=args.quiet, **kwargs)
     summary.setdefault("wall_time_s", time.perf_counter() - start)
     summary.setdefault("scene", name)
     summary.setdefault("device", device)
+    summary.setdefault("precision", precision.PRECISION)
     write_json(out / "summary.json", summary)
     return summary
 
@@ -231,6 +260,11 @@ def scene_main(module, name: str, argv: list[str] | None = None) -> int:
     for f in dataclasses.fields(module.Params):
         ap.add_argument("--" + f.name.replace("_", "-"), dest="p_" + f.name, default=None, help=f.metadata.get("help"))
     args = ap.parse_args(argv)
+    try:
+        select_precision(args.precision, command_line=argv is None)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="%(levelname)s %(message)s")
     flags = {k[2:]: v for k, v in vars(args).items() if k.startswith("p_") and v is not None}
     try:

@@ -16,6 +16,7 @@ from .kernels.health import measure
 from .kernels.integrate import integrate, tick
 from .kernels.neighbors import ALL_PAIRS_MAX, build_neighbors, update_neighbors
 from .model import Model
+from .precision import np_real, real, vec3
 from .timestep import TimeStepReport, report_time_step, time_step_report
 
 log = logging.getLogger("warpdem")
@@ -58,7 +59,7 @@ class _ContactBuffers:
     def __init__(self, particle_count: int, capacity: int, device) -> None:
         self.count = wp.zeros(particle_count, dtype=int, device=device)
         self.partner = wp.full(particle_count * capacity, -1, dtype=int, device=device)
-        self.xi = wp.zeros(particle_count * capacity, dtype=wp.vec3, device=device)
+        self.xi = wp.zeros(particle_count * capacity, dtype=vec3, device=device)
 
 
 class Simulation:
@@ -106,21 +107,21 @@ class Simulation:
         self.model = model
         self.device = model.device
         self.dt = check_positive("dt", dt, "s")
-        self.gravity = wp.vec3(*check_vec3("gravity", gravity))
+        self.gravity = vec3(*check_vec3("gravity", gravity))
         self.graph_steps = check_positive_int("graph_steps", graph_steps)
         n = model.particle_count
         dev = self.device
 
         self.state_data = model.state()
         self.clock = SimpleNamespace(
-            dt=wp.array([self.dt], dtype=float, device=dev),
+            dt=wp.array([self.dt], dtype=real, device=dev),
             step_index=wp.zeros(1, dtype=wp.int64, device=dev),
             time=wp.zeros(1, dtype=wp.float64, device=dev),
-            body_acceleration=wp.zeros(1, dtype=wp.vec3, device=dev),
-            accel_vectors=wp.zeros(2, dtype=wp.vec3, device=dev),
+            body_acceleration=wp.zeros(1, dtype=vec3, device=dev),
+            accel_vectors=wp.zeros(2, dtype=vec3, device=dev),
             accel_scalars=wp.zeros(2, dtype=wp.float64, device=dev),
-            table_velocity=wp.zeros(1, dtype=wp.vec3, device=dev),
-            table_vectors=wp.zeros(2, dtype=wp.vec3, device=dev),
+            table_velocity=wp.zeros(1, dtype=vec3, device=dev),
+            table_vectors=wp.zeros(2, dtype=vec3, device=dev),
             table_scalars=wp.zeros(2, dtype=wp.float64, device=dev),
         )
 
@@ -140,16 +141,18 @@ class Simulation:
             capacity=check_positive_int("neighbor_capacity", neighbor_capacity),
             count=wp.zeros(n, dtype=int, device=dev),
             indices=None,
-            x_ref=wp.zeros(n, dtype=wp.vec3, device=dev),
+            x_ref=wp.zeros(n, dtype=vec3, device=dev),
             rebuild_flag=wp.ones(1, dtype=int, device=dev),
+            # float32 copy of the positions for wp.HashGrid (float64 build)
+            grid_points=wp.empty(n, dtype=wp.vec3f, device=dev) if real is not wp.float32 else None,
         )
         self.neighbors.grid.reserve(max(n, 1))
         self.neighbors.indices = wp.zeros(n * self.neighbors.capacity, dtype=int, device=dev)
         self.contacts = SimpleNamespace(capacity=check_positive_int("contact_capacity", contact_capacity))
         self.contacts.buffers = [_ContactBuffers(n, self.contacts.capacity, dev) for _ in range(2)]
         self.contacts.no_cell_force = SimpleNamespace(
-            origin=wp.vec3(0.0),
-            inv_spacing=wp.vec3(1.0),
+            origin=vec3(0.0),
+            inv_spacing=vec3(1.0),
             shape=wp.vec3i(1, 1, 1),
             sum=wp.zeros((1, 1, 1), dtype=wp.float64, device=dev),
         )
@@ -370,7 +373,7 @@ class Simulation:
             if self.overflow.numpy()[0]:  # the list would be incomplete: grow and rebuild
                 self._grow(int(self.overflow.numpy()[0]), 0)
                 build_neighbors(m, s, self.neighbors, self.overflow)
-        overlap = wp.empty(m.particle_count, dtype=float, device=self.device)
+        overlap = wp.empty(m.particle_count, dtype=real, device=self.device)
         finite = wp.empty(m.particle_count, dtype=int, device=self.device)
         measure(m, s, self.neighbors, overlap, finite)
         peak = self._to_ids(s.particle_overlap.numpy())
@@ -408,7 +411,7 @@ class Simulation:
             self.contacts.buffers = [_ContactBuffers(n, new, dev) for _ in range(2)]
             for buf, (count, partner, xi) in zip(self.contacts.buffers, old, strict=True):
                 p = np.full((n, new), -1, np.int32)
-                x = np.zeros((n, new, 3), np.float32)
+                x = np.zeros((n, new, 3), np_real)
                 p[:, :keep] = partner.reshape(n, cap_old)[:, :keep]
                 x[:, :keep] = xi.reshape(n, cap_old, 3)[:, :keep]
                 buf.count.assign(np.minimum(count, new))
@@ -576,10 +579,10 @@ class Simulation:
             a0, amp, omega, phi = acceleration.vectors()
         else:
             a0, amp, omega, phi = np.asarray(check_vec3("body acceleration", acceleration)), np.zeros(3), 0.0, 0.0
-        self.clock.accel_vectors.assign(np.array([a0, amp], np.float32))
+        self.clock.accel_vectors.assign(np.array([a0, amp], np_real))
         self.clock.accel_scalars.assign(np.array([omega, phi], np.float64))
         t = self.time
-        self.clock.body_acceleration.assign(np.array([a0 + amp * math.sin(omega * t + phi)], np.float32))
+        self.clock.body_acceleration.assign(np.array([a0 + amp * math.sin(omega * t + phi)], np_real))
 
     def set_table_motion(self, acceleration: Sinusoid) -> None:
         """Move every fixed particle kinematically with a table of acceleration ``acceleration``
@@ -589,7 +592,7 @@ class Simulation:
         if self._steps:
             raise SimulationError("set_table_motion must be called before the first step (V(0) = 0)")
         a0, amp, omega, phi = acceleration.vectors()
-        self.clock.table_vectors.assign(np.array([a0, amp], np.float32))
+        self.clock.table_vectors.assign(np.array([a0, amp], np_real))
         self.clock.table_scalars.assign(np.array([omega, phi], np.float64))
         if self.coupling is not None:  # the fixed particles' solid volume now changes every step
             self.coupling.set_fixed_particles_move(self.state_data)

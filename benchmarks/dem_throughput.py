@@ -51,19 +51,17 @@ def bytes_per_particle_step(neighbors: float, contacts: float, rebuild_every_ste
                overlap (1 real) written
     integrate  f, torque, v, omega, x, x_residual, x_ref (21 reals), inv_mass, inv_inertia (2 reals),
                fixed (4) read; x, x_residual, v, omega (12 reals) written
-    neighbours (CUDA: every step) cell keys from float32 points (12 + 8), a radix sort of 8-byte pairs
-               (two passes, read + write: 32), cell ranges (8), the list pass: x, radius (4 reals),
-               fixed (4), sorted index (4), count, indices (4 + 4 n), x_ref (3 reals) written; the
-               float64 build first copies x to float32 for wp.HashGrid (3 reals + 12)
+    neighbours (``rebuild_every_step``; the engine rebuilds only when the skin demands, so the
+               benchmark leaves this out) clearing and filling the cell list (x: 3 reals, cell
+               count and slot: 12), the list pass: x, radius (4 reals), fixed (4), cell entries
+               (4), count, indices (4 + 4 n), x_ref (3 reals) written
     """
     f = real
     contact = 14 * f + 8 + 4 + 4 * neighbors + 2 * (4 + contacts * (3 * f + 4)) + f + 6 * f + f
     integrate = 23 * f + 4 + 12 * f
     rebuild = 0.0
     if rebuild_every_step:
-        rebuild = 12 + 8 + 32 + 8 + 4 * f + 4 + 4 + 4 + 4 * neighbors + 3 * f
-        if f != 4:
-            rebuild += 3 * f + 12
+        rebuild = 3 * f + 12 + 4 * f + 4 + 4 + 4 + 4 * neighbors + 3 * f
     return contact + integrate + rebuild
 
 
@@ -101,7 +99,7 @@ def bench_warpdem(count: int, device: str, steps: int, order: str = "lattice") -
     wall = time.perf_counter() - t0
     contacts = float(sim.contact_count().mean())
     neighbors = float(sim.neighbors.count.numpy().mean())
-    rebuild = wp.get_device(device).is_cuda and not sim.neighbors.all_pairs
+    rebuild = False  # the list is rebuilt only when the skin demands (every device): a lower bound
     return {
         "particles": count,
         "steps": steps,

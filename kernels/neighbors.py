@@ -1,23 +1,30 @@
-"""Stage 1 -- neighbours: a Verlet list with skin, built from ``wp.HashGrid`` (or, for scenes of at
-most ``ALL_PAIRS_MAX`` particles, by testing all pairs: one launch and no sort, which a conditional
-CUDA graph node accepts).
+"""Stage 1 -- neighbours: a Verlet list with skin, built from a hashed cell list (or, for scenes of at
+most ``ALL_PAIRS_MAX`` particles, by testing all pairs).
 
 Every free particle ``i`` keeps the indices of the particles ``j`` with
 ``|x_j - x_i| < r_i + r_j + skin`` in fixed-capacity slots (fixed--fixed pairs
-are never listed: they exert nothing on each other).  The list is rebuilt only
+are never listed: they exert nothing on each other), in increasing ``j`` whichever search built it,
+so both searches give the same list and the same arithmetic downstream.  The list is rebuilt only
 when some particle has moved more than ``skin / 2`` since the last build
 (Verlet 1967): then no pair can have closed the skin in between.  The check is
 done on the device (:func:`flag_rebuild` inside the integrator writes the flag)
-and the rebuild runs under ``wp.capture_if``, so the step stays graph-capturable.  On CUDA the
-hash-grid build (a radix sort with its own scratch memory) is refused inside a conditional graph node,
-so large scenes rebuild there every step; small ones take the all-pairs build, under ``capture_if``
-on every device.
+and the rebuild runs under ``wp.capture_if``, so the step stays graph-capturable, on CUDA too.
+
+The cell list (Allen & Tildesley, *Computer Simulation of Liquids*, 2nd ed., sec. 5.3) is built with
+plain kernels only -- no sort, no scan, no scratch allocation -- which is what a conditional CUDA
+graph node accepts (``wp.HashGrid.build`` is refused there).  Cells are cubes of side
+``2 r_max + skin`` on a ``dim^3`` grid that wraps around (cell coordinates modulo ``dim``), so any
+domain fits; wrapping only adds candidates, which the distance test removes.  A cell holds at most
+``cell_capacity`` particles, in the order their atomic increments came; a fuller cell is reported
+through ``overflow_out[2]`` and the host grows the cells and repeats the call, as for the lists.
 """
 
 import warp as wp
 
 #: Simulation(neighbor_search="auto") builds the list from all pairs up to this many particles
 ALL_PAIRS_MAX = 2048
+#: initial particles per cell of the cell list (grown on overflow)
+CELL_CAPACITY = 16
 
 
 @wp.func
@@ -38,17 +45,77 @@ def close_list(
     neighbor_count_out[i] = wp.min(count, capacity)
 
 
+@wp.func
+def cell_coords(x: wp.vec3, inv_cell: float):
+    """Unwrapped integer cell coordinates of point x."""
+    return wp.vec3i(int(wp.floor(x[0] * inv_cell)), int(wp.floor(x[1] * inv_cell)), int(wp.floor(x[2] * inv_cell)))
+
+
+@wp.func
+def wrapped_cell(c: wp.vec3i, dim: int):
+    """Flat index of cell c on the dim^3 grid that wraps around."""
+    ix = ((c[0] % dim) + dim) % dim
+    iy = ((c[1] % dim) + dim) % dim
+    iz = ((c[2] % dim) + dim) % dim
+    return (ix * dim + iy) * dim + iz
+
+
+@wp.kernel
+def clear_cells(cell_count_out: wp.array(dtype=int)):
+    cell_count_out[wp.tid()] = 0
+
+
+@wp.kernel
+def bin_particles(
+    particle_x: wp.array(dtype=wp.vec3),
+    inv_cell: float,
+    dim: int,
+    cell_capacity: int,
+    cell_count_out: wp.array(dtype=int),
+    cell_particles_out: wp.array(dtype=int),
+    overflow_out: wp.array(dtype=int),
+):
+    """Put particle i in its cell (a slot taken by an atomic increment); report a full cell."""
+    i = wp.tid()
+    c = wrapped_cell(cell_coords(particle_x[i], inv_cell), dim)
+    slot = wp.atomic_add(cell_count_out, c, 1)
+    if slot < cell_capacity:
+        cell_particles_out[c * cell_capacity + slot] = i
+    else:
+        wp.atomic_max(overflow_out, 2, slot + 1)
+
+
+@wp.func
+def sort_list(i: int, count: int, capacity: int, neighbor_list_out: wp.array(dtype=int)):
+    """Insertion sort of particle i's stored partners into increasing index (the lists are short)."""
+    n = wp.min(count, capacity)
+    base = i * capacity
+    for a in range(1, n):
+        key = neighbor_list_out[base + a]
+        b = a - 1
+        while b >= 0:
+            if neighbor_list_out[base + b] < key:
+                break
+            neighbor_list_out[base + b + 1] = neighbor_list_out[base + b]
+            b -= 1
+        neighbor_list_out[base + b + 1] = key
+
+
 @wp.kernel
 def build_neighbor_list(
     # Model:
-    grid: wp.uint64,
     all_pairs: int,
     particle_count: int,
     particle_radius: wp.array(dtype=float),
     particle_fixed: wp.array(dtype=int),
-    radius_max: float,
     skin: float,
     capacity: int,
+    # Cell list (when not all_pairs):
+    inv_cell: float,
+    dim: int,
+    cell_capacity: int,
+    cell_count: wp.array(dtype=int),
+    cell_particles: wp.array(dtype=int),
     # State in:
     particle_x: wp.array(dtype=wp.vec3),
     # Out:
@@ -58,8 +125,8 @@ def build_neighbor_list(
     rebuild_flag_out: wp.array(dtype=int),
     overflow_out: wp.array(dtype=int),
 ):
-    """Particle i's partners j with |x_j - x_i| < r_i + r_j + skin: candidates from the hash grid
-    (built beforehand), or with ``all_pairs`` every particle in increasing index."""
+    """Particle i's partners j with |x_j - x_i| < r_i + r_j + skin, in increasing j: candidates from the
+    27 cells around i's (binned beforehand), or with ``all_pairs`` every particle in increasing index."""
     i = wp.tid()
     x_i = particle_x[i]
     particle_x_ref_out[i] = x_i
@@ -73,21 +140,17 @@ def build_neighbor_list(
                 if j != i and wp.length(particle_x[j] - x_i) < r_i + particle_radius[j]:
                     count = list_partner(i, j, count, capacity, neighbor_list_out)
         else:
-            # the hash grid holds float32 points (a no-op cast in the float32 build); its cells only
-            # propose candidates, the test below is in the build's precision
-            query = wp.hash_grid_query(grid, wp.vec3f(x_i), wp.float32(r_i + radius_max))
-            j = int(0)
-            while wp.hash_grid_query_next(query, j):
-                if j != i and wp.length(particle_x[j] - x_i) < r_i + particle_radius[j]:
-                    count = list_partner(i, j, count, capacity, neighbor_list_out)
+            home = cell_coords(x_i, inv_cell)
+            for dx in range(-1, 2):
+                for dy in range(-1, 2):
+                    for dz in range(-1, 2):
+                        c = wrapped_cell(home + wp.vec3i(dx, dy, dz), dim)
+                        for k in range(wp.min(cell_count[c], cell_capacity)):
+                            j = cell_particles[c * cell_capacity + k]
+                            if j != i and wp.length(particle_x[j] - x_i) < r_i + particle_radius[j]:
+                                count = list_partner(i, j, count, capacity, neighbor_list_out)
+            sort_list(i, count, capacity, neighbor_list_out)
     close_list(i, count, capacity, neighbor_count_out, overflow_out)
-
-
-@wp.kernel
-def points_to_float32(particle_x: wp.array(dtype=wp.vec3), points_out: wp.array(dtype=wp.vec3f)):
-    """The hash grid's float32 copy of the positions (float64 build only)."""
-    i = wp.tid()
-    points_out[i] = wp.vec3f(particle_x[i])
 
 
 @wp.func
@@ -103,31 +166,33 @@ def flag_rebuild(
 
 
 def build_neighbors(model, state, neighbors, overflow):
-    """Rebuild the Verlet list (from all pairs, or the hash grid and then the list: ``neighbors.all_pairs``)."""
+    """Rebuild the Verlet list (from all pairs, or binning into the cell list and then the list:
+    ``neighbors.all_pairs``).  Kernels only: it runs inside a conditional graph node."""
+    cells = neighbors.cells
     if not neighbors.all_pairs:
-        points = state.particle_x
-        if points.dtype != wp.vec3f:  # the float64 build: wp.HashGrid takes float32 points
-            wp.launch(
-                points_to_float32,
-                dim=points.shape[0],
-                inputs=[points],
-                outputs=[neighbors.grid_points],
-                device=model.device,
-            )
-            points = neighbors.grid_points
-        neighbors.grid.build(points, neighbors.cell_size)
+        wp.launch(clear_cells, dim=cells.count.shape[0], outputs=[cells.count], device=model.device)
+        wp.launch(
+            bin_particles,
+            dim=model.particle_count,
+            inputs=[state.particle_x, 1.0 / neighbors.cell_size, cells.dim, cells.capacity],
+            outputs=[cells.count, cells.particles, overflow],
+            device=model.device,
+        )
     wp.launch(
         build_neighbor_list,
         dim=model.particle_count,
         inputs=[
-            neighbors.grid.id,
             int(neighbors.all_pairs),
             model.particle_count,
             model.particle_radius,
             model.particle_fixed,
-            model.radius_max,
             neighbors.skin,
             neighbors.capacity,
+            1.0 / neighbors.cell_size,
+            cells.dim,
+            cells.capacity,
+            cells.count,
+            cells.particles,
             state.particle_x,
         ],
         outputs=[neighbors.count, neighbors.indices, neighbors.x_ref, neighbors.rebuild_flag, overflow],
@@ -136,14 +201,7 @@ def build_neighbors(model, state, neighbors, overflow):
 
 
 def update_neighbors(model, state, neighbors, overflow):
-    """Rebuild the neighbour list on the device when the displacement check asked for it.
-
-    On CUDA a hash-grid build is not allowed inside a conditional graph node, so there a large
-    scene's list is rebuilt every step; elsewhere only on demand.
-    """
-    if wp.get_device(model.device).is_cuda and not neighbors.all_pairs:
-        build_neighbors(model, state, neighbors, overflow)
-        return
+    """Rebuild the neighbour list on the device when the displacement check asked for it."""
     wp.capture_if(
         neighbors.rebuild_flag,
         on_true=lambda: build_neighbors(model, state, neighbors, overflow),

@@ -7,7 +7,7 @@ x_ref; as long as no particle has moved more than skin/2 since, every pair in co
 (|x_j - x_i| < r_i + r_j) is in the list, so the contacts found equal the brute-force contacts.
 
 The brute force runs in float64 on the engine's positions; the engine compares in its build's precision
-(float32 by default; in the float64 build the hash grid still proposes candidates from float32 copies). A pair
+(float32 by default). A pair
 whose distance lies within a relative 1e-5 of the cut-off could legitimately go either way, so
 every scene is checked to have none there (pairs placed "just inside/outside" sit 0.1 % away).
 """
@@ -89,10 +89,10 @@ def boundary_cluster(cell, skin, r):
     return np.array(xs)
 
 
-SEARCHES = ["hash_grid", "all_pairs"]
+SEARCHES = ["cell_list", "all_pairs"]
 
 
-def make_scene(device, seed, neighbor_capacity=32, speed=0.0, search="hash_grid"):
+def make_scene(device, seed, neighbor_capacity=32, speed=0.0, search="cell_list"):
     """~510 polydisperse spheres in 40 x 20 x 20 mm (12 x 6 x 6 hash cells, so the 8^3 hash table
     aliases along x), a quarter of them fixed, some exactly on cell boundaries; random velocities
     of ``speed``."""
@@ -157,6 +157,28 @@ def test_verlet_list_equals_brute_force(device, neighbor_capacity, search):
     assert got == expected, f"missing {sorted(expected - got)[:5]}, extra {sorted(got - expected)[:5]}"
 
 
+def test_cell_list_and_all_pairs_give_the_same_run(device, monkeypatch):
+    """Both searches store each list in increasing partner index, so the lists, and with them every
+    contact sum, are identical: after 60 steps with rebuilds the positions agree bit for bit.  The
+    cell list starts with one slot per cell here, so it also takes the overflow -> grow -> repeat
+    path of a full cell."""
+    import warpdem.simulation as simulation
+
+    runs = {}
+    for search in SEARCHES:
+        monkeypatch.setattr(simulation, "CELL_CAPACITY", 1)
+        sim = make_scene(device, seed=1, speed=0.5, search=search)
+        sim.step(1)
+        lists = (sim.neighbors.count.numpy().copy(), sim.neighbors.indices.numpy().copy())
+        sim.step(60)
+        runs[search] = (lists, sim.state().x, sim.neighbors.cells.capacity)
+    (lists_c, x_c, cap), (lists_a, x_a, _) = runs["cell_list"], runs["all_pairs"]
+    assert cap > 1  # the cells grew
+    np.testing.assert_array_equal(lists_c[0], lists_a[0])
+    np.testing.assert_array_equal(lists_c[1], lists_a[1])
+    np.testing.assert_array_equal(x_c, x_a)
+
+
 @pytest.mark.parametrize("search", SEARCHES)
 def test_contacts_complete_across_verlet_interval(device, search):
     """Verlet criterion: while every particle has moved < skin/2 since the build, the contacts
@@ -194,8 +216,7 @@ def test_contacts_complete_across_verlet_interval(device, search):
     sim.step(steps - 1)
     x_before = sim.state().x  # positions the last step's contacts are evaluated at
     sim.step(1)
-    if device == "cpu" or search == "all_pairs":  # on CUDA a hash-grid list is rebuilt every step
-        np.testing.assert_array_equal(sim.neighbors.x_ref.numpy(), x0)  # no rebuild
+    np.testing.assert_array_equal(sim.neighbors.x_ref.numpy(), x0)  # no rebuild
     assert np.linalg.norm(x_before - x0, axis=1).max() < 0.5 * skin
     expected, closest = brute_force_pairs(x_before, r, free, 0.0)
     assert closest > BAND

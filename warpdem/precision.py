@@ -16,8 +16,8 @@ is compiled -- a build-time type, like a C++ template instantiated for ``double`
   becomes ``wp.float64(c)`` (Warp types a bare literal as float32, and refuses float64-float32
   arithmetic), and so does the value of a module-level ``wp.constant(c)``.
 
-What is spelled explicitly stays as written: ``wp.float64`` sums, ``wp.vec3f`` / ``wp.float32``
-(the hash-grid query takes float32 points), integer types.  The rewritten source is written to
+What is spelled explicitly stays as written: ``wp.float64`` sums, ``wp.float32`` (the bit-pattern
+maxima of the Courant check and of the HSMAC residual), integer types.  The rewritten source is written to
 ``<cache>/float64/<module>.py`` (``WARPDEM_CACHE``, else ``~/.cache/warpdem``), so tracebacks and
 Warp's kernel cache see real source; Warp compiles it as its own module (a different source hash).
 

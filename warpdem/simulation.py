@@ -14,7 +14,7 @@ from .errors import ConfigError, SimulationError, check_positive, check_positive
 from .kernels.contact import eval_contact_forces
 from .kernels.health import measure
 from .kernels.integrate import integrate, tick
-from .kernels.neighbors import ALL_PAIRS_MAX, build_neighbors, update_neighbors
+from .kernels.neighbors import ALL_PAIRS_MAX, CELL_CAPACITY, build_neighbors, update_neighbors
 from .model import Model
 from .precision import np_real, real, vec3
 from .timestep import TimeStepReport, report_time_step, time_step_report
@@ -83,8 +83,9 @@ class Simulation:
                        scene's order).  The Model's device arrays are permuted with the state, so
                        the Model then belongs to this Simulation alone.
     neighbor_search    "auto" (default: "all_pairs" up to kernels.neighbors.ALL_PAIRS_MAX particles, else
-                       "hash_grid"), "all_pairs" (N tests per particle, rebuilt only when the skin
-                       demands, on every device) or "hash_grid" (wp.HashGrid; on CUDA rebuilt every step)
+                       "cell_list"), "all_pairs" (N tests per particle) or "cell_list" (a hashed cell
+                       list, 27 cells per particle); either is rebuilt only when the skin demands, on
+                       every device, and gives the same list
     """
 
     def __init__(
@@ -128,14 +129,15 @@ class Simulation:
         skin = 0.2 * model.radius_min if skin is None else check_positive("skin", skin, "m")
         cell = 2.0 * model.radius_max + skin if n else 1.0
         dim = int(min(128, max(8, round(n ** (1.0 / 3.0)))))
-        searches = ("auto", "all_pairs", "hash_grid")
+        searches = ("auto", "all_pairs", "cell_list")
         if neighbor_search not in searches:
             raise ConfigError(f"neighbor_search = {neighbor_search!r} must be one of {searches}")
         if neighbor_search == "auto":
-            neighbor_search = "all_pairs" if n <= ALL_PAIRS_MAX else "hash_grid"
+            neighbor_search = "all_pairs" if n <= ALL_PAIRS_MAX else "cell_list"
+        all_pairs = neighbor_search == "all_pairs"
+        cells = dim**3 if not all_pairs else 1
         self.neighbors = SimpleNamespace(
-            all_pairs=neighbor_search == "all_pairs",
-            grid=wp.HashGrid(dim, dim, dim, device=dev),
+            all_pairs=all_pairs,
             cell_size=cell,
             skin=skin,
             capacity=check_positive_int("neighbor_capacity", neighbor_capacity),
@@ -143,10 +145,10 @@ class Simulation:
             indices=None,
             x_ref=wp.zeros(n, dtype=vec3, device=dev),
             rebuild_flag=wp.ones(1, dtype=int, device=dev),
-            # float32 copy of the positions for wp.HashGrid (float64 build)
-            grid_points=wp.empty(n, dtype=wp.vec3f, device=dev) if real is not wp.float32 else None,
+            # the hashed cell list (kernels/neighbors.py): dim^3 cells of `capacity` slots
+            cells=SimpleNamespace(dim=dim, capacity=CELL_CAPACITY, count=wp.zeros(cells, dtype=int, device=dev)),
         )
-        self.neighbors.grid.reserve(max(n, 1))
+        self.neighbors.cells.particles = wp.zeros(cells * CELL_CAPACITY, dtype=int, device=dev)
         self.neighbors.indices = wp.zeros(n * self.neighbors.capacity, dtype=int, device=dev)
         self.contacts = SimpleNamespace(capacity=check_positive_int("contact_capacity", contact_capacity))
         self.contacts.buffers = [_ContactBuffers(n, self.contacts.capacity, dev) for _ in range(2)]
@@ -156,8 +158,8 @@ class Simulation:
             shape=wp.vec3i(1, 1, 1),
             sum=wp.zeros((1, 1, 1), dtype=wp.float64, device=dev),
         )
-        #: [0] neighbour slots needed, [1] contact slots needed (0 while they fit)
-        self.overflow = wp.zeros(2, dtype=int, device=dev)
+        #: [0] neighbour slots needed, [1] contact slots needed, [2] cell slots needed (0 while they fit)
+        self.overflow = wp.zeros(3, dtype=int, device=dev)
         self.contacts.overflow = self.overflow
 
         self.fluid = None
@@ -216,7 +218,7 @@ class Simulation:
         eval_contact_forces(m, s, self.contacts, self.neighbors, self.clock.dt, 0, cell_force)
         need = self.overflow.numpy().copy()
         if need.any():
-            self._grow(int(need[0]), int(need[1]))
+            self._grow(*need.tolist())
             return self._check_initial_overlap(limit)
         if cell_force is not None:  # the initial contact forces are the gate's first reference
             wp.copy(self.coupling.cell_force_prev, cell_force.sum)
@@ -295,7 +297,7 @@ class Simulation:
             if not need.any():
                 return
             self._restore(snapshot)
-            self._grow(int(need[0]), int(need[1]))
+            self._grow(*need.tolist())
         raise SimulationError("neighbour/contact buffers kept overflowing after 8 enlargements")
 
     # ------------------------------------------------------------------ memory order
@@ -370,8 +372,9 @@ class Simulation:
         m, s = self.model, self.state_data
         if self.neighbors.rebuild_flag.numpy()[0]:
             build_neighbors(m, s, self.neighbors, self.overflow)
-            if self.overflow.numpy()[0]:  # the list would be incomplete: grow and rebuild
-                self._grow(int(self.overflow.numpy()[0]), 0)
+            need = self.overflow.numpy().copy()
+            if need[0] or need[2]:  # the list would be incomplete: grow and rebuild
+                self._grow(int(need[0]), 0, int(need[2]))
                 build_neighbors(m, s, self.neighbors, self.overflow)
         overlap = wp.empty(m.particle_count, dtype=real, device=self.device)
         finite = wp.empty(m.particle_count, dtype=int, device=self.device)
@@ -387,10 +390,17 @@ class Simulation:
         self._restore(self._last_snapshot)
 
     # ------------------------------------------------------------------ capacity
-    def _grow(self, need_neighbors: int, need_contacts: int) -> None:
+    def _grow(self, need_neighbors: int, need_contacts: int, need_cell: int = 0) -> None:
         """Enlarge the buffers that overflowed, with 25 % headroom."""
         nb = max(self.neighbors.capacity, int(math.ceil(need_neighbors * 1.25)) if need_neighbors else 0)
         c = max(self.contacts.capacity, int(math.ceil(need_contacts * 1.25)) if need_contacts else 0)
+        cells = self.neighbors.cells
+        if need_cell > cells.capacity:
+            new = int(math.ceil(need_cell * 1.25))
+            log.info("particle slots per cell: %d -> %d", cells.capacity, new)
+            cells.capacity = new
+            cells.particles = wp.zeros(cells.count.shape[0] * new, dtype=int, device=self.device)
+            self.neighbors.rebuild_flag.fill_(1)
         self._set_capacity(nb, c)
 
     def _set_capacity(self, neighbor_capacity: int, contact_capacity: int) -> None:

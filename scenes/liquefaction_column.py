@@ -6,7 +6,9 @@ incompressible fluid, no pore-pressure generation), then shaken horizontally in 
 frame with the excess-pore-pressure model on (storage K_w, contact-force gate).  Recorded at
 every frame: the excess pore pressure ratio r_u = p_ex / sigma'_v0 averaged over each horizontal
 layer of cells (sigma'_v0 from the settled deposit's buoyant weight), and the settlement of the
-deposit's surface (the mean height of its top particles).
+deposit's surface (the mean height of its top particles).  r_u is reported for the layers inside
+the deposit only, those with sigma'_v0 at least 5 % of the bottom layer's (NaN above): the layer
+that holds the surface carries a few beads, and a ratio to its near-zero stress means nothing.
 
 The defaults (10 000 beads of 2 mm, E = 1e9 Pa so that dt = 4e-6 s resolves the contacts) are a
 GPU-sized run; ``--set particle_count=500 --set duration=0.01`` is a CPU smoke run.
@@ -28,6 +30,9 @@ from warpdem.runner import History, run_frames
 from warpdem.scene import atomic_save_npz, param, scene_main
 from warpdem.scenes.seed_shaking import effective_stress
 from warpdem.usd import UsdWriter, write_particle_frame
+
+#: r_u is reported for layers with sigma'_v0 >= this fraction of the largest (the bottom layer's)
+INSIDE_FRACTION = 0.05
 
 DESCRIPTION = "beyond the paper: a shaken saturated 3-D deposit (1e4 beads), r_u by depth and settlement"
 
@@ -134,6 +139,7 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
     grid = sim.fluid.grid
     sigma = effective_stress(sim, p)  # (nx, ny, nz)
     layer_sigma = sigma.mean(axis=(0, 1))
+    inside = layer_sigma >= INSIDE_FRACTION * layer_sigma.max()  # the layers r_u is reported for
     radii = sim.model.host.radius
     h0 = surface_height(sim.state().x, radii)
     nz = grid.shape[2]
@@ -143,7 +149,7 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
     def on_frame(s, k):
         p_layer = s.fluid.pressure().mean(axis=(0, 1))
         with np.errstate(divide="ignore", invalid="ignore"):
-            r_u = np.where(layer_sigma > 0, p_layer / layer_sigma, np.nan)
+            r_u = np.where(inside, p_layer / layer_sigma, np.nan)
         row = {"time": s.time, "settlement": h0 - surface_height(s.state().x, radii)}
         row.update({f"r_u_{j}": r_u[j] for j in range(nz)})
         row.update({f"p_ex_{j}": p_layer[j] for j in range(nz)})
@@ -191,7 +197,7 @@ def plot(out: Path) -> list[Path]:
     layers = np.load(out / "layers.npz")
     fig, ax = plt.subplots(2, 1, figsize=(7, 6), sharex=True, constrained_layout=True)
     for j, z in enumerate(layers["z"]):
-        if layers["sigma_v0"][j] > 0:
+        if layers["sigma_v0"][j] >= INSIDE_FRACTION * layers["sigma_v0"].max():
             ax[0].plot(h["time"], h[f"r_u_{j}"], label=f"z = {z * 1e3:.1f} mm")
     ax[0].set(ylabel="r_u = p_ex / sigma'_v0 (layer mean)")
     ax[0].legend(fontsize=7, ncol=2)

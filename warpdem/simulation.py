@@ -298,7 +298,7 @@ class Simulation:
                 return
             self._restore(snapshot)
             self._grow(*need.tolist())
-        raise SimulationError("neighbour/contact buffers kept overflowing after 8 enlargements")
+        raise SimulationError("neighbour, contact or cell buffers kept overflowing after 8 enlargements")
 
     # ------------------------------------------------------------------ memory order
     def reorder(self) -> None:

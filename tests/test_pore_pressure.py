@@ -150,10 +150,10 @@ def test_packing_at_rest_keeps_zero_excess_pressure(device, tmp_path, request):
     rest exactly, and is held to the same bound at the seed's dt as well (measured: 0 Pa at both)."""
     from warpdem.scenes import deposit, seed_shaking
 
-    if device != "cpu":
+    if device != "cpu" and not precision.FLOAT64:
         # float32, measured 2026-12-13: H100, rest phase at dt = 1e-6 s, peak 6.7 Pa = 0.6 sigma'_v0;
         # H200, at the safe 2.5e-7 s, 329 Pa. The GPU's deposition and contact sums differ from the
-        # CPU's (atomic order); open, see the issue notes
+        # CPU's (atomic order); open, see the issue notes. The float64 build passes on the H200.
         request.applymarker(pytest.mark.xfail(strict=False, reason="p_ex drifts at rest on CUDA (6.7-329 Pa)"))
     dp = deposit.Params(particle_count=15, settle_speed=2e-3, max_duration=0.6, frame_interval=0.005)
     deposit.run(dp, tmp_path, device, quiet=True)

@@ -2,10 +2,11 @@
 
 A square column (flat walls, water with a free surface on top: p_ex = 0 there) is filled by
 raining ``particle_count`` spheres onto its floor in water and letting them settle (the
-incompressible fluid, no pore-pressure generation), then shaken horizontally in the table's
-frame with the excess-pore-pressure model on (storage K_w, contact-force gate).  Recorded at
-every frame: the excess pore pressure ratio r_u = p_ex / sigma'_v0 averaged over each horizontal
-layer of cells (sigma'_v0 from the settled deposit's buoyant weight), and the settlement of the
+incompressible fluid, no pore-pressure generation) until no bead moves faster than
+``settle_speed`` (at least ``settle_time``, at most ``max_settle_time``), then shaken horizontally
+in the table's frame with the excess-pore-pressure model on (storage K_w, contact-force gate).
+Recorded at every frame: the excess pore pressure ratio r_u = p_ex / sigma'_v0 averaged over each
+horizontal layer of cells (sigma'_v0 from the settled deposit's buoyant weight), and the settlement of the
 deposit's surface (the mean height of its top particles).  r_u is reported for the layers inside
 the deposit only, those with sigma'_v0 at least 5 % of the bottom layer's (NaN above): the layer
 that holds the surface carries a few beads, and a ratio to its near-zero stress means nothing.
@@ -28,6 +29,7 @@ from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid
 from warpdem.geometry import loose_array
 from warpdem.runner import History, run_frames
 from warpdem.scene import atomic_save_npz, param, scene_main
+from warpdem.scenes import deposit
 from warpdem.scenes.seed_shaking import effective_stress
 from warpdem.usd import UsdWriter, write_particle_frame
 
@@ -57,7 +59,9 @@ class Params:
     amplitude: float = param(2.0, "table acceleration amplitude [m/s^2]")
     frequency: float = param(5.0, "shaking frequency [Hz]")
     duration: float = param(1.0, "shaking time [s]")
-    settle_time: float = param(0.3, "deposition time in water before shaking [s]")
+    settle_time: float = param(0.3, "shortest deposition time in water before shaking [s]")
+    settle_speed: float = param(0.01, "the deposit is at rest when no bead moves faster [m/s]")
+    max_settle_time: float = param(2.0, "longest deposition time: not at rest by then is an error [s]")
     dt: float = param(4.0e-6, "time step [s]")
     fluid_substeps: int = param(1, "advance the fluid every N DEM steps")
     gravity: float = param(9.81, "gravitational acceleration [m/s^2]")
@@ -71,6 +75,11 @@ class Params:
             check_positive(name, getattr(self, name))
         for name in ("fluid_viscosity", "bulk_modulus", "frequency", "duration", "frame_interval", "settle_time"):
             check_positive(name, getattr(self, name))
+        check_positive("settle_speed", self.settle_speed, "m/s")
+        if not self.max_settle_time >= self.settle_time:
+            raise ConfigError(
+                f"max_settle_time = {self.max_settle_time} s must be >= settle_time = {self.settle_time} s"
+            )
         for name in ("width", "height"):
             n = getattr(self, name) / self.cell_size
             if abs(n - round(n)) > 1e-6 * n:
@@ -125,7 +134,17 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
         gravity=(0, 0, -p.gravity),
         fluid_substeps=p.fluid_substeps,
     )
-    settle_stats = run_frames(settle, p.settle_time, p.frame_interval, quiet=quiet)
+
+    def at_rest(s) -> bool:
+        return s.time >= p.settle_time - 0.5 * p.dt and deposit.settled(s, p.settle_speed)
+
+    settle_stats = run_frames(settle, p.max_settle_time, p.frame_interval, quiet=quiet, stop_when=at_rest)
+    if not at_rest(settle):
+        speed = float(np.linalg.norm(settle.state().v, axis=1).max())
+        raise wd.SimulationError(
+            f"the deposit is not at rest after max_settle_time = {p.max_settle_time} s (largest bead speed "
+            f"{speed:.3g} m/s > settle_speed = {p.settle_speed} m/s): raise max_settle_time or settle_speed"
+        )
     packed = settle.particle_state()
     # 2 shaking with the excess pore pressure model
     sim = wd.Simulation(
@@ -180,6 +199,7 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
         "final_settlement_m": float(h["settlement"][-1]),
         "max_r_u": float(np.nanmax(ru)) if np.isfinite(ru).any() else None,
         "min_r_u": float(np.nanmin(ru)) if np.isfinite(ru).any() else None,
+        "settle_time_s": settle.time,
         "settle_steps_per_second": settle_stats.steps_per_second,
         "shaking_steps_per_second": stats.steps_per_second,
         "particle_steps_per_second": stats.steps_per_second * p.particle_count,

@@ -11,7 +11,7 @@ done on the device (:func:`flag_rebuild` inside the integrator writes the flag)
 and the rebuild runs under ``wp.capture_if``, so the step stays graph-capturable, on CUDA too.
 
 The cell list (Allen & Tildesley, *Computer Simulation of Liquids*, 2nd ed., sec. 5.3) is built with
-plain kernels only -- no sort, no scan, no scratch allocation -- which is what a conditional CUDA
+plain kernels only -- no global sort, no scan, no scratch allocation -- which is what a conditional CUDA
 graph node accepts (``wp.HashGrid.build`` is refused there).  Cells are cubes of side
 ``2 r_max + skin`` on a ``dim^3`` grid that wraps around (cell coordinates modulo ``dim``), so any
 domain fits; wrapping only adds candidates, which the distance test removes.  A cell holds at most

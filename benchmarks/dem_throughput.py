@@ -40,10 +40,11 @@ def lattice(count: int, spacing: float, rng, jitter: float = 0.01) -> np.ndarray
     return (ijk + 0.5) * spacing + rng.uniform(-jitter, jitter, (count, 3)) * spacing
 
 
-def bytes_per_particle_step(neighbors: float, contacts: float, rebuild_every_step: bool, real: int = 4) -> float:
+def bytes_per_particle_step(neighbors: float, contacts: float, real: int = 4) -> float:
     """Ideal DRAM bytes one particle moves per step: every per-particle array element read or written
     once (``real`` bytes a float: 4 in the float32 build, 8 in float64; 4 an int), a partner's data
-    counted as cache hits (so this is a lower bound).
+    counted as cache hits (so this is a lower bound).  The neighbour list is rebuilt only when the
+    skin demands (every device), so its rebuilds are left out: a lower bound too.
 
     contacts   x, x_residual, v, omega (12 reals), radius, inv_mass (2 reals), material, fixed (8),
                neighbour count and indices (4 + 4 n), history in (count 4, per contact 3 reals + a
@@ -51,18 +52,11 @@ def bytes_per_particle_step(neighbors: float, contacts: float, rebuild_every_ste
                overlap (1 real) written
     integrate  f, torque, v, omega, x, x_residual, x_ref (21 reals), inv_mass, inv_inertia (2 reals),
                fixed (4) read; x, x_residual, v, omega (12 reals) written
-    neighbours (``rebuild_every_step``; the engine rebuilds only when the skin demands, so the
-               benchmark leaves this out) clearing and filling the cell list (x: 3 reals, cell
-               count and slot: 12), the list pass: x, radius (4 reals), fixed (4), cell entries
-               (4), count, indices (4 + 4 n), x_ref (3 reals) written
     """
     f = real
     contact = 14 * f + 8 + 4 + 4 * neighbors + 2 * (4 + contacts * (3 * f + 4)) + f + 6 * f + f
     integrate = 23 * f + 4 + 12 * f
-    rebuild = 0.0
-    if rebuild_every_step:
-        rebuild = 3 * f + 12 + 4 * f + 4 + 4 + 4 + 4 * neighbors + 3 * f
-    return contact + integrate + rebuild
+    return contact + integrate
 
 
 def bench_warpdem(count: int, device: str, steps: int, order: str = "lattice") -> dict:
@@ -99,7 +93,6 @@ def bench_warpdem(count: int, device: str, steps: int, order: str = "lattice") -
     wall = time.perf_counter() - t0
     contacts = float(sim.contact_count().mean())
     neighbors = float(sim.neighbors.count.numpy().mean())
-    rebuild = False  # the list is rebuilt only when the skin demands (every device): a lower bound
     return {
         "particles": count,
         "steps": steps,
@@ -108,7 +101,7 @@ def bench_warpdem(count: int, device: str, steps: int, order: str = "lattice") -
         "mean_contacts": contacts,
         "mean_neighbors": neighbors,
         "bytes_per_particle_step": bytes_per_particle_step(
-            neighbors, contacts, rebuild, wp.types.type_size_in_bytes(wd.precision.real)
+            neighbors, contacts, wp.types.type_size_in_bytes(wd.precision.real)
         ),
     }
 

@@ -46,17 +46,16 @@ def test_seed_shaking_smoke(tmp_path, monkeypatch, module):
     assert not (out2 / "deposit").exists()
 
 
+def small_column(**overrides) -> liquefaction_column.Params:
+    """300 beads, a 0.01-s minimum settle, 5 ms of shaking with the fluid every 5 steps (CPU-sized)."""
+    kw = dict(particle_count=300, settle_time=0.01, duration=0.005, fluid_substeps=5, frame_interval=2.5e-3)
+    return liquefaction_column.Params(**{**kw, **overrides})
+
+
 def test_liquefaction_column_smoke(tmp_path):
     """A short run end to end; settle_speed = 10 m/s lets it shake after the 0.01-s minimum (the beads
     are still falling: a smoke test, not a deposit)."""
-    p = liquefaction_column.Params(
-        particle_count=300,
-        settle_time=0.01,
-        settle_speed=10.0,
-        duration=0.005,
-        fluid_substeps=5,
-        frame_interval=2.5e-3,
-    )
+    p = small_column(settle_speed=10.0)
     summary = liquefaction_column.run(p, tmp_path, "cpu", quiet=True)
     assert summary["particles"] == 300 and summary["surface_height_m"] > 0.0
     h = np.genfromtxt(tmp_path / "history.csv", delimiter=",", names=True)
@@ -65,13 +64,6 @@ def test_liquefaction_column_smoke(tmp_path):
 
 def test_liquefaction_column_refuses_to_shake_a_deposit_not_at_rest(tmp_path):
     """Beads still falling after max_settle_time: an error naming the parameters, not a shaken suspension."""
-    p = liquefaction_column.Params(
-        particle_count=300,
-        settle_time=0.01,
-        max_settle_time=0.01,
-        duration=0.005,
-        fluid_substeps=5,
-        frame_interval=2.5e-3,
-    )
+    p = small_column(max_settle_time=0.01)
     with pytest.raises(wd.SimulationError, match="max_settle_time = 0.01 s.*settle_speed = 0.01 m/s"):
         liquefaction_column.run(p, tmp_path, "cpu", quiet=True)

@@ -345,8 +345,8 @@ class Simulation:
     def _renumber(self, partner: np.ndarray, mapping: np.ndarray) -> np.ndarray:
         """Contact partner ids through ``mapping``: other particles only (planes are n + k, free slots -1)."""
         n = self.model.particle_count
-        real = (partner >= 0) & (partner < n)
-        return np.where(real, mapping[np.clip(partner, 0, n - 1)], partner).astype(np.int32)
+        particle = (partner >= 0) & (partner < n)
+        return np.where(particle, mapping[np.clip(partner, 0, n - 1)], partner).astype(np.int32)
 
     def _to_ids(self, a: np.ndarray) -> np.ndarray:
         """A per-particle host array in the scene's order (from the device's memory order)."""
@@ -394,17 +394,17 @@ class Simulation:
         """Enlarge the buffers that overflowed, with 25 % headroom."""
         nb = max(self.neighbors.capacity, int(math.ceil(need_neighbors * 1.25)) if need_neighbors else 0)
         c = max(self.contacts.capacity, int(math.ceil(need_contacts * 1.25)) if need_contacts else 0)
-        cells = self.neighbors.cells
-        if need_cell > cells.capacity:
-            new = int(math.ceil(need_cell * 1.25))
-            log.info("particle slots per cell: %d -> %d", cells.capacity, new)
-            cells.capacity = new
-            cells.particles = wp.zeros(cells.count.shape[0] * new, dtype=int, device=self.device)
-            self.neighbors.rebuild_flag.fill_(1)
-        self._set_capacity(nb, c)
+        cell = max(self.neighbors.cells.capacity, int(math.ceil(need_cell * 1.25)) if need_cell else 0)
+        self._set_capacity(nb, c, cell)
 
-    def _set_capacity(self, neighbor_capacity: int, contact_capacity: int) -> None:
+    def _set_capacity(self, neighbor_capacity: int, contact_capacity: int, cell_capacity: int | None = None) -> None:
         n, dev = self.model.particle_count, self.device
+        cells = self.neighbors.cells
+        if cell_capacity is not None and cell_capacity != cells.capacity:
+            log.info("particle slots per cell: %d -> %d", cells.capacity, cell_capacity)
+            cells.capacity = cell_capacity
+            cells.particles = wp.zeros(cells.count.shape[0] * cell_capacity, dtype=int, device=dev)
+            self.neighbors.rebuild_flag.fill_(1)
         if neighbor_capacity != self.neighbors.capacity:
             log.info("neighbour slots per particle: %d -> %d", self.neighbors.capacity, neighbor_capacity)
             self.neighbors.capacity = neighbor_capacity
@@ -617,7 +617,7 @@ class Simulation:
         return self._steps
 
     def state(self) -> SimpleNamespace:
-        """Host copies: x (float32 position + compensated remainder), v, omega (N, 3) [m, m/s, rad/s];
+        """Host copies (float64): x (position + compensated remainder), v, omega (N, 3) [m, m/s, rad/s];
         force (N, 3) [N] of the last contact evaluation; time [s]; step."""
         s, ids = self.state_data, self._to_ids
         return SimpleNamespace(

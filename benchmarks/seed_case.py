@@ -32,6 +32,8 @@ def main() -> None:
     ap.add_argument("--substeps", type=int, nargs="+", default=[1, 10], help="fluid sub-cycling N values")
     ap.add_argument("--measure", type=float, default=0.02, help="simulated seconds timed per variant")
     ap.add_argument("--duration", type=float, default=1.0, help="simulated seconds to extrapolate to")
+    ap.add_argument("--step-kernel", nargs="+", default=["auto"], choices=("auto", "graph", "persistent"))
+    ap.add_argument("--block-dim", type=int, nargs="+", default=[256], help="persistent kernel's block sizes")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     select_precision(args.precision, command_line=True)
@@ -39,14 +41,19 @@ def main() -> None:
     module = seed_shaking if args.case == "slab" else seed_shaking_3d
     rows = []
     print(f"device: {args.device} ({wp.get_device(args.device).name}), case {args.case}, {precision.PRECISION}")
-    print(f"{'N':>4} {'steps/s':>10} {'us/step':>9} {'1-s case [s]':>13}")
-    for n in args.substeps:
-        p = module.Params(fluid_substeps=n)
+    print(f"{'N':>4} {'kernel':>10} {'block':>5} {'steps/s':>10} {'us/step':>9} {'1-s case [s]':>13} {'set-up':>7}")
+    variants = [
+        (n, k, b) for n in args.substeps for k in args.step_kernel for b in (args.block_dim if k != "graph" else [256])
+    ]
+    for n, kind, block in variants:
+        p = module.Params(fluid_substeps=n, step_kernel=kind, block_dim=block)
         with tempfile.TemporaryDirectory() as tmp:
             data, _ = seed_shaking.settled_packing(p, Path(tmp), args.device, quiet=True)
+        t0 = time.perf_counter()
         sim, _table = seed_shaking.shaking_simulation(p, data, args.device)
-        sim.step(2 * sim.graph_steps)  # capture both parities
+        sim.step(2 * sim.graph_steps)  # capture both parities, or build and compile the persistent kernel
         wp.synchronize_device(args.device)
+        setup = time.perf_counter() - t0
         steps = round(args.measure / p.dt)
         t0 = time.perf_counter()
         sim.step(steps)
@@ -54,8 +61,20 @@ def main() -> None:
         wall = time.perf_counter() - t0
         rate = steps / wall
         full = args.duration / p.dt / rate
-        print(f"{n:>4} {rate:>10.0f} {1e6 / rate:>9.1f} {full:>13.1f}")
-        rows.append({"fluid_substeps": n, "steps_per_s": rate, "us_per_step": 1e6 / rate, "case_wall_s": full})
+        used = sim.step_kernel
+        b = block if used == "persistent" else "-"
+        print(f"{n:>4} {used:>10} {b:>5} {rate:>10.0f} {1e6 / rate:>9.1f} {full:>13.1f} {setup:>7.1f}")
+        rows.append(
+            {
+                "fluid_substeps": n,
+                "step_kernel": used,
+                "block_dim": block,
+                "steps_per_s": rate,
+                "us_per_step": 1e6 / rate,
+                "case_wall_s": full,
+                "setup_s": setup,
+            }
+        )
     if args.json:
         Path(args.json).write_text(json.dumps({"device": wp.get_device(args.device).name, "rows": rows}, indent=2))
 

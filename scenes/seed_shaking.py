@@ -40,7 +40,7 @@ import warpdem as wd
 from warpdem.coupling import CouplingConfig
 from warpdem.errors import ConfigError, check_positive
 from warpdem.kernels.porosity import compute_solid_volume
-from warpdem.precision import np_real, real
+from warpdem.precision import cache_root, np_real, real
 from warpdem.runner import History, run_frames
 from warpdem.scene import atomic_save_npz, param, scene_main
 from warpdem.scenes import deposit
@@ -62,6 +62,8 @@ class Params(deposit.Params):
     shaking: str = param("frame", "'frame' (body force -a(t) in the table frame) or 'kinematic' (move the container)")
     drag: str = param("ergun_wen_yu", "drag law: ergun_wen_yu | di_felice")
     fluid_substeps: int = param(1, "advance the fluid every N DEM steps (1 reproduces the paper)")
+    step_kernel: str = param("auto", "auto | graph | persistent: how stretches of steps are launched (Simulation)")
+    block_dim: int = param(256, "threads of the persistent step kernel's block (1..1024)")
     shake_frame_interval: float = param(1.0e-3, "time between output frames while shaking [s]")
     figure_times: tuple = param((0.06, 0.116, 0.122), "times of the paper's Fig. 1 and 2 [s]")
     packing: str = param("", "settled packing to start from (.npz); empty: the cached deposition")
@@ -74,6 +76,10 @@ class Params(deposit.Params):
             raise ConfigError(f"shaking = {self.shaking!r} must be 'frame' or 'kinematic'")
         if self.fluid_substeps < 1:
             raise ConfigError(f"fluid_substeps = {self.fluid_substeps} must be >= 1")
+        if self.step_kernel not in ("auto", "graph", "persistent"):
+            raise ConfigError(f"step_kernel = {self.step_kernel!r} must be 'auto', 'graph' or 'persistent'")
+        if not 1 <= self.block_dim <= 1024:
+            raise ConfigError(f"block_dim = {self.block_dim} must be in 1..1024")
         for t in self.figure_times:
             if not 0.0 <= t <= self.duration:
                 raise ConfigError(f"figure_times entry {t} s must lie in [0, duration = {self.duration} s]")
@@ -88,10 +94,7 @@ def deposit_params(p: Params) -> deposit.Params:
 
 
 def cache_dir() -> Path:
-    root = os.environ.get("WARPDEM_CACHE") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "warpdem"
-    )
-    return Path(root) / "packings"
+    return cache_root() / "packings"
 
 
 def settled_packing(p: Params, out: Path, device: str, quiet: bool) -> tuple[dict, str]:
@@ -160,7 +163,12 @@ def shaking_simulation(p: Params, data: dict, device: str):
     (in the table frame or kinematic, ``p.shaking``); returns (sim, the table's acceleration a(t))."""
     b = build(p, data["x"], data["radius"], device)
     sim = wd.Simulation(
-        b.finalize(device=device), dt=p.dt, gravity=(0.0, 0.0, -p.gravity), fluid_substeps=p.fluid_substeps
+        b.finalize(device=device),
+        dt=p.dt,
+        gravity=(0.0, 0.0, -p.gravity),
+        fluid_substeps=p.fluid_substeps,
+        step_kernel=p.step_kernel,
+        block_dim=p.block_dim,
     )
     start_from_packing(sim, data)
     table = wd.Sinusoid(amplitude=p.amplitude, frequency=p.frequency, direction=(1.0, 0.0, 0.0))

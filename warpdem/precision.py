@@ -183,11 +183,27 @@ def rewrite_float64(source: str, filename: str = "<kernels>") -> str:
     return header + ast.unparse(tree) + "\n"
 
 
-def generated_dir() -> Path:
+def cache_root() -> Path:
+    """warpdem's cache: ``WARPDEM_CACHE``, else ``$XDG_CACHE_HOME/warpdem`` (``~/.cache/warpdem``)."""
     root = os.environ.get("WARPDEM_CACHE") or os.path.join(
         os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "warpdem"
     )
-    return Path(root) / "float64"
+    return Path(root)
+
+
+def generated_dir() -> Path:
+    return cache_root() / "float64"
+
+
+def write_generated(out: Path, text: str) -> Path:
+    """Write generated source to ``out`` unless it already holds ``text`` (atomic: parallel runs)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if not out.exists() or out.read_text(encoding="utf-8") != text:
+        fd, tmp = tempfile.mkstemp(dir=out.parent, suffix=".tmp")
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(tmp, out)
+    return out
 
 
 class _Float64Loader(importlib.abc.SourceLoader):
@@ -198,14 +214,7 @@ class _Float64Loader(importlib.abc.SourceLoader):
     def get_filename(self, fullname: str) -> str:
         if self.generated is None:
             text = rewrite_float64(Path(self.origin).read_text(encoding="utf-8"), self.origin)
-            out = generated_dir() / f"{fullname}.py"
-            out.parent.mkdir(parents=True, exist_ok=True)
-            if not out.exists() or out.read_text(encoding="utf-8") != text:
-                fd, tmp = tempfile.mkstemp(dir=out.parent, suffix=".tmp")  # atomic for parallel runs
-                with os.fdopen(fd, "w", encoding="utf-8") as f:
-                    f.write(text)
-                os.replace(tmp, out)
-            self.generated = out
+            self.generated = write_generated(generated_dir() / f"{fullname}.py", text)
         return str(self.generated)
 
     def get_data(self, path: str) -> bytes:

@@ -21,6 +21,10 @@ from .timestep import TimeStepReport, report_time_step, time_step_report
 
 log = logging.getLogger("warpdem")
 
+#: "auto" runs scenes up to this size with the persistent step kernel on CUDA (step_kernel)
+PERSISTENT_MAX_PARTICLES = 4096
+PERSISTENT_MAX_CELLS = 4096
+
 
 @dataclass(frozen=True)
 class Sinusoid:
@@ -86,6 +90,14 @@ class Simulation:
                        "cell_list"), "all_pairs" (N tests per particle) or "cell_list" (a hashed cell
                        list, 27 cells per particle); either is rebuilt only when the skin demands, on
                        every device, and gives the same list
+    step_kernel        how a stretch of ``graph_steps`` steps is launched: "graph" (a captured graph of
+                       the stages' launches), "persistent" (one generated kernel in which one thread
+                       block runs the same stages with a barrier between them, for tiny scenes:
+                       warpdem/persistent.py) or "auto" (default: "persistent" on CUDA for scenes of
+                       at most PERSISTENT_MAX_PARTICLES particles and PERSISTENT_MAX_CELLS fluid
+                       cells, else "graph")
+    block_dim          threads of the persistent kernel's block (1..1024; the CPU uses one lane unless
+                       wp.config.enable_cpu_blocks is set)
     """
 
     def __init__(
@@ -102,6 +114,8 @@ class Simulation:
         max_initial_overlap: float = 0.01,
         neighbor_search: str = "auto",
         reorder_interval: int = 0,
+        step_kernel: str = "auto",
+        block_dim: int = 256,
     ) -> None:
         if not isinstance(model, Model):
             raise ConfigError(f"model must be a warpdem.Model (SceneBuilder.finalize()), got {type(model).__name__}")
@@ -183,10 +197,21 @@ class Simulation:
                 )
         #: steps after which the pattern of launches repeats (contact-buffer parity, fluid interval)
         self._period = math.lcm(2, self.fluid_substeps)
+        kinds = ("auto", "graph", "persistent")
+        if step_kernel not in kinds:
+            raise ConfigError(f"step_kernel = {step_kernel!r} must be one of {kinds}")
+        if step_kernel == "auto":
+            cells = 0 if self.fluid is None else int(np.prod(self.fluid.grid.shape))
+            tiny = n <= PERSISTENT_MAX_PARTICLES and cells <= PERSISTENT_MAX_CELLS
+            step_kernel = "persistent" if wp.get_device(dev).is_cuda and tiny else "graph"
+        self.step_kernel = step_kernel
+        self.block_dim = check_positive_int("block_dim", block_dim)
+        if self.block_dim > 1024:
+            raise ConfigError(f"block_dim = {block_dim} must be in 1..1024 (threads of one block)")
 
         self._steps = 0
         self._last_snapshot = None
-        self._graphs: dict[tuple[int, int], object] = {}
+        self._graphs: dict = {}  # (chunk, phase) -> captured graph; "persistent" -> PersistentSteps
         if isinstance(reorder_interval, bool) or not isinstance(reorder_interval, (int, np.integer)):
             raise ConfigError(f"reorder_interval = {reorder_interval!r} must be an integer >= 0 (steps; 0: never)")
         if reorder_interval < 0:
@@ -266,6 +291,17 @@ class Simulation:
         while count > 0:
             chunk = min(count, self.graph_steps)
             phase = self._steps % self._period
+            if self.step_kernel == "persistent":
+                plan = self._graphs.get("persistent")
+                if plan is None:
+                    from .persistent import PersistentSteps
+
+                    plan = PersistentSteps(self._launch_steps, self._period, self.device, self.block_dim)
+                    self._graphs["persistent"] = plan
+                plan.launch(phase, chunk)
+                self._steps += chunk
+                count -= chunk
+                continue
             key = (chunk, phase)
             graph = self._graphs.get(key)
             if graph is None:

@@ -1,0 +1,156 @@
+"""The persistent step kernel (warpdem/persistent.py): one block replaying the recorded step.
+
+References: the captured graph of the same launches (bit for bit on the CPU, where both run every
+launch's indices in the same order), and for the barrier a two-stage kernel whose second stage
+reads what other lanes wrote in the first.
+"""
+
+import numpy as np
+import pytest
+import warp as wp
+
+import warpdem as wd
+from warpdem.errors import ConfigError
+from warpdem.persistent import PersistentSteps, UnsupportedStep, _twin
+from warpdem.scenes import seed_shaking
+
+
+@wp.kernel
+def _write_index(a: wp.array(dtype=int), offset: int):
+    i = wp.tid()
+    a[i] = i + offset
+
+
+@wp.kernel
+def _read_neighbour(a: wp.array(dtype=int), b: wp.array(dtype=int)):
+    i = wp.tid()
+    b[i] = a[(i + 1) % a.shape[0]]
+
+
+@wp.kernel
+def _count_down(flag: wp.array(dtype=int), counter: wp.array(dtype=int)):
+    counter[0] = counter[0] + 1
+    if counter[0] >= 5:
+        flag[0] = 0
+
+
+@wp.kernel
+def _grid_index(g: wp.array(dtype=int, ndim=2)):
+    i, j = wp.tid()
+    g[i, j] = 100 * i + j
+
+
+def test_twin_replaces_the_thread_index():
+    name, source, names, ndim = _twin(_grid_index)
+    assert name == "_grid_index__twin" and ndim == 2
+    assert "i = _t0" in source and "j = _t1" in source and "wp.tid" not in source
+    assert "@wp.func" in source
+
+
+@pytest.mark.parametrize("lanes", [1, 64])
+def test_barrier_between_stages_and_device_loop(lanes, monkeypatch):
+    """Stage 2 reads the neighbour's stage-1 value, 3 times over (each time with a new offset): wrong
+    without a barrier when the neighbour is another lane; a capture_while counts to 5 on the device."""
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", lanes > 1)
+    n = 48
+    a, b = wp.zeros(n, dtype=int), wp.zeros(n, dtype=int)
+    g = wp.zeros((3, 7), dtype=int)
+    flag, counter = wp.ones(1, dtype=int), wp.zeros(1, dtype=int)
+
+    def launch_steps(count, first):
+        for k in range(first, first + count):
+            wp.launch(_write_index, dim=n, inputs=[a, 10 * k])
+            wp.launch(_read_neighbour, dim=n, inputs=[a, b])
+        wp.launch(_grid_index, dim=(3, 7), inputs=[g])
+        wp.capture_while(flag, lambda: wp.launch(_count_down, dim=1, inputs=[flag, counter]))
+
+    plan = PersistentSteps(launch_steps, 1, "cpu", lanes)
+    assert plan.source_variants == 1
+    # each step launches with offset 10 * (its step index within the period) = 0
+    plan.launch(0, 3)
+    expected = (np.arange(n) + 1) % n
+    np.testing.assert_array_equal(b.numpy(), expected)
+    np.testing.assert_array_equal(g.numpy(), 100 * np.arange(3)[:, None] + np.arange(7)[None, :])
+    assert counter.numpy()[0] == 5 and flag.numpy()[0] == 0  # the loop ran to its own end, then no more
+
+
+def test_steps_of_another_structure_get_their_own_code():
+    a, b = wp.zeros(8, dtype=int), wp.zeros(8, dtype=int)
+
+    def launch_steps(count, first):
+        for k in range(first, first + count):
+            wp.launch(_write_index, dim=8, inputs=[a, k])
+            if k % 2:
+                wp.launch(_read_neighbour, dim=8, inputs=[a, b])
+
+    plan = PersistentSteps(launch_steps, 4, "cpu", 1)
+    assert plan.source_variants == 2
+    plan.launch(2, 2)  # steps 2 and 3 of the pattern: a = i + 3 after step 3, b read from it
+    np.testing.assert_array_equal(a.numpy(), np.arange(8) + 3)
+    np.testing.assert_array_equal(b.numpy(), (np.arange(8) + 1) % 8 + 3)
+
+
+def test_a_step_that_reads_back_to_the_host_is_refused():
+    a = wp.zeros(4, dtype=int)
+
+    def launch_steps(count, first):
+        wp.launch(_write_index, dim=4, inputs=[a, 0])
+        a.numpy()
+
+    with pytest.raises(UnsupportedStep, match="array.numpy"):
+        PersistentSteps(launch_steps, 1, "cpu", 1)
+
+
+def _seed_sims(tmp_path, monkeypatch, fluid_substeps, block_dim):
+    monkeypatch.setenv("WARPDEM_CACHE", str(tmp_path / "cache"))
+    p = seed_shaking.Params(particle_count=12, max_duration=0.02, settle_speed=1.0, fluid_substeps=fluid_substeps)
+    data, _ = seed_shaking.settled_packing(p, tmp_path, "cpu", quiet=True)
+    sims = []
+    for kind in ("graph", "persistent"):
+        q = seed_shaking.Params(**{**p.__dict__, "step_kernel": kind, "block_dim": block_dim})
+        sim, _ = seed_shaking.shaking_simulation(q, data, "cpu")
+        assert sim.step_kernel == kind
+        sims.append(sim)
+    return sims
+
+
+def _assert_same_state(a, b):
+    ha, hb = a._host_copy(), b._host_copy()
+    differ = [k for k in ha if not np.array_equal(ha[k], hb[k])]
+    assert not differ, f"arrays that differ: {differ}"
+
+
+def test_persistent_kernel_matches_the_captured_graph_bit_for_bit(tmp_path, monkeypatch):
+    """The seed slab (12 free particles, fluid every 3 steps: two step structures, period 6) over
+    300 steps from a phase that is not 0, with the first neighbour build inside the kernel."""
+    graph, persistent = _seed_sims(tmp_path, monkeypatch, fluid_substeps=3, block_dim=1)
+    for sim in (graph, persistent):
+        sim.step(100)
+        sim.step(200)
+    assert persistent._graphs["persistent"].source_variants == 2
+    stats = persistent.fluid.solver_stats.numpy()
+    assert stats[1] > 0  # HSMAC swept inside the kernel
+    _assert_same_state(graph, persistent)
+
+
+def test_persistent_kernel_with_a_block_of_lanes(tmp_path, monkeypatch):
+    """256 lanes (CPU fibers, run in lane order): every launch of the slab fits the block, so lane i
+    does index i and the result is again the graph's, bit for bit; a missing barrier would show."""
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
+    graph, persistent = _seed_sims(tmp_path, monkeypatch, fluid_substeps=1, block_dim=256)
+    for sim in (graph, persistent):
+        sim.step(60)
+    _assert_same_state(graph, persistent)
+
+
+def test_step_kernel_choices_are_checked():
+    b = wd.SceneBuilder()
+    b.add_particles([[0.0, 0.0, 0.1]], 0.01, material=wd.Material(young=1e7, poisson=0.3, density=2500.0))
+    model = b.finalize(device="cpu")
+    assert wd.Simulation(model, dt=1e-5).step_kernel == "graph"  # auto on the CPU
+    with pytest.raises(ConfigError, match="step_kernel"):
+        wd.Simulation(model, dt=1e-5, step_kernel="fused")
+    with pytest.raises(ConfigError, match="block_dim"):
+        wd.Simulation(model, dt=1e-5, block_dim=2048)
+    with pytest.raises(ConfigError, match="block_dim"):
+        wd.Simulation(b.finalize(device="cpu"), dt=1e-5, block_dim=0)

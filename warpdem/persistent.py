@@ -1,0 +1,582 @@
+"""Many steps in one kernel launch, for tiny scenes: the persistent step kernel.
+
+Why.  The seed's case is 10^6 steps of 81 particles on 25 cells.  Each step is ~20 kernel launches
+(and a conditional and a loop node); in a captured CUDA graph every node still costs 2-4 us of
+launch latency and ramp-up, so the step costs ~90 us on an H200 however little work it holds
+(``benchmarks/NOTES-step.md``).  Here one thread block runs the same launches one after another,
+for a whole stretch of steps, with a barrier (:func:`warpdem.kernels.block.block_sync`) where a
+launch boundary was.  No launch, no host round-trip, no graph node inside the stretch.
+
+How -- the physics stays written once.  Nothing here knows what a step does:
+
+1. *Record.*  ``Simulation._launch_steps`` is run for one period of steps with ``wp.launch``,
+   ``wp.copy``, ``array.zero_``/``fill_``, ``wp.capture_if`` and ``wp.capture_while`` intercepted
+   (nothing runs).  That gives the step's operations with their arguments; both branches of a
+   conditional and the body of a device-side loop are recorded too.
+2. *Twin functions.*  Each recorded kernel gets a ``wp.func`` twin generated from its own source:
+   the same body, with ``wp.tid()`` replaced by index parameters (``<cache>/persistent/``).
+3. *One kernel.*  A generated kernel walks the recorded operations: a launch of dimension n becomes
+   ``for x in range(lane, n, block_dim)`` around the twin, then a barrier; a conditional reads its
+   flag, waits, and branches (every lane takes the same branch); a ``capture_while`` becomes a
+   ``while`` on its flag.  Arguments are not baked into the source: array pointers and shapes,
+   scalars and launch dimensions sit in three device tables, so the kernel compiles once per step
+   *structure* (cached by Warp), not per scene.  Steps of one period with the same structure (e.g.
+   the two parities of the contact-history buffers) share their code and differ by table offsets.
+
+Order of work on the CPU: without ``wp.config.enable_cpu_blocks`` a block has one lane and the
+kernel runs every launch's indices in order, exactly as the captured graph does, so the two are
+bit-identical.  With CPU blocks (fibers run in lane order) and ``block_dim`` >= every launch's
+size, index i is lane i and the order is again the serial one.  On CUDA, atomics then accumulate
+in another order, as they do across launches anyway.
+"""
+
+from __future__ import annotations
+
+import ast
+import hashlib
+import importlib.util
+import inspect
+import sys
+import textwrap
+
+import numpy as np
+import warp as wp
+
+from .errors import SimulationError
+from .precision import cache_root, write_generated
+
+
+class UnsupportedStep(SimulationError):
+    """The step does something the persistent kernel cannot replay (named in the message)."""
+
+
+# ---------------------------------------------------------------------------- 1. recording
+class _Launch:
+    def __init__(self, kernel, dim, args):
+        self.kernel, self.dim, self.args = kernel, dim, args
+
+
+class _Zero:
+    def __init__(self, array):
+        self.array = array
+
+
+class _Fill:
+    def __init__(self, array, value):
+        self.array, self.value = array, value
+
+
+class _Copy:
+    def __init__(self, dest, src, dest_offset, src_offset, count):
+        self.dest, self.src, self.dest_offset, self.src_offset, self.count = dest, src, dest_offset, src_offset, count
+
+
+class _If:
+    def __init__(self, condition, on_true, on_false):
+        self.condition, self.on_true, self.on_false = condition, on_true, on_false
+
+
+class _While:
+    def __init__(self, condition, body):
+        self.condition, self.body = condition, body
+
+
+class _Recorder:
+    """Intercepts Warp's launch-like calls (nothing runs) and collects them as operations."""
+
+    def __init__(self) -> None:
+        self.stack: list[list] = [[]]
+
+    def _add(self, op) -> None:
+        self.stack[-1].append(op)
+
+    def _nested(self, fn) -> list:
+        self.stack.append([])
+        try:
+            if fn is not None:
+                if not callable(fn):
+                    raise UnsupportedStep("a conditional node with a pre-captured graph body")
+                fn()
+        finally:
+            ops = self.stack.pop()
+        return ops
+
+    def __enter__(self):
+        rec = self
+        self._saved = {
+            name: getattr(wp, name)
+            for name in ("launch", "launch_tiled", "copy", "capture_if", "capture_while", "synchronize")
+        }
+        self._saved_methods = {name: getattr(wp.array, name) for name in ("zero_", "fill_", "assign", "numpy")}
+
+        def launch(kernel, dim, inputs=(), outputs=(), *args, **kwargs):
+            if kwargs.get("adjoint"):
+                raise UnsupportedStep(f"adjoint launch of {kernel.key}")
+            dims = (int(dim),) if np.isscalar(dim) else tuple(int(d) for d in dim)
+            rec._add(_Launch(kernel, dims, [*inputs, *outputs]))
+
+        def copy(dest, src, dest_offset=0, src_offset=0, count=0, stream=None):
+            rec._add(_Copy(dest, src, int(dest_offset), int(src_offset), int(count) or int(src.size)))
+
+        def capture_if(condition, on_true=None, on_false=None, stream=None, **kwargs):
+            if kwargs:
+                raise UnsupportedStep(f"wp.capture_if with arguments {sorted(kwargs)}")
+            rec._add(_If(condition, rec._nested(on_true), rec._nested(on_false)))
+
+        def capture_while(condition, while_body, stream=None, **kwargs):
+            if kwargs:
+                raise UnsupportedStep(f"wp.capture_while with arguments {sorted(kwargs)}")
+            rec._add(_While(condition, rec._nested(while_body)))
+
+        def refuse(name):
+            def f(*a, **k):
+                raise UnsupportedStep(f"the step calls {name}, which the persistent kernel cannot replay")
+
+            return f
+
+        wp.launch, wp.copy, wp.capture_if, wp.capture_while = launch, copy, capture_if, capture_while
+        wp.launch_tiled, wp.synchronize = refuse("wp.launch_tiled"), refuse("wp.synchronize")
+        wp.array.zero_ = lambda a: rec._add(_Zero(a))
+        wp.array.fill_ = lambda a, value: rec._add(_Fill(a, value))
+        wp.array.assign, wp.array.numpy = refuse("array.assign"), refuse("array.numpy")
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for name, f in self._saved.items():
+            setattr(wp, name, f)
+        for name, f in self._saved_methods.items():
+            setattr(wp.array, name, f)
+
+
+def record(launch_steps, count: int) -> list[list]:
+    """The operations of ``count`` steps, one list per step (``launch_steps(k, first)`` launches)."""
+    steps = []
+    for k in range(count):
+        with _Recorder() as rec:
+            launch_steps(1, k)
+        steps.append(rec.stack[0])
+    return steps
+
+
+# ---------------------------------------------------------------------------- 2. twin functions
+def _is_tid(node) -> bool:
+    return (
+        isinstance(node, ast.Call)
+        and not node.args
+        and isinstance(node.func, ast.Attribute)
+        and node.func.attr == "tid"
+        and isinstance(node.func.value, ast.Name)
+        and node.func.value.id == "wp"
+    )
+
+
+class _TidToParameters(ast.NodeTransformer):
+    """``i = wp.tid()`` -> ``i = _t0``; ``i, j, k = wp.tid()`` -> ``i = _t0; j = _t1; k = _t2``."""
+
+    def __init__(self) -> None:
+        self.ndim = None
+
+    def visit_Assign(self, node):
+        if _is_tid(node.value):
+            target = node.targets[0]
+            names = target.elts if isinstance(target, ast.Tuple) else [target]
+            if self.ndim not in (None, len(names)):
+                raise UnsupportedStep("wp.tid() unpacked into different numbers of indices in one kernel")
+            self.ndim = len(names)
+            return [ast.Assign(targets=[t], value=ast.Name(id=f"_t{k}", ctx=ast.Load())) for k, t in enumerate(names)]
+        return self.generic_visit(node)
+
+    def visit_Call(self, node):
+        if _is_tid(node):
+            if self.ndim not in (None, 1):
+                raise UnsupportedStep("wp.tid() used both as one index and as several")
+            self.ndim = 1
+            return ast.Name(id="_t0", ctx=ast.Load())
+        return self.generic_visit(node)
+
+
+def _twin(kernel) -> tuple[str, str, set[str], int]:
+    """(function name, source of the wp.func twin, global names it uses, index count) of ``kernel``."""
+    func = kernel.func
+    if func.__closure__:
+        raise UnsupportedStep(f"kernel {kernel.key} is built in a closure; its twin would lose the closure")
+    tree = ast.parse(textwrap.dedent(inspect.getsource(func)))
+    fn = tree.body[0]
+    if not isinstance(fn, ast.FunctionDef):
+        raise UnsupportedStep(f"kernel {kernel.key}: unexpected source")
+    tid = _TidToParameters()
+    fn.body = [tid.visit(s) for s in fn.body]
+    fn.body = [s for b in fn.body for s in (b if isinstance(b, list) else [b])]
+    ndim = tid.ndim or 1
+    fn.name = f"{func.__name__}__twin"
+    fn.decorator_list = [ast.Attribute(value=ast.Name(id="wp", ctx=ast.Load()), attr="func", ctx=ast.Load())]
+    index = [ast.arg(arg=f"_t{k}", annotation=ast.Name(id="int", ctx=ast.Load())) for k in range(ndim)]
+    fn.args.args = index + fn.args.args
+    used = {n.id for n in ast.walk(fn) if isinstance(n, ast.Name)}
+    names = {n for n in used if n in func.__globals__ and n != "wp"}
+    return fn.name, ast.unparse(ast.fix_missing_locations(fn)), names, ndim
+
+
+def _import(prefix: str, text: str):
+    name = f"{prefix}_{hashlib.sha256(text.encode()).hexdigest()[:16]}"
+    if name in sys.modules:
+        return sys.modules[name]
+    path = write_generated(cache_root() / "persistent" / f"{name}.py", text)
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def _twin_modules(kernels) -> dict:
+    """{kernel: (module, twin name, index count)}: one generated module per source module."""
+    by_module: dict[str, list] = {}
+    for k in kernels:
+        by_module.setdefault(k.func.__module__, []).append(k)
+    out = {}
+    for modname in sorted(by_module):
+        ks = sorted(by_module[modname], key=lambda k: k.func.__name__)
+        twins = [_twin(k) for k in ks]
+        names = sorted(set().union(*(t[2] for t in twins)))
+        header = (
+            f"# Generated by warpdem.persistent from {modname}: wp.func twins of its kernels (wp.tid() -> _t0..).\n"
+            "# Do not edit; edit the kernels.\n"
+            "import warp as wp\n"
+        )
+        imports = "".join(f"from {modname} import {n}\n" for n in names)
+        text = header + imports + "\n\n" + "\n\n\n".join(t[1] for t in twins) + "\n"
+        module = _import("_warpdem_twins_" + modname.rsplit(".", 1)[-1], text)
+        for k, t in zip(ks, twins, strict=True):
+            out[k] = (module, t[0], t[3])
+    return out
+
+
+# ---------------------------------------------------------------------------- 3. the kernel
+def _scalar_name(t) -> str:
+    for name in ("float16", "float32", "float64", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32"):
+        if t is getattr(wp, name):
+            return f"wp.{name}"
+    if t is wp.uint64:
+        return "wp.uint64"
+    if t is wp.bool:
+        return "wp.bool"
+    raise UnsupportedStep(f"scalar type {t}")
+
+
+def _is_float(t) -> bool:
+    return t in (wp.float16, wp.float32, wp.float64)
+
+
+class _Generator:
+    """Writes the kernel source and fills the tables (P: uint64 pointers, I: int32, F: float64)."""
+
+    def __init__(self, twins: dict) -> None:
+        self.twins = twins
+        self.types: dict[str, str] = {}  # type expression -> alias
+        self.imports: list[str] = []
+        self.structs: list = []  # instances, deduplicated by identity
+        self.struct_types: list[str] = []
+        self.kernel_aliases: dict = {}
+        self.P: list[int] = []
+        self.I: list[int] = []
+        self.F: list[float] = []
+        self.keep: list = []  # every recorded array, kept alive as long as the kernel can read it
+
+    # ---- names
+    def type_alias(self, t) -> str:
+        if isinstance(t, wp._src.codegen.Struct):
+            expr = f"{t.cls.__module__}:{t.cls.__qualname__}"
+            if expr not in self.types:
+                alias = self.types[expr] = f"_T{len(self.types)}"
+                self.imports.append(f"from {t.cls.__module__} import {t.cls.__qualname__} as {alias}")
+            return self.types[expr]
+        kind = getattr(t, "_wp_generic_type_str_", None)
+        if kind == "vec_t":
+            expr = f"wp.types.vector(length={t._length_}, dtype={_scalar_name(t._wp_scalar_type_)})"
+        elif kind == "mat_t":
+            expr = f"wp.types.matrix(shape={tuple(t._shape_)}, dtype={_scalar_name(t._wp_scalar_type_)})"
+        elif kind == "quat_t":
+            expr = f"wp.types.quaternion(dtype={_scalar_name(t._wp_scalar_type_)})"
+        else:
+            expr = _scalar_name(t)
+        if expr not in self.types:
+            self.types[expr] = f"_T{len(self.types)}"
+        return self.types[expr]
+
+    def kernel_alias(self, kernel) -> str:
+        if kernel not in self.kernel_aliases:
+            module, name, _ndim = self.twins[kernel]
+            alias = self.kernel_aliases[kernel] = f"_k{len(self.kernel_aliases)}"
+            self.imports.append(f"from {module.__name__} import {name} as {alias}")
+        return self.kernel_aliases[kernel]
+
+
+class _StepWriter:
+    """The code of one step (relative table offsets) and its table entries.  Local names carry ``@@``,
+    replaced by the number of the step's code variant."""
+
+    def __init__(self, gen: _Generator) -> None:
+        self.gen = gen
+        self.P: list[int] = []
+        self.I: list[int] = []
+        self.F: list[float] = []
+        self.lines: list[str] = []
+        self.struct_slots: list[int] = []
+        self.uid = 0  # local names, numbered per step so that steps of one structure share their code
+
+    def fresh(self) -> int:
+        self.uid += 1
+        return self.uid
+
+    def p(self, value: int) -> str:
+        self.P.append(int(value))
+        return f"_P[_bp + {len(self.P) - 1}]"
+
+    def i(self, value: int) -> str:
+        value = int(value)
+        if not -(2**31) <= value < 2**31:
+            raise UnsupportedStep(f"integer argument {value} does not fit int32")
+        self.I.append(value)
+        return f"_I[_bi + {len(self.I) - 1}]"
+
+    def f(self, value: float) -> str:
+        self.F.append(float(value))
+        return f"_F[_bf + {len(self.F) - 1}]"
+
+    def emit(self, depth: int, line: str) -> None:
+        self.lines.append("    " * depth + line)
+
+    # ---- values
+    def array(self, depth: int, value, dtype, ndim: int) -> str:
+        if value is None:
+            ptr, shape = 0, (0,) * ndim
+        else:
+            if not isinstance(value, wp.array):
+                raise UnsupportedStep(f"argument of type {type(value).__name__} where an array is expected")
+            if not value.is_contiguous:
+                raise UnsupportedStep("a non-contiguous array argument")
+            if value.ndim != ndim:
+                raise UnsupportedStep(f"an array of {value.ndim} dimensions where {ndim} are declared")
+            ptr, shape = (value.ptr or 0), value.shape
+            self.gen.keep.append(value)
+        u = self.fresh()
+        dims = ", ".join(self.i(s) for s in shape)
+        self.emit(depth, f"_a@@_{u} = wp.array(ptr={self.p(ptr)}, shape=({dims},), dtype={self.gen.type_alias(dtype)})")
+        return f"_a@@_{u}"
+
+    def scalar(self, value, t) -> str:
+        if isinstance(t, wp._src.codegen.Struct):
+            k = next((k for k, s in enumerate(self.gen.structs) if s is value), None)
+            if k is None:
+                self.gen.structs.append(value)
+                self.gen.struct_types.append(self.gen.type_alias(t))
+                k = len(self.gen.structs) - 1
+            self.struct_slots.append(k)
+            return f"_st{k}"
+        alias = self.gen.type_alias(t)
+        kind = getattr(t, "_wp_generic_type_str_", None)
+        if kind in ("vec_t", "mat_t", "quat_t"):
+            comp = t._wp_scalar_type_
+            cname = self.gen.type_alias(comp)
+            flat = np.asarray(value, dtype=np.float64 if _is_float(comp) else np.int64).ravel()
+            if flat.size != int(np.prod(t._shape_)):
+                raise UnsupportedStep(f"a {t.__name__} argument with {flat.size} components")
+            parts = [f"{cname}({self.f(c) if _is_float(comp) else self.i(c)})" for c in flat]
+            return f"{alias}({', '.join(parts)})"
+        if t is wp.bool:
+            return f"({self.i(bool(value))} != 0)"
+        if _is_float(t):
+            return f"{alias}({self.f(value)})"
+        if t is wp.uint64:
+            return self.p(value)
+        return f"{alias}({self.i(value)})"
+
+    # ---- operations
+    def ops(self, depth: int, ops: list) -> None:
+        for op in ops:
+            getattr(self, "op_" + type(op).__name__.lstrip("_").lower())(depth, op)
+
+    def barrier(self, depth: int) -> None:
+        self.emit(depth, "block_sync()")
+
+    def op_launch(self, depth: int, op: _Launch) -> None:
+        kernel = op.kernel
+        if kernel not in self.gen.twins:
+            raise UnsupportedStep(f"kernel {kernel.key} has no twin")
+        params = kernel.adj.args
+        if len(params) != len(op.args):
+            raise UnsupportedStep(f"kernel {kernel.key}: {len(op.args)} arguments for {len(params)} parameters")
+        self.emit(depth, f"# {kernel.key}, dim {op.dim}")
+        args = []
+        for param, value in zip(params, op.args, strict=True):
+            if isinstance(param.type, wp.array):
+                args.append(self.array(depth, value, param.type.dtype, param.type.ndim))
+            elif wp._src.types.is_array(param.type):
+                raise UnsupportedStep(f"kernel {kernel.key}: parameter {param.label} of type {param.type}")
+            else:
+                args.append(self.scalar(value, param.type))
+        _module, _name, ndim = self.gen.twins[kernel]
+        u = self.fresh()
+        dims = [self.i(d) for d in op.dim]
+        if ndim not in (1, len(dims)):
+            raise UnsupportedStep(f"kernel {kernel.key} unpacks {ndim} indices from a {len(dims)}-d launch")
+        self.emit(depth, f"_n@@_{u} = {' * '.join(dims)}")
+        self.emit(depth, f"for _x@@_{u} in range(_lane, _n@@_{u}, _bd):")
+        index = [f"_x@@_{u}"]
+        if ndim > 1:  # row-major unravel, the last index fastest (as wp.tid())
+            index = []
+            rest = f"_x@@_{u}"
+            for k in range(ndim - 1, 0, -1):
+                self.emit(depth + 1, f"_i@@_{u}_{k} = {rest} % {dims[k]}")
+                self.emit(depth + 1, f"_r@@_{u}_{k} = {rest} // {dims[k]}")
+                index.insert(0, f"_i@@_{u}_{k}")
+                rest = f"_r@@_{u}_{k}"
+            index.insert(0, rest)
+        self.emit(depth + 1, f"{self.gen.kernel_alias(kernel)}({', '.join(index + args)})")
+        self.barrier(depth)
+
+    def _flat(self, depth: int, array) -> str:
+        return self.array(depth, array.flatten() if array.ndim > 1 else array, array.dtype, 1)
+
+    def _zero_of(self, dtype) -> str:
+        alias = self.gen.type_alias(dtype)
+        return f"{alias}()" if getattr(dtype, "_wp_generic_type_str_", None) else f"{alias}(0)"
+
+    def op_zero(self, depth: int, op: _Zero) -> None:
+        self.emit(depth, "# zero_()")
+        a, u = self._flat(depth, op.array), self.fresh()
+        self.emit(depth, f"for _x@@_{u} in range(_lane, {self.i(op.array.size)}, _bd):")
+        self.emit(depth + 1, f"{a}[_x@@_{u}] = {self._zero_of(op.array.dtype)}")
+        self.barrier(depth)
+
+    def op_fill(self, depth: int, op: _Fill) -> None:
+        self.emit(depth, "# fill_()")
+        a, u = self._flat(depth, op.array), self.fresh()
+        self.emit(depth, f"_v@@_{u} = {self.scalar(op.value, op.array.dtype)}")
+        self.emit(depth, f"for _x@@_{u} in range(_lane, {self.i(op.array.size)}, _bd):")
+        self.emit(depth + 1, f"{a}[_x@@_{u}] = _v@@_{u}")
+        self.barrier(depth)
+
+    def op_copy(self, depth: int, op: _Copy) -> None:
+        if op.dest.dtype is not op.src.dtype and op.dest.dtype != op.src.dtype:
+            raise UnsupportedStep("wp.copy between arrays of different types")
+        if op.dest_offset + op.count > op.dest.size or op.src_offset + op.count > op.src.size:
+            raise UnsupportedStep("wp.copy out of the arrays' bounds")
+        self.emit(depth, "# wp.copy")
+        d, s, u = self._flat(depth, op.dest), self._flat(depth, op.src), self.fresh()
+        do, so = self.i(op.dest_offset), self.i(op.src_offset)
+        self.emit(depth, f"for _x@@_{u} in range(_lane, {self.i(op.count)}, _bd):")
+        self.emit(depth + 1, f"{d}[{do} + _x@@_{u}] = {s}[{so} + _x@@_{u}]")
+        self.barrier(depth)
+
+    def _flag(self, depth: int, condition) -> tuple[str, str]:
+        if condition.dtype is not wp.int32 or condition.size < 1:
+            raise UnsupportedStep("a conditional whose flag is not an int32 array")
+        a, u = self._flat(depth, condition), self.fresh()
+        return a, f"_c@@_{u}"
+
+    def op_if(self, depth: int, op: _If) -> None:
+        self.emit(depth, "# wp.capture_if")
+        a, c = self._flag(depth, op.condition)
+        self.emit(depth, f"{c} = {a}[0]")
+        self.barrier(depth)  # every lane has read the flag before any lane may change it
+        self.emit(depth, f"if {c} != 0:")
+        self.emit(depth + 1, "pass")
+        self.ops(depth + 1, op.on_true)
+        if op.on_false:
+            self.emit(depth, "else:")
+            self.emit(depth + 1, "pass")
+            self.ops(depth + 1, op.on_false)
+
+    def op_while(self, depth: int, op: _While) -> None:
+        self.emit(depth, "# wp.capture_while")
+        a, c = self._flag(depth, op.condition)
+        self.emit(depth, f"{c} = {a}[0]")
+        self.barrier(depth)
+        self.emit(depth, f"while {c} != 0:")
+        self.ops(depth + 1, op.body)
+        self.emit(depth + 1, f"{c} = {a}[0]")
+        self.barrier(depth + 1)
+
+
+def _kernels(ops: list, out: dict) -> dict:
+    for op in ops:
+        if isinstance(op, _Launch):
+            out.setdefault(op.kernel, None)
+        elif isinstance(op, _If):
+            _kernels(op.on_true, out)
+            _kernels(op.on_false, out)
+        elif isinstance(op, _While):
+            _kernels(op.body, out)
+    return out
+
+
+class PersistentSteps:
+    """One period of a simulation's steps as one generated kernel, run by one block.
+
+    ``launch_steps(count, first)`` launches steps ``first .. first + count - 1`` (the period's
+    pattern of launches repeats every ``period`` steps).  :meth:`launch` runs any number of steps
+    from any phase in one kernel launch.
+    """
+
+    def __init__(self, launch_steps, period: int, device, block_dim: int) -> None:
+        self.device = wp.get_device(device)
+        self.period = int(period)
+        self.block_dim = int(block_dim)
+        steps = record(launch_steps, self.period)
+        gen = _Generator(_twin_modules(list(_kernels([op for s in steps for op in s], {}))))
+        variants: dict[str, int] = {}
+        header: list[int] = []
+        bodies: list[str] = []
+        for ops in steps:
+            w = _StepWriter(gen)
+            w.ops(3, ops)
+            code = "\n".join(w.lines)
+            if code not in variants:  # local names get the variant's number: one flat scope in Warp
+                variants[code] = len(variants)
+                bodies.append(f"        if _v == {variants[code]}:\n" + code.replace("@@", str(variants[code])))
+            header += [variants[code], len(gen.P), len(gen.I) + 4 * self.period, len(gen.F)]
+            gen.P += w.P
+            gen.I += w.I
+            gen.F += w.F
+        structs = "".join(f", _st{k}: {t}" for k, t in enumerate(gen.struct_types))
+        text = (
+            "# Generated by warpdem.persistent: a period of steps as one kernel for one thread block.\n"
+            "# Do not edit; it is written from the recorded launches of Simulation._launch_steps.\n"
+            "import warp as wp\n"
+            "from warpdem.kernels.block import block_sync\n"
+            'wp.set_module_options({"enable_backward": False})\n'
+            + "".join(line + "\n" for line in gen.imports)
+            + "".join(f"{alias} = {expr}\n" for expr, alias in gen.types.items() if ":" not in expr)
+            + "\n\n@wp.kernel\n"
+            "def persistent_steps(_P: wp.array(dtype=wp.uint64), _I: wp.array(dtype=wp.int32), "
+            f"_F: wp.array(dtype=wp.float64){structs}, _first: int, _count: int, _period: int):\n"
+            "    _block, _lane = wp.tid()\n"
+            "    _bd = wp.block_dim()\n"
+            "    for _r in range(_count):\n"
+            "        _s = (_first + _r) % _period\n"
+            "        _v = _I[4 * _s]\n"
+            "        _bp = _I[4 * _s + 1]\n"
+            "        _bi = _I[4 * _s + 2]\n"
+            "        _bf = _I[4 * _s + 3]\n" + "\n".join(bodies) + "\n"
+        )
+        self.source_variants = len(variants)
+        self.module = _import("_warpdem_persistent", text)
+        self.kernel = self.module.persistent_steps
+        dev = self.device
+        self.P = wp.array(np.array(gen.P or [0], np.uint64), dtype=wp.uint64, device=dev)
+        self.I = wp.array(np.array(header + gen.I, np.int32), dtype=wp.int32, device=dev)
+        self.F = wp.array(np.array(gen.F or [0.0], np.float64), dtype=wp.float64, device=dev)
+        self.structs = gen.structs
+        self._keep = gen.keep
+
+    def launch(self, first: int, count: int) -> None:
+        """Run ``count`` steps, the first of which is step ``first`` of the period's pattern."""
+        wp.launch_tiled(
+            self.kernel,
+            dim=[1],
+            inputs=[self.P, self.I, self.F, *self.structs, int(first) % self.period, int(count), self.period],
+            block_dim=self.block_dim,
+            device=self.device,
+        )

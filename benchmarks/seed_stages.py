@@ -8,6 +8,7 @@ after each stage, and the whole step is timed first, from the settled packing.
     python benchmarks/seed_stages.py --device cpu
     python benchmarks/seed_stages.py --device cuda:0
     python benchmarks/seed_stages.py --device cpu --case 3d
+    python benchmarks/seed_stages.py --device cuda:0 --step-kernel persistent
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from warpdem.kernels.fluid_advection import predict
 from warpdem.kernels.hsmac import hsmac_solve
 from warpdem.kernels.integrate import integrate, tick
 from warpdem.kernels.neighbors import update_neighbors
+from warpdem.persistent import PersistentSteps
 from warpdem.scene import select_precision
 from warpdem.scenes import seed_shaking, seed_shaking_3d
 
@@ -36,6 +38,13 @@ def main() -> None:
     ap.add_argument("--precision", default=None, choices=precision.CHOICES, help="build of the kernels (float32)")
     ap.add_argument("--case", choices=("slab", "3d"), default="slab")
     ap.add_argument("--repeat", type=int, default=500, help="launches of a stage per captured graph")
+    ap.add_argument(
+        "--step-kernel",
+        choices=("graph", "persistent"),
+        default="graph",
+        help="time each stage as a captured graph of its launches, or inside the persistent kernel",
+    )
+    ap.add_argument("--block-dim", type=int, default=256, help="block of the persistent kernel")
     args = ap.parse_args()
     select_precision(args.precision, command_line=True)
     wp.init()
@@ -48,18 +57,33 @@ def main() -> None:
     m, s, c, f = sim.model, sim.state_data, sim.coupling, sim.fluid
     snapshot = sim._snapshot()
     name = wp.get_device(dev).name
-    print(f"device: {dev} ({name}); {m.particle_count} particles, grid {tuple(c.grid.shape)}; {precision.PRECISION}")
+    print(
+        f"device: {dev} ({name}); {m.particle_count} particles, grid {tuple(c.grid.shape)}; {precision.PRECISION}; "
+        f"stages as {args.step_kernel}" + (f" (block {args.block_dim})" if args.step_kernel == "persistent" else "")
+    )
 
     def timeit(name: str, launch) -> None:
-        with wp.ScopedCapture(device=dev) as capture:
-            for k in range(args.repeat):
-                launch(k)
-        wp.capture_launch(capture.graph)
+        if args.step_kernel == "persistent":  # the stage's launches, replayed by one block
+            plan = PersistentSteps(
+                lambda count, first: [launch(first + j) for j in range(count)], 2, dev, args.block_dim
+            )
+
+            def replay():
+                plan.launch(0, args.repeat)
+        else:
+            with wp.ScopedCapture(device=dev) as capture:
+                for k in range(args.repeat):
+                    launch(k)
+
+            def replay():
+                wp.capture_launch(capture.graph)
+
+        replay()
         wp.synchronize_device(dev)
         best = float("inf")
         for _ in range(3):
             t0 = time.perf_counter()
-            wp.capture_launch(capture.graph)
+            replay()
             wp.synchronize_device(dev)
             best = min(best, (time.perf_counter() - t0) / args.repeat)
         sim._restore(snapshot)

@@ -573,10 +573,18 @@ class PersistentSteps:
 
     def launch(self, first: int, count: int) -> None:
         """Run ``count`` steps, the first of which is step ``first`` of the period's pattern."""
-        wp.launch_tiled(
-            self.kernel,
-            dim=[1],
-            inputs=[self.P, self.I, self.F, *self.structs, int(first) % self.period, int(count), self.period],
-            block_dim=self.block_dim,
-            device=self.device,
-        )
+        try:
+            wp.launch_tiled(
+                self.kernel,
+                dim=[1],
+                inputs=[self.P, self.I, self.F, *self.structs, int(first) % self.period, int(count), self.period],
+                block_dim=self.block_dim,
+                device=self.device,
+            )
+        except RuntimeError as exc:
+            if "too many resources" not in str(exc):
+                raise
+            raise SimulationError(
+                f"block_dim = {self.block_dim}: the persistent step kernel needs more registers than a block of "
+                f"that size has on {self.device} (take 512 or less, or step_kernel='graph')"
+            ) from None

@@ -21,10 +21,6 @@ from .timestep import TimeStepReport, report_time_step, time_step_report
 
 log = logging.getLogger("warpdem")
 
-#: "auto" runs scenes up to this size with the persistent step kernel on CUDA (step_kernel)
-PERSISTENT_MAX_PARTICLES = 4096
-PERSISTENT_MAX_CELLS = 4096
-
 
 @dataclass(frozen=True)
 class Sinusoid:
@@ -93,9 +89,9 @@ class Simulation:
     step_kernel        how a stretch of ``graph_steps`` steps is launched: "graph" (a captured graph of
                        the stages' launches), "persistent" (one generated kernel in which one thread
                        block runs the same stages with a barrier between them, for tiny scenes:
-                       warpdem/persistent.py) or "auto" (default: "persistent" on CUDA for scenes of
-                       at most PERSISTENT_MAX_PARTICLES particles and PERSISTENT_MAX_CELLS fluid
-                       cells, else "graph")
+                       warpdem/persistent.py) or "auto" (default: "persistent" on CUDA when every
+                       particle and every fluid cell has a thread of its own, n <= block_dim and
+                       cells <= block_dim; else "graph", which is faster once threads loop)
     block_dim          threads of the persistent kernel's block (1..1024; the CPU uses one lane unless
                        wp.config.enable_cpu_blocks is set)
     """
@@ -200,14 +196,14 @@ class Simulation:
         kinds = ("auto", "graph", "persistent")
         if step_kernel not in kinds:
             raise ConfigError(f"step_kernel = {step_kernel!r} must be one of {kinds}")
-        if step_kernel == "auto":
-            cells = 0 if self.fluid is None else int(np.prod(self.fluid.grid.shape))
-            tiny = n <= PERSISTENT_MAX_PARTICLES and cells <= PERSISTENT_MAX_CELLS
-            step_kernel = "persistent" if wp.get_device(dev).is_cuda and tiny else "graph"
-        self.step_kernel = step_kernel
         self.block_dim = check_positive_int("block_dim", block_dim)
         if self.block_dim > 1024:
             raise ConfigError(f"block_dim = {block_dim} must be in 1..1024 (threads of one block)")
+        if step_kernel == "auto":
+            cells = 0 if self.fluid is None else int(np.prod(self.fluid.grid.shape))
+            tiny = n <= self.block_dim and cells <= self.block_dim
+            step_kernel = "persistent" if wp.get_device(dev).is_cuda and tiny else "graph"
+        self.step_kernel = step_kernel
 
         self._steps = 0
         self._last_snapshot = None

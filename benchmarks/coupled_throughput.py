@@ -21,8 +21,11 @@ and HSMAC cannot converge (every solve runs to max_iterations).  The box's side 
   exchange, 6 fluid predictor, 7 HSMAC, the fluid step's copies, 8 sampling the fluid at the
   particles, the clock.
 
+* MB/step and % of floor: the byte model of :func:`coupled_bytes_per_step`; with ``--bandwidth`` (the
+  device's measured copy bandwidth, GB/s) the floor time of a step over the measured time.
+
 Usage:
-    python benchmarks/coupled_throughput.py --device cuda:0 --particles 1000000 --grid 128
+    python benchmarks/coupled_throughput.py --device cuda:0 --particles 1000000 --grid 128 --bandwidth 3010
     python benchmarks/coupled_throughput.py --device cpu --particles 20000 --grid 16
 """
 
@@ -46,6 +49,43 @@ from warpdem.scene import select_precision
 
 DIAMETER = 1.0e-3
 DT = 1.0e-5
+
+#: per fluid cell and fluid step, besides the predictor and the sweeps: solid volume (8, float64),
+#: porosity, its previous value and Delta eps (4 + 4 + 8), gate and contact-force sums (4 + 2 x 8),
+#: cell source (4), three face porosities and their previous values written (24): 72 B (float32 build)
+COUPLING_BYTES_PER_CELL = 72
+
+
+def coupled_bytes_per_step(sim: wd.Simulation, sweeps: float) -> float:
+    """Ideal DRAM bytes of one DEM step of a coupled run, a lower bound (every array element read or
+    written once, partners' data as cache hits; Williams, Waterman & Patterson, "Roofline", CACM 2009):
+
+    * per particle and DEM step: the DEM step (``dem_throughput.bytes_per_particle_step``) plus the
+      fluid forces' reads (fluid velocity, acceleration, pressure force: 9 reals; porosity: 1) and the
+      exchange impulse written (3 reals);
+    * per particle and fluid step: the solid volume (x, radius: 4 reals), the scatter (x, impulse:
+      6 reals) and the sample (x: 3 reals read; 10 reals written);
+    * per cell and fluid step: the predictor and each HSMAC sweep (``fluid_throughput.BYTES_PER_CELL``)
+      and the coupling fields (``COUPLING_BYTES_PER_CELL``);
+
+    with the fluid terms spread over the ``fluid_substeps`` DEM steps of a fluid interval.
+    """
+    from dem_throughput import bytes_per_particle_step
+    from fluid_throughput import BYTES_PER_CELL
+
+    f = np.dtype(precision.np_real).itemsize
+    n = sim.model.particle_count
+    neighbors = float(sim.neighbors.count.numpy().mean()) if n else 0.0
+    contacts = float(sim.contact_count().mean()) if n else 0.0
+    if sim.fluid is None:
+        return n * bytes_per_particle_step(neighbors, contacts, f)
+    per_step = n * (bytes_per_particle_step(neighbors, contacts, f) + 13 * f)
+    cells = int(np.prod(sim.fluid.grid.shape))
+    scale = f / 4  # the per-cell figures are for the float32 build
+    fluid = n * 23 * f + cells * scale * (
+        BYTES_PER_CELL["predictor"] + COUPLING_BYTES_PER_CELL + BYTES_PER_CELL["red_black"] * sweeps
+    )
+    return per_step + fluid / sim.fluid_substeps
 
 
 def bed(count: int, grid_cells: int, device: str, coupled: bool, fluid_substeps: int = 1) -> wd.Simulation:
@@ -103,9 +143,12 @@ def throughput(sim: wd.Simulation, warmup: int, steps: int) -> dict:
         "particle_steps_per_s": sim.model.particle_count * steps / wall,
         "mean_contacts": float(sim.contact_count().mean()),
     }
+    sweeps = 0.0
     if sim.fluid is not None:
         st = sim.fluid.stats()
-        row.update({"hsmac_mean_sweeps": st["mean_iterations"], "hsmac_not_converged": st["not_converged"]})
+        sweeps = st["mean_iterations"]
+        row.update({"hsmac_mean_sweeps": sweeps, "hsmac_not_converged": st["not_converged"]})
+    row["bytes_per_step"] = coupled_bytes_per_step(sim, sweeps)
     return row
 
 
@@ -199,6 +242,7 @@ def main(argv=None) -> None:
     ap.add_argument("--fluid-substeps", type=int, nargs="+", default=[1, 10], help="fluid intervals N to measure")
     ap.add_argument("--steps", type=int, default=None, help="measured steps (default: cuda 500, cpu 40)")
     ap.add_argument("--warmup", type=int, default=None, help="steps before measuring (default: cuda 200, cpu 20)")
+    ap.add_argument("--bandwidth", type=float, default=0.0, help="device copy bandwidth [GB/s] for the floor")
     ap.add_argument("--json", default=None, help="also write the results to this file")
     args = ap.parse_args(argv)
     select_precision(args.precision, command_line=True)
@@ -229,14 +273,19 @@ def main(argv=None) -> None:
     print()
     print(
         f"{'run':<26} {'particle-steps/s':>17} {'vs DEM only':>12} {'contacts':>9} {'HSMAC sweeps':>13} "
-        f"{'unconverged':>12}"
+        f"{'unconverged':>12} {'MB/step':>8} {'% of floor':>10}"
     )
     for key, r in rows.items():
         sweeps = f"{r['hsmac_mean_sweeps']:.1f}" if "hsmac_mean_sweeps" in r else "-"
         failed = str(r["hsmac_not_converged"]) if "hsmac_not_converged" in r else "-"
+        floor = "-"
+        if args.bandwidth > 0:  # floor time per step / measured time per step
+            measured = count / r["particle_steps_per_s"]
+            r["fraction_of_floor"] = r["bytes_per_step"] / (args.bandwidth * 1e9) / measured
+            floor = f"{100 * r['fraction_of_floor']:.1f}"
         print(
             f"{key:<26} {r['particle_steps_per_s']:>17.3e} {r['particle_steps_per_s'] / base:>12.3f} "
-            f"{r['mean_contacts']:>9.2f} {sweeps:>13} {failed:>12}"
+            f"{r['mean_contacts']:>9.2f} {sweeps:>13} {failed:>12} {r['bytes_per_step'] / 1e6:>8.2f} {floor:>10}"
         )
     for n, (table, wall) in shares.items():
         print()

@@ -2,7 +2,9 @@
 
 The case is bound by launch overhead, not arithmetic: this script times the shaking steps alone
 (graphs captured and warm; no output frames) for a simulated ``--measure`` seconds, for each
-fluid sub-cycling N, and extrapolates to the full ``--duration``.  The settled packing comes
+fluid sub-cycling N, and extrapolates to the full ``--duration``.  With ``--bandwidth`` (GB/s) it also
+gives the byte model's floor (``coupled_throughput.coupled_bytes_per_step``): the step moves ~40 kB,
+so the floor is a few ns and the case is bound by latency, not by memory.  The settled packing comes
 from the cache of ``scenes/seed_shaking.py`` (made once, by deposition in water, when missing).
 
     python benchmarks/seed_case.py --device cpu
@@ -18,6 +20,7 @@ import time
 from pathlib import Path
 
 import warp as wp
+from coupled_throughput import coupled_bytes_per_step
 
 from warpdem import precision
 from warpdem.scene import select_precision
@@ -34,6 +37,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=1.0, help="simulated seconds to extrapolate to")
     ap.add_argument("--step-kernel", nargs="+", default=["auto"], choices=("auto", "graph", "persistent"))
     ap.add_argument("--block-dim", type=int, nargs="+", default=[256], help="persistent kernel's block sizes")
+    ap.add_argument("--bandwidth", type=float, default=0.0, help="device copy bandwidth [GB/s] for the floor")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     select_precision(args.precision, command_line=True)
@@ -41,7 +45,10 @@ def main() -> None:
     module = seed_shaking if args.case == "slab" else seed_shaking_3d
     rows = []
     print(f"device: {args.device} ({wp.get_device(args.device).name}), case {args.case}, {precision.PRECISION}")
-    print(f"{'N':>4} {'kernel':>10} {'block':>5} {'steps/s':>10} {'us/step':>9} {'1-s case [s]':>13} {'set-up':>7}")
+    print(
+        f"{'N':>4} {'kernel':>10} {'block':>5} {'steps/s':>10} {'us/step':>9} {'1-s case [s]':>13} {'set-up':>7}"
+        f" {'kB/step':>8} {'% of floor':>10}"
+    )
     variants = [
         (n, k, b) for n in args.substeps for k in args.step_kernel for b in (args.block_dim if k != "graph" else [256])
     ]
@@ -55,6 +62,7 @@ def main() -> None:
         wp.synchronize_device(args.device)
         setup = time.perf_counter() - t0
         steps = round(args.measure / p.dt)
+        sim.fluid.reset_stats()
         t0 = time.perf_counter()
         sim.step(steps)
         wp.synchronize_device(args.device)
@@ -63,7 +71,12 @@ def main() -> None:
         full = args.duration / p.dt / rate
         used = sim.step_kernel
         b = block if used == "persistent" else "-"
-        print(f"{n:>4} {used:>10} {b:>5} {rate:>10.0f} {1e6 / rate:>9.1f} {full:>13.1f} {setup:>7.1f}")
+        moved = coupled_bytes_per_step(sim, sim.fluid.stats()["mean_iterations"])
+        floor = f"{100 * moved / (args.bandwidth * 1e9) * rate:.3f}" if args.bandwidth > 0 else "-"
+        print(
+            f"{n:>4} {used:>10} {b:>5} {rate:>10.0f} {1e6 / rate:>9.1f} {full:>13.1f} {setup:>7.1f} "
+            f"{moved / 1e3:>8.1f} {floor:>10}"
+        )
         rows.append(
             {
                 "fluid_substeps": n,
@@ -73,6 +86,7 @@ def main() -> None:
                 "us_per_step": 1e6 / rate,
                 "case_wall_s": full,
                 "setup_s": setup,
+                "bytes_per_step": moved,
             }
         )
     if args.json:

@@ -298,6 +298,7 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
         "open_top": p.open_top,
         "shaking": p.shaking,
         "fluid_substeps": p.fluid_substeps,
+        "step_kernel": sim.step_kernel,  # what step_kernel = "auto" chose
         "packing": packing,
         "hsmac": fluid.stats(),
     }

@@ -22,6 +22,7 @@ def test_seed_shaking_smoke(tmp_path, monkeypatch, module):
     summary = module.run(p, out, "cpu", quiet=True)
     json.dumps(summary)  # serialisable
     assert summary["steps"] == 4000 and summary["particles"] == 12
+    assert summary["step_kernel"] == "graph"  # auto on the CPU
     assert summary["hsmac"]["not_converged"] == 0 and summary["hsmac"]["nonfinite"] == 0
     for name in (
         "history.csv",

@@ -154,3 +154,22 @@ def test_step_kernel_choices_are_checked():
         wd.Simulation(model, dt=1e-5, block_dim=2048)
     with pytest.raises(ConfigError, match="block_dim"):
         wd.Simulation(b.finalize(device="cpu"), dt=1e-5, block_dim=0)
+
+
+def test_auto_falls_back_to_graphs_when_the_step_cannot_be_replayed(monkeypatch):
+    import warpdem.persistent as persistent
+
+    def refuse(*args, **kwargs):
+        raise UnsupportedStep("a test refusal")
+
+    monkeypatch.setattr(persistent, "PersistentSteps", refuse)
+    b = wd.SceneBuilder()
+    b.add_particles([[0.0, 0.0, 0.1]], 0.01, material=wd.Material(young=1e7, poisson=0.3, density=2500.0))
+    chosen = wd.Simulation(b.finalize(device="cpu"), dt=1e-5, step_kernel="persistent")
+    with pytest.raises(UnsupportedStep, match="a test refusal"):
+        chosen.step(10)
+    auto = wd.Simulation(b.finalize(device="cpu"), dt=1e-5, step_kernel="persistent")
+    auto._step_kernel_auto = True  # as "auto" on CUDA would have chosen it
+    auto.step(10)
+    assert auto.step_kernel == "graph" and auto.step_count == 10
+    np.testing.assert_allclose(auto.state().v[0, 2], -9.81 * 10 * 1e-5, rtol=1e-5)  # free fall

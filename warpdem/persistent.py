@@ -36,6 +36,7 @@ import ast
 import hashlib
 import importlib.util
 import inspect
+import logging
 import sys
 import textwrap
 
@@ -44,6 +45,8 @@ import warp as wp
 
 from .errors import SimulationError
 from .precision import cache_root, write_generated
+
+log = logging.getLogger("warpdem")
 
 
 class UnsupportedStep(SimulationError):
@@ -562,6 +565,14 @@ class PersistentSteps:
             "        _bf = _I[4 * _s + 3]\n" + "\n".join(bodies) + "\n"
         )
         self.source_variants = len(variants)
+        log.info(
+            "persistent step kernel: %d operations in %d code variant(s) for a period of %d steps, block %d "
+            "(compiled on its first launch, then cached)",
+            sum(len(s) for s in steps),
+            len(variants),
+            self.period,
+            self.block_dim,
+        )
         self.module = _import("_warpdem_persistent", text)
         self.kernel = self.module.persistent_steps
         dev = self.device

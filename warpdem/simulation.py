@@ -203,6 +203,9 @@ class Simulation:
             cells = 0 if self.fluid is None else int(np.prod(self.fluid.grid.shape))
             tiny = n <= self.block_dim and cells <= self.block_dim
             step_kernel = "persistent" if wp.get_device(dev).is_cuda and tiny else "graph"
+            self._step_kernel_auto = True
+        else:
+            self._step_kernel_auto = False
         self.step_kernel = step_kernel
 
         self._steps = 0
@@ -290,9 +293,16 @@ class Simulation:
             if self.step_kernel == "persistent":
                 plan = self._graphs.get("persistent")
                 if plan is None:
-                    from .persistent import PersistentSteps
+                    from .persistent import PersistentSteps, UnsupportedStep
 
-                    plan = PersistentSteps(self._launch_steps, self._period, self.device, self.block_dim)
+                    try:
+                        plan = PersistentSteps(self._launch_steps, self._period, self.device, self.block_dim)
+                    except UnsupportedStep as exc:
+                        if not self._step_kernel_auto:
+                            raise
+                        log.warning("persistent step kernel not possible (%s): using captured graphs", exc)
+                        self.step_kernel = "graph"
+                        continue
                     self._graphs["persistent"] = plan
                 plan.launch(phase, chunk)
                 self._steps += chunk

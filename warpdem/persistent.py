@@ -115,6 +115,8 @@ class _Recorder:
         def launch(kernel, dim, inputs=(), outputs=(), *args, **kwargs):
             if kwargs.get("adjoint"):
                 raise UnsupportedStep(f"adjoint launch of {kernel.key}")
+            if kwargs.get("block_dim") or kwargs.get("max_blocks"):
+                raise UnsupportedStep(f"launch of {kernel.key} with a block size of its own")
             dims = (int(dim),) if np.isscalar(dim) else tuple(int(d) for d in dim)
             rec._add(_Launch(kernel, dims, [*inputs, *outputs]))
 
@@ -152,7 +154,7 @@ class _Recorder:
 
 
 def record(launch_steps, count: int) -> list[list]:
-    """The operations of ``count`` steps, one list per step (``launch_steps(k, first)`` launches)."""
+    """The operations of steps 0 .. count - 1, one list per step (``launch_steps(count, first)`` launches)."""
     steps = []
     for k in range(count):
         with _Recorder() as rec:
@@ -325,7 +327,6 @@ class _StepWriter:
         self.I: list[int] = []
         self.F: list[float] = []
         self.lines: list[str] = []
-        self.struct_slots: list[int] = []
         self.uid = 0  # local names, numbered per step so that steps of one structure share their code
 
     def fresh(self) -> int:
@@ -375,7 +376,6 @@ class _StepWriter:
                 self.gen.structs.append(value)
                 self.gen.struct_types.append(self.gen.type_alias(t))
                 k = len(self.gen.structs) - 1
-            self.struct_slots.append(k)
             return f"_st{k}"
         alias = self.gen.type_alias(t)
         kind = getattr(t, "_wp_generic_type_str_", None)

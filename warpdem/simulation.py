@@ -304,7 +304,14 @@ class Simulation:
                         self.step_kernel = "graph"
                         continue
                     self._graphs["persistent"] = plan
-                plan.launch(phase, chunk)
+                try:
+                    plan.launch(phase, chunk)
+                except SimulationError as exc:  # refused before it ran (block too large for its registers)
+                    if not self._step_kernel_auto:
+                        raise
+                    log.warning("%s: using captured graphs", exc)
+                    self.step_kernel = "graph"
+                    continue
                 self._steps += chunk
                 count -= chunk
                 continue

@@ -25,6 +25,7 @@ from coupled_throughput import coupled_bytes_per_step
 from warpdem import precision
 from warpdem.scene import select_precision
 from warpdem.scenes import seed_shaking, seed_shaking_3d
+from warpdem.simulation import STEP_KERNELS
 
 
 def main() -> None:
@@ -35,7 +36,7 @@ def main() -> None:
     ap.add_argument("--substeps", type=int, nargs="+", default=[1, 10], help="fluid sub-cycling N values")
     ap.add_argument("--measure", type=float, default=0.02, help="simulated seconds timed per variant")
     ap.add_argument("--duration", type=float, default=1.0, help="simulated seconds to extrapolate to")
-    ap.add_argument("--step-kernel", nargs="+", default=["auto"], choices=("auto", "graph", "persistent"))
+    ap.add_argument("--step-kernel", nargs="+", default=["auto"], choices=STEP_KERNELS)
     ap.add_argument("--block-dim", type=int, nargs="+", default=[256], help="persistent kernel's block sizes")
     ap.add_argument("--bandwidth", type=float, default=0.0, help="device copy bandwidth [GB/s] for the floor")
     ap.add_argument("--json", default=None)

@@ -169,7 +169,7 @@ def test_auto_falls_back_to_graphs_when_the_step_cannot_be_replayed(monkeypatch)
     with pytest.raises(UnsupportedStep, match="a test refusal"):
         chosen.step(10)
     auto = wd.Simulation(b.finalize(device="cpu"), dt=1e-5, step_kernel="persistent")
-    auto._step_kernel_auto = True  # as "auto" on CUDA would have chosen it
+    auto._requested_step_kernel = "auto"  # as if "auto" had chosen it (on CUDA)
     auto.step(10)
     assert auto.step_kernel == "graph" and auto.step_count == 10
     np.testing.assert_allclose(auto.state().v[0, 2], -9.81 * 10 * 1e-5, rtol=1e-5)  # free fall

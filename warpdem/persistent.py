@@ -595,7 +595,7 @@ class PersistentSteps:
         except RuntimeError as exc:
             if "too many resources" not in str(exc):
                 raise
-            raise SimulationError(
+            raise UnsupportedStep(
                 f"block_dim = {self.block_dim}: the persistent step kernel needs more registers than a block of "
                 f"that size has on {self.device} (take 512 or less, or step_kernel='graph')"
             ) from None

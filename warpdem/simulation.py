@@ -21,6 +21,9 @@ from .timestep import TimeStepReport, report_time_step, time_step_report
 
 log = logging.getLogger("warpdem")
 
+#: Simulation(step_kernel=...): how a stretch of steps is launched
+STEP_KERNELS = ("auto", "graph", "persistent")
+
 
 @dataclass(frozen=True)
 class Sinusoid:
@@ -193,19 +196,16 @@ class Simulation:
                 )
         #: steps after which the pattern of launches repeats (contact-buffer parity, fluid interval)
         self._period = math.lcm(2, self.fluid_substeps)
-        kinds = ("auto", "graph", "persistent")
-        if step_kernel not in kinds:
-            raise ConfigError(f"step_kernel = {step_kernel!r} must be one of {kinds}")
+        if step_kernel not in STEP_KERNELS:
+            raise ConfigError(f"step_kernel = {step_kernel!r} must be one of {STEP_KERNELS}")
         self.block_dim = check_positive_int("block_dim", block_dim)
         if self.block_dim > 1024:
             raise ConfigError(f"block_dim = {block_dim} must be in 1..1024 (threads of one block)")
+        self._requested_step_kernel = step_kernel
         if step_kernel == "auto":
             cells = 0 if self.fluid is None else int(np.prod(self.fluid.grid.shape))
             tiny = n <= self.block_dim and cells <= self.block_dim
             step_kernel = "persistent" if wp.get_device(dev).is_cuda and tiny else "graph"
-            self._step_kernel_auto = True
-        else:
-            self._step_kernel_auto = False
         self.step_kernel = step_kernel
 
         self._steps = 0
@@ -291,25 +291,18 @@ class Simulation:
             chunk = min(count, self.graph_steps)
             phase = self._steps % self._period
             if self.step_kernel == "persistent":
-                plan = self._graphs.get("persistent")
-                if plan is None:
-                    from .persistent import PersistentSteps, UnsupportedStep
+                from .persistent import PersistentSteps, UnsupportedStep
 
-                    try:
-                        plan = PersistentSteps(self._launch_steps, self._period, self.device, self.block_dim)
-                    except UnsupportedStep as exc:
-                        if not self._step_kernel_auto:
-                            raise
-                        log.warning("persistent step kernel not possible (%s): using captured graphs", exc)
-                        self.step_kernel = "graph"
-                        continue
-                    self._graphs["persistent"] = plan
                 try:
-                    plan.launch(phase, chunk)
-                except SimulationError as exc:  # refused before it ran (block too large for its registers)
-                    if not self._step_kernel_auto:
+                    plan = self._graphs.get("persistent")
+                    if plan is None:
+                        plan = PersistentSteps(self._launch_steps, self._period, self.device, self.block_dim)
+                        self._graphs["persistent"] = plan
+                    plan.launch(phase, chunk)  # refused before it runs if the block is too large
+                except UnsupportedStep as exc:
+                    if self._requested_step_kernel != "auto":
                         raise
-                    log.warning("%s: using captured graphs", exc)
+                    log.warning("persistent step kernel not possible (%s): using captured graphs", exc)
                     self.step_kernel = "graph"
                     continue
                 self._steps += chunk

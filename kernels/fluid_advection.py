@@ -100,7 +100,7 @@ def upwind_flux(q: float, u_lo2: float, u_lo: float, u_hi: float, u_hi2: float, 
 def stencil_inside(grid: MacGrid, a: int, idx: wp.vec3i):
     """True when the whole predictor stencil of a-face ``idx`` is in range: 2 <= f <= n_a - 2 along a,
     2 <= i_b <= n_b - 3 across (the a-faces two away, the transverse faces and cells one away)."""
-    inside = True
+    inside = bool(True)
     for b in range(3):
         top = grid.shape[b] - 3
         if b == a:

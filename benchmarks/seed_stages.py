@@ -27,7 +27,7 @@ from warpdem.kernels.fluid_advection import predict
 from warpdem.kernels.hsmac import hsmac_solve
 from warpdem.kernels.integrate import integrate, tick
 from warpdem.kernels.neighbors import update_neighbors
-from warpdem.persistent import STAGES, PersistentSteps
+from warpdem.persistent import PersistentSteps
 from warpdem.scene import select_precision
 from warpdem.scenes import seed_shaking, seed_shaking_3d
 
@@ -45,7 +45,6 @@ def main() -> None:
         help="time each stage as a captured graph of its launches, or inside the persistent kernel",
     )
     ap.add_argument("--block-dim", type=int, default=256, help="block of the persistent kernel")
-    ap.add_argument("--stage", default=None, choices=STAGES, help="persistent kernel's staging (default: its own)")
     args = ap.parse_args()
     select_precision(args.precision, command_line=True)
     wp.init()
@@ -60,14 +59,13 @@ def main() -> None:
     name = wp.get_device(dev).name
     print(
         f"device: {dev} ({name}); {m.particle_count} particles, grid {tuple(c.grid.shape)}; {precision.PRECISION}; "
-        f"stages as {args.step_kernel}"
-        + (f" (block {args.block_dim}, stage {args.stage})" if args.step_kernel == "persistent" else "")
+        f"stages as {args.step_kernel}" + (f" (block {args.block_dim})" if args.step_kernel == "persistent" else "")
     )
 
     def timeit(name: str, launch) -> None:
         if args.step_kernel == "persistent":  # the stage's launches, replayed by one block
             plan = PersistentSteps(
-                lambda count, first: [launch(first + j) for j in range(count)], 2, dev, args.block_dim, args.stage
+                lambda count, first: [launch(first + j) for j in range(count)], 2, dev, args.block_dim
             )
 
             def replay():

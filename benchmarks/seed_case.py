@@ -22,7 +22,7 @@ from pathlib import Path
 import warp as wp
 from coupled_throughput import coupled_bytes_per_step
 
-from warpdem import persistent, precision
+from warpdem import precision
 from warpdem.scene import select_precision
 from warpdem.scenes import seed_shaking, seed_shaking_3d
 from warpdem.simulation import STEP_KERNELS
@@ -38,10 +38,6 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=1.0, help="simulated seconds to extrapolate to")
     ap.add_argument("--step-kernel", nargs="+", default=["auto"], choices=STEP_KERNELS)
     ap.add_argument("--block-dim", type=int, nargs="+", default=[256], help="persistent kernel's block sizes")
-    ap.add_argument("--stage", nargs="+", default=["auto"], choices=persistent.STAGES, help="persistent: staging")
-    ap.add_argument(
-        "--max-unroll", type=int, nargs="+", default=[16], help="persistent: Warp's max_unroll in its kernel"
-    )
     ap.add_argument("--bandwidth", type=float, default=0.0, help="device copy bandwidth [GB/s] for the floor")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
@@ -51,19 +47,13 @@ def main() -> None:
     rows = []
     print(f"device: {args.device} ({wp.get_device(args.device).name}), case {args.case}, {precision.PRECISION}")
     print(
-        f"{'N':>4} {'kernel':>10} {'block':>5} {'stage':>7} {'unroll':>6} {'steps/s':>10} {'us/step':>9} {'1-s case [s]':>13} {'set-up':>7}"
+        f"{'N':>4} {'kernel':>10} {'block':>5} {'steps/s':>10} {'us/step':>9} {'1-s case [s]':>13} {'set-up':>7}"
         f" {'kB/step':>8} {'% of floor':>10}"
     )
     variants = [
-        (n, k, b, s, u)
-        for n in args.substeps
-        for k in args.step_kernel
-        for b in (args.block_dim if k != "graph" else [256])
-        for s in (args.stage if k != "graph" else ["off"])
-        for u in (args.max_unroll if k != "graph" else [16])
+        (n, k, b) for n in args.substeps for k in args.step_kernel for b in (args.block_dim if k != "graph" else [256])
     ]
-    for n, kind, block, stage, unroll in variants:
-        persistent.STAGE, persistent.MAX_UNROLL = stage, unroll
+    for n, kind, block in variants:
         p = module.Params(fluid_substeps=n, step_kernel=kind, block_dim=block)
         with tempfile.TemporaryDirectory() as tmp:
             data, _ = seed_shaking.settled_packing(p, Path(tmp), args.device, quiet=True)
@@ -82,12 +72,10 @@ def main() -> None:
         full = args.duration / p.dt / rate
         used = sim.step_kernel
         b = block if used == "persistent" else "-"
-        staged = sim._graphs["persistent"].stage if used == "persistent" else "-"
-        unrolled = unroll if used == "persistent" else "-"
         moved = coupled_bytes_per_step(sim, sim.fluid.stats()["mean_iterations"])
         floor = f"{100 * moved / (args.bandwidth * 1e9) * rate:.3f}" if args.bandwidth > 0 else "-"
         print(
-            f"{n:>4} {used:>10} {b:>5} {staged:>7} {unrolled:>6} {rate:>10.0f} {1e6 / rate:>9.1f} {full:>13.1f} {setup:>7.1f} "
+            f"{n:>4} {used:>10} {b:>5} {rate:>10.0f} {1e6 / rate:>9.1f} {full:>13.1f} {setup:>7.1f} "
             f"{moved / 1e3:>8.1f} {floor:>10}"
         )
         rows.append(
@@ -95,8 +83,6 @@ def main() -> None:
                 "fluid_substeps": n,
                 "step_kernel": used,
                 "block_dim": block,
-                "stage": staged,
-                "max_unroll": unrolled,
                 "steps_per_s": rate,
                 "us_per_step": 1e6 / rate,
                 "case_wall_s": full,

@@ -11,8 +11,7 @@ import warp as wp
 
 import warpdem as wd
 from warpdem.errors import ConfigError
-import warpdem.persistent as persistent_module
-from warpdem.persistent import PersistentSteps, StageLayout, UnsupportedStep, _twin
+from warpdem.persistent import PersistentSteps, UnsupportedStep, _twin
 from warpdem.scenes import seed_shaking
 
 
@@ -134,46 +133,14 @@ def test_persistent_kernel_matches_the_captured_graph_bit_for_bit(tmp_path, monk
     _assert_same_state(graph, persistent)
 
 
-def test_persistent_kernel_with_a_block_of_lanes_and_staged_arrays(tmp_path, monkeypatch):
+def test_persistent_kernel_with_a_block_of_lanes(tmp_path, monkeypatch):
     """256 lanes (CPU fibers, run in lane order): every launch of the slab fits the block, so lane i
-    does index i and the result is again the graph's, bit for bit; a missing barrier would show.
-    The arrays are staged as on CUDA (copied in at the start of each launch, every pointer of the
-    tables remapped, copied back at the end), through a global buffer: a wrong offset, a missed
-    array or a missed copy-back would show too.  Two launches, so the second starts from the first's
-    copied-back state."""
+    does index i and the result is again the graph's, bit for bit; a missing barrier would show."""
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
-    monkeypatch.setattr(persistent_module, "STAGE", "scratch")
     graph, persistent = _seed_sims(tmp_path, monkeypatch, fluid_substeps=1, block_dim=256)
     for sim in (graph, persistent):
-        sim.step(30)
-        sim.step(30)
-    plan = persistent._graphs["persistent"]
-    assert plan.stage == "scratch" and (plan.layout.remap >= 0).all()
+        sim.step(60)
     _assert_same_state(graph, persistent)
-
-
-def test_stage_layout_merges_views_and_leaves_struct_arrays_in_place():
-    # P entries: 0 -> array A (64 B at 4096), 1 -> a view 16 B into A, 2 -> B (12 B at 8192, held by a
-    # struct too), 3 -> C (6 B at 9000: not whole words), 4 -> D (8 B at 12288)
-    arrays = [(0, 4096, 64), (1, 4112, 32), (2, 8192, 12), (3, 9000, 6), (4, 12288, 8)]
-    layout = StageLayout(arrays, keep_out=[(8192, 8204)], n_p=6, n_i=3, n_f=1)
-    assert layout.offset_i == 48 and layout.offset_f == 64  # 6 pointers, then 3 int32 (16-byte aligned)
-    assert layout.regions == [(4096, 80, 16), (12288, 144, 2)]  # A with its view; D; B and C stay
-    assert layout.skipped == 2
-    np.testing.assert_array_equal(layout.remap, [80, 96, -1, -1, 144, -1])
-    assert layout.nbytes == 160
-
-
-def test_shared_staging_needs_cuda():
-    a = wp.zeros(4, dtype=int)
-
-    def launch_steps(count, first):
-        wp.launch(_write_index, dim=4, inputs=[a, 0])
-
-    with pytest.raises(UnsupportedStep, match="CUDA"):
-        PersistentSteps(launch_steps, 1, "cpu", 1, stage="shared")
-    with pytest.raises(ValueError, match="stage"):
-        PersistentSteps(launch_steps, 1, "cpu", 1, stage="L1")
 
 
 def test_step_kernel_choices_are_checked():

@@ -327,7 +327,6 @@ class _StepWriter:
         self.I: list[int] = []
         self.F: list[float] = []
         self.lines: list[str] = []
-        self.arrays: list[tuple[int, int, int]] = []  # (P entry, pointer, bytes) of every array argument
         self.uid = 0  # local names, numbered per step so that steps of one structure share their code
 
     def fresh(self) -> int:
@@ -367,11 +366,7 @@ class _StepWriter:
             self.gen.keep.append(value)
         u = self.fresh()
         dims = ", ".join(self.i(s) for s in shape)
-        pointer = self.p(ptr)
-        if ptr:
-            nbytes = int(np.prod(shape)) * wp._src.types.type_size_in_bytes(dtype)
-            self.arrays.append((len(self.P) - 1, int(ptr), nbytes))
-        self.emit(depth, f"_a@@_{u} = wp.array(ptr={pointer}, shape=({dims},), dtype={self.gen.type_alias(dtype)})")
+        self.emit(depth, f"_a@@_{u} = wp.array(ptr={self.p(ptr)}, shape=({dims},), dtype={self.gen.type_alias(dtype)})")
         return f"_a@@_{u}"
 
     def scalar(self, value, t) -> str:
@@ -520,102 +515,23 @@ def _kernels(ops: list, out: dict) -> dict:
     return out
 
 
-def _struct_intervals(structs) -> list[tuple[int, int]]:
-    """Byte ranges of the arrays held by struct arguments (they stay where they are: not staged)."""
-    out = []
-    for s in structs:
-        for name in s._cls.vars:
-            value = getattr(s, name, None)
-            if isinstance(value, wp.array) and value.ptr:
-                out.append((int(value.ptr), int(value.ptr) + value.size * wp._src.types.type_size_in_bytes(value.dtype)))
-    return out
-
-
-class StageLayout:
-    """Where the step's arrays and tables sit in the block's staging buffer.
-
-    The arrays' byte ranges are merged into regions (a view and its base share one); a region is
-    staged when it is whole 4-byte words and no struct argument holds an array inside it.  The
-    buffer holds the three tables first (P, with each array pointer replaced by its staged address
-    by the kernel itself, then I and F), then the regions, each 16-byte aligned.
-    """
-
-    ALIGN = 16
-
-    def __init__(self, arrays, keep_out, n_p: int, n_i: int, n_f: int) -> None:
-        spans = sorted((ptr, ptr + nbytes) for _k, ptr, nbytes in arrays if nbytes > 0)
-        merged: list[list[int]] = []
-        for lo, hi in spans:
-            if merged and lo < merged[-1][1]:
-                merged[-1][1] = max(merged[-1][1], hi)
-            else:
-                merged.append([lo, hi])
-        a = self.ALIGN
-
-        def up(x):
-            return (x + a - 1) // a * a
-
-        self.offset_p = 0
-        self.offset_i = up(8 * n_p)
-        self.offset_f = up(self.offset_i + 4 * n_i)
-        cursor = up(self.offset_f + 8 * n_f)
-        self.regions: list[tuple[int, int, int]] = []  # (global pointer, staged offset, 4-byte words)
-        self.skipped = 0
-        for lo, hi in merged:
-            if lo % 4 or hi % 4 or any(klo < hi and lo < khi for klo, khi in keep_out):
-                self.skipped += 1
-                continue
-            offset = cursor + lo % a
-            self.regions.append((lo, offset, (hi - lo) // 4))
-            cursor = up(offset + hi - lo)
-        self.nbytes = cursor
-        self.remap = np.full(n_p, -1, np.int64)  # staged offset of each P entry's pointer, -1: unchanged
-        for k, ptr, _nbytes in arrays:
-            for lo, offset, words in self.regions:
-                if lo <= ptr < lo + 4 * words:
-                    self.remap[k] = offset + (ptr - lo)
-                    break
-
-
-STAGES = ("auto", "shared", "scratch", "off")
-# Default staging of PersistentSteps: "auto" = the block's shared memory on CUDA when the step's
-# arrays fit, else none; "scratch" = a global buffer (the CPU's test of the staging itself).
-# "off" until the shared path has been timed and checked on a GPU.
-STAGE = "off"
-# Warp's loop unrolling inside the generated kernel (None: the module default, 16).  Every stage's
-# code is inlined into one kernel, so unrolled constant loops make it larger; a benchmark knob.
-MAX_UNROLL = None
-_SHARED_MARGIN = 8192  # bytes of the opt-in shared memory left to Warp's own block storage
-
-
 class PersistentSteps:
     """One period of a simulation's steps as one generated kernel, run by one block.
 
     ``launch_steps(count, first)`` launches steps ``first .. first + count - 1`` (the period's
     pattern of launches repeats every ``period`` steps).  :meth:`launch` runs any number of steps
     from any phase in one kernel launch.
-
-    ``stage``: where the kernel keeps the step's arrays while it runs.  "shared": every array (and
-    the argument tables) is copied into the block's shared memory at the start of a launch and
-    back at its end, so that a stage reads what the previous one wrote at shared-memory latency
-    (~30 cycles) instead of an L2 round trip (~300); "scratch": the same through a buffer in
-    global memory (no faster; it runs the staging code on the CPU); "off": the arrays stay where
-    they are; "auto": "shared" on CUDA when they fit, else "off".  Default: :data:`STAGE`.
     """
 
-    def __init__(self, launch_steps, period: int, device, block_dim: int, stage: str | None = None) -> None:
+    def __init__(self, launch_steps, period: int, device, block_dim: int) -> None:
         self.device = wp.get_device(device)
         self.period = int(period)
         self.block_dim = int(block_dim)
-        stage = STAGE if stage is None else stage
-        if stage not in STAGES:
-            raise ValueError(f"stage = {stage!r}: choose one of {STAGES}")
         steps = record(launch_steps, self.period)
         gen = _Generator(_twin_modules(list(_kernels([op for s in steps for op in s], {}))))
         variants: dict[str, int] = {}
         header: list[int] = []
         bodies: list[str] = []
-        arrays: list[tuple[int, int, int]] = []
         for ops in steps:
             w = _StepWriter(gen)
             w.ops(3, ops)
@@ -624,25 +540,23 @@ class PersistentSteps:
                 variants[code] = len(variants)
                 bodies.append(f"        if _v == {variants[code]}:\n" + code.replace("@@", str(variants[code])))
             header += [variants[code], len(gen.P), len(gen.I) + 4 * self.period, len(gen.F)]
-            arrays += [(len(gen.P) + k, ptr, nbytes) for k, ptr, nbytes in w.arrays]
             gen.P += w.P
             gen.I += w.I
             gen.F += w.F
-        P, I, F = gen.P or [0], header + gen.I, gen.F or [0.0]
-        layout = StageLayout(arrays, _struct_intervals(gen.structs), len(P), len(I), len(F))
-        shared_max = self.device.max_shared_memory_per_block - _SHARED_MARGIN if self.device.is_cuda else 0
-        if stage == "auto":
-            stage = "shared" if self.device.is_cuda and layout.nbytes <= shared_max else "off"
-        if stage == "shared":
-            if not self.device.is_cuda:
-                raise UnsupportedStep("stage = 'shared' needs a CUDA device ('scratch' stages on the CPU)")
-            if layout.nbytes > shared_max:
-                raise UnsupportedStep(
-                    f"the step's arrays need {layout.nbytes} bytes of shared memory; {self.device} has {shared_max}"
-                )
-        self.stage, self.layout = stage, layout
         structs = "".join(f", _st{k}: {t}" for k, t in enumerate(gen.struct_types))
-        loop = (
+        text = (
+            "# Generated by warpdem.persistent: a period of steps as one kernel for one thread block.\n"
+            "# Do not edit; it is written from the recorded launches of Simulation._launch_steps.\n"
+            "import warp as wp\n"
+            "from warpdem.kernels.block import block_sync\n"
+            'wp.set_module_options({"enable_backward": False})\n'
+            + "".join(line + "\n" for line in gen.imports)
+            + "".join(f"{alias} = {expr}\n" for expr, alias in gen.types.items() if ":" not in expr)
+            + "\n\n@wp.kernel\n"
+            "def persistent_steps(_P: wp.array(dtype=wp.uint64), _I: wp.array(dtype=wp.int32), "
+            f"_F: wp.array(dtype=wp.float64){structs}, _first: int, _count: int, _period: int):\n"
+            "    _block, _lane = wp.tid()\n"
+            "    _bd = wp.block_dim()\n"
             "    for _r in range(_count):\n"
             "        _s = (_first + _r) % _period\n"
             "        _v = _I[4 * _s]\n"
@@ -650,97 +564,23 @@ class PersistentSteps:
             "        _bi = _I[4 * _s + 2]\n"
             "        _bf = _I[4 * _s + 3]\n" + "\n".join(bodies) + "\n"
         )
-        if stage == "off":
-            signature = (
-                "_P: wp.array(dtype=wp.uint64), _I: wp.array(dtype=wp.int32), _F: wp.array(dtype=wp.float64)"
-                f"{structs}, _first: int, _count: int, _period: int"
-            )
-            prologue, epilogue = "", ""
-        else:
-            signature = (
-                "_Pg: wp.array(dtype=wp.uint64), _Ig: wp.array(dtype=wp.int32), _Fg: wp.array(dtype=wp.float64), "
-                "_R: wp.array(dtype=wp.int64), _RG: wp.array(dtype=wp.uint64), _scratch: wp.uint64, _nreg: int, "
-                f"_oI: int, _oF: int{structs}, _first: int, _count: int, _period: int"
-            )
-            # the shared tile only reserves the block's dynamic shared memory (Warp sizes it from the
-            # kernel's tiles); stage_base() is its start, where Warp's first tile goes
-            words = -(-layout.nbytes // 4096) * 1024  # whole 4 KiB: scenes of similar size share a compile
-            reserve = (
-                f'    _reserve = wp.tile_zeros(shape={words}, dtype=wp.int32, storage="shared")\n'
-                if stage == "shared"
-                else ""
-            )
-            prologue = (
-                reserve + "    _base = stage_base(_scratch)\n"
-                "    _P = wp.array(ptr=_base, shape=(_Pg.shape[0],), dtype=wp.uint64)\n"
-                "    _I = wp.array(ptr=_base + wp.uint64(_oI), shape=(_Ig.shape[0],), dtype=wp.int32)\n"
-                "    _F = wp.array(ptr=_base + wp.uint64(_oF), shape=(_Fg.shape[0],), dtype=wp.float64)\n"
-                "    for _k in range(_lane, _Pg.shape[0], _bd):\n"
-                "        _o = _R[_k]\n"
-                "        if _o >= wp.int64(0):\n"
-                "            _P[_k] = _base + wp.uint64(_o)\n"
-                "        else:\n"
-                "            _P[_k] = _Pg[_k]\n"
-                "    for _k in range(_lane, _Ig.shape[0], _bd):\n"
-                "        _I[_k] = _Ig[_k]\n"
-                "    for _k in range(_lane, _Fg.shape[0], _bd):\n"
-                "        _F[_k] = _Fg[_k]\n"
-                "    for _g in range(_nreg):\n"
-                "        copy_words(_RG[3 * _g], _base + _RG[3 * _g + 1], int(_RG[3 * _g + 2]), _lane, _bd)\n"
-                "    block_sync()\n"
-            )
-            epilogue = (
-                "    block_sync()\n"
-                "    for _g in range(_nreg):\n"
-                "        copy_words(_base + _RG[3 * _g + 1], _RG[3 * _g], int(_RG[3 * _g + 2]), _lane, _bd)\n"
-            )
-        options = {"enable_backward": False}
-        if MAX_UNROLL is not None:
-            options["max_unroll"] = int(MAX_UNROLL)
-        text = (
-            "# Generated by warpdem.persistent: a period of steps as one kernel for one thread block.\n"
-            "# Do not edit; it is written from the recorded launches of Simulation._launch_steps.\n"
-            "import warp as wp\n"
-            "from warpdem.kernels.block import block_sync, copy_words, stage_base\n"
-            f"wp.set_module_options({options!r})\n"
-            + "".join(line + "\n" for line in gen.imports)
-            + "".join(f"{alias} = {expr}\n" for expr, alias in gen.types.items() if ":" not in expr)
-            + "\n\n@wp.kernel\n"
-            f"def persistent_steps({signature}):\n"
-            "    _block, _lane = wp.tid()\n"
-            "    _bd = wp.block_dim()\n" + prologue + loop + epilogue
-        )
         self.source_variants = len(variants)
         log.info(
-            "persistent step kernel: %d operations in %d code variant(s) for a period of %d steps, block %d, "
-            "arrays staged: %s (%d bytes; compiled on its first launch, then cached)",
+            "persistent step kernel: %d operations in %d code variant(s) for a period of %d steps, block %d "
+            "(compiled on its first launch, then cached)",
             sum(len(s) for s in steps),
             len(variants),
             self.period,
             self.block_dim,
-            stage,
-            layout.nbytes,
         )
         self.module = _import("_warpdem_persistent", text)
         self.kernel = self.module.persistent_steps
         dev = self.device
-        self.P = wp.array(np.array(P, np.uint64), dtype=wp.uint64, device=dev)
-        self.I = wp.array(np.array(I, np.int32), dtype=wp.int32, device=dev)
-        self.F = wp.array(np.array(F, np.float64), dtype=wp.float64, device=dev)
+        self.P = wp.array(np.array(gen.P or [0], np.uint64), dtype=wp.uint64, device=dev)
+        self.I = wp.array(np.array(header + gen.I, np.int32), dtype=wp.int32, device=dev)
+        self.F = wp.array(np.array(gen.F or [0.0], np.float64), dtype=wp.float64, device=dev)
         self.structs = gen.structs
         self._keep = gen.keep
-        self._tables = [self.P, self.I, self.F]
-        if stage != "off":
-            regions = np.array(layout.regions or [(0, 0, 0)], np.uint64).ravel()
-            self._scratch = wp.zeros(max(layout.nbytes // 4, 1), dtype=wp.int32, device=dev) if stage == "scratch" else None
-            self._tables += [
-                wp.array(layout.remap, dtype=wp.int64, device=dev),
-                wp.array(regions, dtype=wp.uint64, device=dev),
-                int(self._scratch.ptr) if self._scratch is not None else 0,
-                len(layout.regions),
-                layout.offset_i,
-                layout.offset_f,
-            ]
 
     def launch(self, first: int, count: int) -> None:
         """Run ``count`` steps, the first of which is step ``first`` of the period's pattern."""
@@ -748,7 +588,7 @@ class PersistentSteps:
             wp.launch_tiled(
                 self.kernel,
                 dim=[1],
-                inputs=[*self._tables, *self.structs, int(first) % self.period, int(count), self.period],
+                inputs=[self.P, self.I, self.F, *self.structs, int(first) % self.period, int(count), self.period],
                 block_dim=self.block_dim,
                 device=self.device,
             )

@@ -37,9 +37,6 @@ from warpdem.usd import UsdWriter, write_particle_frame
 INSIDE_FRACTION = 0.05
 
 DESCRIPTION = "beyond the paper: a shaken saturated 3-D deposit (1e4 beads), r_u by depth and settlement"
-# The build `warpdem run` takes on CUDA unless --precision says otherwise: in float32 the GPU's
-# atomic sums make a packing at rest drift in p_ex (README, "Precision").
-CUDA_PRECISION = "float64"
 
 
 @dataclass(frozen=True)

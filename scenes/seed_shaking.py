@@ -48,9 +48,6 @@ from warpdem.simulation import STEP_KERNELS
 from warpdem.usd import UsdWriter
 
 DESCRIPTION = "the paper's case: 49 particles, 20 mm container, water, 200 gal at 5 Hz for 1 s (slab)"
-# The build `warpdem run` takes on CUDA unless --precision says otherwise: in float32 the GPU's
-# atomic sums make a packing at rest drift in p_ex (README, "Precision").
-CUDA_PRECISION = "float64"
 log = logging.getLogger("warpdem")
 
 

@@ -14,9 +14,6 @@ from warpdem.scenes import seed_shaking
 from warpdem.scenes.seed_shaking import plot, run  # noqa: F401 - the scene's entry points
 
 DESCRIPTION = "the paper's case in full 3-D: 343 particles in a 20 mm cube container, 5 x 5 x 5 cells"
-# The build `warpdem run` takes on CUDA unless --precision says otherwise: in float32 the GPU's
-# atomic sums make a packing at rest drift in p_ex (README, "Precision").
-CUDA_PRECISION = "float64"
 
 
 @dataclass(frozen=True)

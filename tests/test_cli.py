@@ -145,20 +145,3 @@ def test_resume_refuses_a_foreign_checkpoint(tmp_path):
     with pytest.raises(wd.ConfigError, match="1 particles"):
         sim2.load_checkpoint(tmp_path / "one.npz")
     assert Path(tmp_path / "one.npz").stat().st_size > 0
-
-
-def test_pore_pressure_scenes_take_the_float64_build_on_cuda(caplog):
-    """The float32 build's packing at rest drifts in p_ex on CUDA (README, Precision), so the
-    pore-pressure scenes ask for float64 there unless --precision says otherwise (with a warning)."""
-    from warpdem.cli import build_parser, run_precision
-
-    def choice(*argv):
-        return run_precision(build_parser().parse_args(["run", *argv]))
-
-    for scene in ("seed_shaking", "seed_shaking_3d", "liquefaction_column"):
-        assert choice(scene, "--device", "cuda:0") == "float64"
-        assert choice(scene, "--device", "cpu") is None  # this process's build
-    assert choice("lid_driven_cavity", "--device", "cuda") is None
-    with caplog.at_level("WARNING", logger="warpdem"):
-        assert choice("seed_shaking", "--device", "cuda", "--precision", "float32") == "float32"
-    assert "drift" in caplog.text

@@ -21,7 +21,6 @@ from pathlib import Path
 from .errors import ConfigError, SimulationError
 from .runner import Interrupted
 from .scene import add_common_arguments, load_toml, run_scene, select_precision
-from .scene import device_precision as scene_device_precision
 
 log = logging.getLogger("warpdem")
 
@@ -32,20 +31,14 @@ def scene_names() -> list[str]:
     return sorted(m.name for m in pkgutil.iter_modules(pkg.__path__) if not m.name.startswith("_"))
 
 
-_scripts: dict[Path, object] = {}  # scene scripts run once per process, however often they are looked up
-
-
 def load_scene(name: str):
     """A scene module by name (from warpdem.scenes) or by path to a scene script."""
     path = Path(name)
     if path.suffix == ".py" and path.exists():
-        key = path.resolve()
-        if key not in _scripts:
-            spec = importlib.util.spec_from_file_location(path.stem, path)
-            module = importlib.util.module_from_spec(spec)
-            spec.loader.exec_module(module)
-            _scripts[key] = module
-        return _scripts[key], path.stem
+        spec = importlib.util.spec_from_file_location(path.stem, path)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module, path.stem
     if name not in scene_names():
         import difflib
 
@@ -102,33 +95,7 @@ def run_precision(args) -> str | None:
     recorded = load_toml_value(cfg, "precision") if cfg and Path(cfg).exists() else None
     if args.resume and args.precision and recorded and args.precision != recorded:
         raise ConfigError(f"--precision {args.precision}: the checkpoint was written by the {recorded} build")
-    if args.precision or recorded:
-        requested = args.precision or recorded
-        if args.scene and not args.resume:
-            module, name = load_scene(args.scene)
-            wanted = scene_device_precision(module, args.device)
-            if wanted not in (None, requested):
-                log.warning(
-                    "scene %s on CUDA in the %s build: its packings at rest drift in p_ex there; "
-                    "the %s build does not (README, Precision)",
-                    name,
-                    requested,
-                    wanted,
-                )
-        return requested
-    return device_precision(args)
-
-
-def device_precision(args) -> str | None:
-    """The build the named scene takes on the run's device when none is requested
-    (:func:`warpdem.scene.device_precision`)."""
-    if not args.scene:
-        return None
-    module, name = load_scene(args.scene)
-    wanted = scene_device_precision(module, args.device)
-    if wanted is not None:
-        log.info("scene %s on CUDA: the %s build (the scene's CUDA_PRECISION; --precision overrides)", name, wanted)
-    return wanted
+    return args.precision or recorded
 
 
 def load_toml_value(path: str, key: str):

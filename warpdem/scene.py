@@ -181,19 +181,6 @@ def prepare_out(out: str | os.PathLike, force: bool) -> Path:
     return out
 
 
-def device_precision(module, device: str | None) -> str | None:
-    """The build a scene takes on ``device`` (None: :func:`default_device`) when none is requested:
-    its module's ``CUDA_PRECISION`` on CUDA (the pore-pressure scenes say "float64"), else None
-    (this process's build).  Why: on CUDA the float32 build's packing at rest drifts -- the order of
-    the GPU's atomic sums jitters the resting contacts and the gate turns the jitter into pressure
-    (329 Pa in 10^4 steps on the H200; the closed seed box reached 267 kPa in 1 s on the H100, where
-    the float64 build gave 10 kPa; README, "Precision")."""
-    wanted = getattr(module, "CUDA_PRECISION", None)
-    if wanted is None or not str(device or default_device()).startswith("cuda"):
-        return None
-    return wanted
-
-
 def default_device() -> str:
     import warp as wp
 
@@ -273,12 +260,12 @@ def scene_main(module, name: str, argv: list[str] | None = None) -> int:
     for f in dataclasses.fields(module.Params):
         ap.add_argument("--" + f.name.replace("_", "-"), dest="p_" + f.name, default=None, help=f.metadata.get("help"))
     args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="%(levelname)s %(message)s")
     try:
-        select_precision(args.precision or device_precision(module, args.device), command_line=argv is None)
+        select_precision(args.precision, command_line=argv is None)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="%(levelname)s %(message)s")
     flags = {k[2:]: v for k, v in vars(args).items() if k.startswith("p_") and v is not None}
     try:
         summary = run_scene(module, name, args, flags)

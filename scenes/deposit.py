@@ -27,12 +27,13 @@ from warpdem import precision
 from warpdem.errors import ConfigError, check_nonnegative, check_positive
 from warpdem.geometry import container_particles, loose_array
 from warpdem.runner import History, run_frames
-from warpdem.scene import atomic_save_npz, param, scene_main
+from warpdem.scene import atomic_save_npz, param, scene_main, source_digest
 from warpdem.usd import UsdWriter, write_particle_frame
 
 DESCRIPTION = "rain the seed case's 49 particles into its 20 mm container of fixed particles (slab; dry or in water)"
 log = logging.getLogger("warpdem")
-#: bumped whenever what a packing file holds, or the physics that makes it, changes (invalidates caches)
+#: bumped whenever what a packing file holds changes; a change of the code that makes it changes
+#: the key through ``source_digest`` by itself
 PACKING_FORMAT = 2
 
 
@@ -189,6 +190,7 @@ def packing_key(p: Params) -> dict:
     skip = {"frame_interval", "max_duration"}
     key = {k: v for k, v in dataclasses.asdict(p).items() if k not in skip}
     key["packing_format"] = PACKING_FORMAT
+    key["code"] = source_digest()  # a packing made by other code is not reused
     if precision.FLOAT64:  # the float64 build deposits its own packing (float32 keys stay as they were)
         key["precision"] = precision.PRECISION
     return key

@@ -68,3 +68,25 @@ def test_liquefaction_column_refuses_to_shake_a_deposit_not_at_rest(tmp_path):
     p = small_column(max_settle_time=0.01)
     with pytest.raises(wd.SimulationError, match="max_settle_time = 0.01 s.*settle_speed = 0.01 m/s"):
         liquefaction_column.run(p, tmp_path, "cpu", quiet=True)
+
+
+def test_a_cached_packing_is_keyed_on_the_code_that_made_it(tmp_path):
+    """The packing cache key carries a digest of the sources: a packing deposited by other code
+    (here: one changed byte in one file) is not reused.  Found the hard way: a packing cached by a
+    morning's code, reused in the evening, ended the 1-s seed case at 296 kPa where a fresh one
+    gave 4.9 kPa (benchmarks/RESULTS.md)."""
+    from warpdem.scene import source_digest
+    from warpdem.scenes import deposit
+
+    code = tmp_path / "pkg"
+    (code / "sub").mkdir(parents=True)
+    (code / "a.py").write_text("x = 1\n")
+    (code / "sub" / "b.py").write_text("y = 2\n")
+    first = source_digest([code])
+    assert source_digest([code]) == first  # deterministic
+    (code / "sub" / "b.py").write_text("y = 3\n")
+    assert source_digest([code]) != first
+    (code / "sub" / "b.py").write_text("y = 2\n")
+    (code / "c.txt").write_text("not code")
+    assert source_digest([code]) == first  # only the Python sources count
+    assert deposit.packing_key(deposit.Params())["code"] == source_digest()

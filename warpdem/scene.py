@@ -181,6 +181,24 @@ def prepare_out(out: str | os.PathLike, force: bool) -> Path:
     return out
 
 
+def source_digest(folders=None) -> str:
+    """SHA-256 (16 hex digits) of every ``*.py`` under ``folders`` (default: the warpdem package,
+    its kernels and its scenes -- the code a cached result was made with), by relative path and
+    content.  A cache keyed on it is invalidated by any change of the code, not only by the changes
+    someone remembered to declare."""
+    import hashlib
+    import importlib
+
+    if folders is None:
+        folders = [Path(importlib.import_module(m).__file__).parent for m in ("warpdem", "warpdem.kernels", "warpdem.scenes")]
+    h = hashlib.sha256()
+    for root in sorted({Path(f).resolve() for f in folders}):
+        for path in sorted(root.rglob("*.py")):
+            h.update(f"{root.name}/{path.relative_to(root).as_posix()}\0".encode())
+            h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
+
 def default_device() -> str:
     import warp as wp
 

@@ -190,7 +190,8 @@ def source_digest(folders=None) -> str:
     import importlib
 
     if folders is None:
-        folders = [Path(importlib.import_module(m).__file__).parent for m in ("warpdem", "warpdem.kernels", "warpdem.scenes")]
+        packages = ("warpdem", "warpdem.kernels", "warpdem.scenes")
+        folders = [Path(importlib.import_module(m).__file__).parent for m in packages]
     h = hashlib.sha256()
     for root in sorted({Path(f).resolve() for f in folders}):
         for path in sorted(root.rglob("*.py")):

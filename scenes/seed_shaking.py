@@ -44,7 +44,7 @@ from warpdem.precision import cache_root, np_real, real
 from warpdem.runner import History, run_frames
 from warpdem.scene import atomic_save_npz, param, scene_main
 from warpdem.scenes import deposit
-from warpdem.simulation import STEP_KERNELS
+from warpdem.simulation import check_step_kernel
 from warpdem.usd import UsdWriter
 
 DESCRIPTION = "the paper's case: 49 particles, 20 mm container, water, 200 gal at 5 Hz for 1 s (slab)"
@@ -77,10 +77,7 @@ class Params(deposit.Params):
             raise ConfigError(f"shaking = {self.shaking!r} must be 'frame' or 'kinematic'")
         if self.fluid_substeps < 1:
             raise ConfigError(f"fluid_substeps = {self.fluid_substeps} must be >= 1")
-        if self.step_kernel not in STEP_KERNELS:  # checked here too: before the deposition, not after
-            raise ConfigError(f"step_kernel = {self.step_kernel!r} must be one of {STEP_KERNELS}")
-        if not 1 <= self.block_dim <= 1024:
-            raise ConfigError(f"block_dim = {self.block_dim} must be in 1..1024")
+        check_step_kernel(self.step_kernel, self.block_dim)  # before the deposition, not after it
         for t in self.figure_times:
             if not 0.0 <= t <= self.duration:
                 raise ConfigError(f"figure_times entry {t} s must lie in [0, duration = {self.duration} s]")

@@ -25,6 +25,17 @@ log = logging.getLogger("warpdem")
 STEP_KERNELS = ("auto", "graph", "persistent")
 
 
+def check_step_kernel(step_kernel: str, block_dim: int) -> int:
+    """Checks ``step_kernel`` (one of :data:`STEP_KERNELS`) and ``block_dim`` (1..1024 threads of
+    one block); returns ``block_dim``.  Scenes call it before their deposition, not after."""
+    if step_kernel not in STEP_KERNELS:
+        raise ConfigError(f"step_kernel = {step_kernel!r} must be one of {STEP_KERNELS}")
+    block_dim = check_positive_int("block_dim", block_dim)
+    if block_dim > 1024:
+        raise ConfigError(f"block_dim = {block_dim} must be in 1..1024 (threads of one block)")
+    return block_dim
+
+
 @dataclass(frozen=True)
 class Sinusoid:
     """A frame (body) acceleration a(t) = offset + amplitude sin(2 pi frequency t + phase) direction.
@@ -196,11 +207,7 @@ class Simulation:
                 )
         #: steps after which the pattern of launches repeats (contact-buffer parity, fluid interval)
         self._period = math.lcm(2, self.fluid_substeps)
-        if step_kernel not in STEP_KERNELS:
-            raise ConfigError(f"step_kernel = {step_kernel!r} must be one of {STEP_KERNELS}")
-        self.block_dim = check_positive_int("block_dim", block_dim)
-        if self.block_dim > 1024:
-            raise ConfigError(f"block_dim = {block_dim} must be in 1..1024 (threads of one block)")
+        self.block_dim = check_step_kernel(step_kernel, block_dim)
         self._requested_step_kernel = step_kernel
         if step_kernel == "auto":
             cells = 0 if self.fluid is None else int(np.prod(self.fluid.grid.shape))
@@ -284,7 +291,8 @@ class Simulation:
             self._step(first + k)
 
     def _run(self, count: int) -> None:
-        """Run ``count`` steps, replaying captured graphs of ``graph_steps`` steps."""
+        """Run ``count`` steps in stretches of ``graph_steps``: a captured graph each, or a launch of the
+        persistent kernel."""
         if self.model.particle_count == 0 and self.fluid is None:
             raise SimulationError("the scene has neither particles nor a fluid grid")
         while count > 0:
@@ -305,16 +313,14 @@ class Simulation:
                     log.warning("persistent step kernel not possible (%s): using captured graphs", exc)
                     self.step_kernel = "graph"
                     continue
-                self._steps += chunk
-                count -= chunk
-                continue
-            key = (chunk, phase)
-            graph = self._graphs.get(key)
-            if graph is None:
-                with wp.ScopedCapture(device=self.device) as capture:
-                    self._launch_steps(chunk, phase)
-                graph = self._graphs[key] = capture.graph
-            wp.capture_launch(graph)
+            else:
+                key = (chunk, phase)
+                graph = self._graphs.get(key)
+                if graph is None:
+                    with wp.ScopedCapture(device=self.device) as capture:
+                        self._launch_steps(chunk, phase)
+                    graph = self._graphs[key] = capture.graph
+                wp.capture_launch(graph)
             self._steps += chunk
             count -= chunk
 

@@ -13,3 +13,18 @@ import warp as wp
 
 @wp.func_native("WP_TILE_SYNC();")
 def block_sync(): ...
+
+
+@wp.func_native(
+    """
+#if defined(__CUDA_ARCH__)
+return clock64();
+#else
+return (long long)__builtin_readcyclecounter();
+#endif
+"""
+)
+def block_clock() -> wp.int64:
+    """The SM's cycle counter (CUDA ``clock64()``); on the CPU the processor's time-stamp counter.
+    Only the profiling build of the persistent kernel calls it (``PersistentSteps(profile_steps=...)``)."""
+    ...

@@ -90,6 +90,33 @@ def test_steps_of_another_structure_get_their_own_code():
     np.testing.assert_array_equal(b.numpy(), (np.arange(8) + 1) % 8 + 3)
 
 
+def test_profiling_build_stamps_every_operation_and_changes_no_result():
+    """The clock stamps (benchmarks/persistent_profile.py) are stores only: the same results as the plain
+    build; one site per barrier, in code order, with the branch not taken left unstamped."""
+    n = 16
+    a, b = wp.zeros(n, dtype=int), wp.zeros(n, dtype=int)
+    flag = wp.zeros(1, dtype=int)
+
+    def launch_steps(count, first):
+        for k in range(first, first + count):
+            wp.launch(_write_index, dim=n, inputs=[a, k])
+            wp.capture_if(flag, lambda: wp.launch(_write_index, dim=n, inputs=[b, 100]))
+            wp.launch(_read_neighbour, dim=n, inputs=[a, b])
+
+    plan = PersistentSteps(launch_steps, 2, "cpu", 1, profile_steps=5)
+    assert plan.source_variants == 1  # the two phases differ in a value only
+    labels = [label for label, _c, _n in plan.profile(0)]
+    assert labels == ["step start", _write_index.key, "capture_if flag", _write_index.key, _read_neighbour.key]
+    plan.launch(1, 5)
+    np.testing.assert_array_equal(b.numpy(), (np.arange(n) + 1) % n + 1)  # a = i + 1 after phase 1
+    rows = plan.profile(5)
+    # step start: the 4 gaps between 5 steps; the branch (flag 0) never ran
+    assert [r[2] for r in rows] == [4, 5, 5, 0, 5]
+    assert all(c > 0 for _l, c, r in rows if r)  # the processor's time-stamp counter advances
+    with pytest.raises(ValueError, match="at most 5 steps"):
+        plan.launch(0, 6)
+
+
 def test_a_step_that_reads_back_to_the_host_is_refused():
     a = wp.zeros(4, dtype=int)
 

@@ -1,0 +1,105 @@
+"""Where the persistent step kernel spends a step: cycles per operation, stamped inside the kernel.
+
+``benchmarks/seed_stages.py`` replays each stage alone; this one times every operation of the
+whole step in place (``PersistentSteps(profile_steps=...)``: after each barrier, lane 0 stores the
+SM's cycle counter).  Cycles are turned into µs with the clock rate of the same launch (cycles
+between the first and last stamps over the launch's wall time).  On the CPU the counter is the
+processor's time-stamp counter and the kernel runs with one lane.
+
+    python benchmarks/persistent_profile.py --device cuda:0 --block-dim 128
+    python benchmarks/persistent_profile.py --device cpu --steps 300
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import warp as wp
+
+from warpdem import precision
+from warpdem.persistent import PersistentSteps
+from warpdem.scene import select_precision
+from warpdem.scenes import seed_shaking, seed_shaking_3d
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--precision", default=None, choices=precision.CHOICES, help="build of the kernels (float32)")
+    ap.add_argument("--case", choices=("slab", "3d"), default="slab")
+    ap.add_argument("--substeps", type=int, default=1, help="fluid sub-cycling N")
+    ap.add_argument("--block-dim", type=int, default=128)
+    ap.add_argument("--steps", type=int, default=2000, help="steps of the profiled launch")
+    ap.add_argument("--fast-math", action="store_true", help="compile the kernel with Warp's fast_math")
+    ap.add_argument("--max-unroll", type=int, default=None, help="Warp's max_unroll in the kernel")
+    ap.add_argument("--option", action="append", default=[], help="another module option, KEY=VALUE (Python literal)")
+    ap.add_argument("--twins-noinline", action="store_true", help="each recorded kernel's twin compiled once, called")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    select_precision(args.precision, command_line=True)
+    wp.init()
+    dev = args.device
+    module = seed_shaking if args.case == "slab" else seed_shaking_3d
+    p = module.Params(fluid_substeps=args.substeps, step_kernel="persistent", block_dim=args.block_dim)
+    with tempfile.TemporaryDirectory() as tmp:
+        data, _ = seed_shaking.settled_packing(p, Path(tmp), dev, quiet=True)
+    sim, _table = seed_shaking.shaking_simulation(p, data, dev)
+    sim.step(2 * sim.graph_steps)  # the neighbour lists and histories of a running case
+    options = {"fast_math": True} if args.fast_math else {}
+    if args.max_unroll is not None:
+        options["max_unroll"] = args.max_unroll
+    for item in args.option:
+        key, _, value = item.partition("=")
+        options[key] = ast.literal_eval(value)
+    plan = PersistentSteps(
+        sim._launch_steps,
+        sim._period,
+        sim.device,
+        args.block_dim,
+        profile_steps=args.steps,
+        module_options=options,
+        twin_inline=False if args.twins_noinline else None,
+    )
+    phase = sim._steps % sim._period
+    plan.launch(phase, 2)  # compiles
+    wp.synchronize_device(dev)
+    phase = (phase + 2) % sim._period
+    t0 = time.perf_counter()
+    plan.launch(phase, args.steps)
+    wp.synchronize_device(dev)
+    wall = time.perf_counter() - t0
+    rows = plan.profile(args.steps)
+    stamps = plan.prof.numpy().reshape(args.steps, -1)
+    span = int(stamps[-1].max() - stamps[0, 0])
+    hz = span / wall
+    per_step = sum(c * n for _, c, n in rows) / args.steps
+    print(
+        f"device: {dev} ({wp.get_device(dev).name}), case {args.case}, {precision.PRECISION}, N = {args.substeps}, "
+        f"block {args.block_dim}, {args.steps} steps, options {options}"
+        + (", twins not inlined" if args.twins_noinline else "")
+    )
+    print(
+        f"wall {1e6 * wall / args.steps:.2f} us/step; clock {hz / 1e9:.3f} GHz; "
+        f"stamped {per_step:.0f} cycles/step = {1e6 * per_step / hz:.2f} us"
+    )
+    print(f"{'site':>4} {'operation (ends here)':36s} {'steps':>6} {'cycles':>9} {'us/step':>8} {'%':>5}")
+    out = []
+    for k, (label, cycles, n) in enumerate(rows):
+        if not n:
+            continue
+        share = cycles * n / args.steps  # per step of the launch, for operations not in every step
+        print(f"{k:>4} {label:36s} {n:>6} {cycles:>9.0f} {1e6 * share / hz:>8.3f} {100 * share / per_step:>5.1f}")
+        out.append({"site": k, "label": label, "steps": n, "cycles": cycles, "us_per_step": 1e6 * share / hz})
+    if args.json:
+        Path(args.json).write_text(
+            json.dumps({"device": wp.get_device(dev).name, "hz": hz, "wall_s": wall, "rows": out}, indent=2)
+        )
+
+
+if __name__ == "__main__":
+    main()

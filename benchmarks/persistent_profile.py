@@ -6,7 +6,7 @@ SM's cycle counter).  Cycles are turned into µs with the clock rate of the same
 between the first and last stamps over the launch's wall time).  On the CPU the counter is the
 processor's time-stamp counter and the kernel runs with one lane.
 
-    python benchmarks/persistent_profile.py --device cuda:0 --block-dim 128
+    python benchmarks/persistent_profile.py --device cuda:0
     python benchmarks/persistent_profile.py --device cpu --steps 300
 """
 
@@ -33,7 +33,8 @@ def main() -> None:
     ap.add_argument("--precision", default=None, choices=precision.CHOICES, help="build of the kernels (float32)")
     ap.add_argument("--case", choices=("slab", "3d"), default="slab")
     ap.add_argument("--substeps", type=int, default=1, help="fluid sub-cycling N")
-    ap.add_argument("--block-dim", type=int, default=128)
+    ap.add_argument("--block-dim", type=int, default=256)
+    ap.add_argument("--contact-lanes", type=int, default=0, help="threads per particle in the contact stage (0: auto)")
     ap.add_argument("--steps", type=int, default=2000, help="steps of the profiled launch")
     ap.add_argument("--fast-math", action="store_true", help="compile the kernel with Warp's fast_math")
     ap.add_argument("--max-unroll", type=int, default=None, help="Warp's max_unroll in the kernel")
@@ -45,7 +46,12 @@ def main() -> None:
     wp.init()
     dev = args.device
     module = seed_shaking if args.case == "slab" else seed_shaking_3d
-    p = module.Params(fluid_substeps=args.substeps, step_kernel="persistent", block_dim=args.block_dim)
+    p = module.Params(
+        fluid_substeps=args.substeps,
+        step_kernel="persistent",
+        block_dim=args.block_dim,
+        contact_lanes=args.contact_lanes,
+    )
     with tempfile.TemporaryDirectory() as tmp:
         data, _ = seed_shaking.settled_packing(p, Path(tmp), dev, quiet=True)
     sim, _table = seed_shaking.shaking_simulation(p, data, dev)
@@ -80,7 +86,7 @@ def main() -> None:
     per_step = sum(c * n for _, c, n in rows) / args.steps
     print(
         f"device: {dev} ({wp.get_device(dev).name}), case {args.case}, {precision.PRECISION}, N = {args.substeps}, "
-        f"block {args.block_dim}, {args.steps} steps, options {options}"
+        f"block {args.block_dim}, contact lanes {sim.contact_lanes}, {args.steps} steps, options {options}"
         + (", twins not inlined" if args.twins_noinline else "")
     )
     print(

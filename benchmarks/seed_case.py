@@ -38,6 +38,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=1.0, help="simulated seconds to extrapolate to")
     ap.add_argument("--step-kernel", nargs="+", default=["auto"], choices=STEP_KERNELS)
     ap.add_argument("--block-dim", type=int, nargs="+", default=[256], help="persistent kernel's block sizes")
+    ap.add_argument("--contact-lanes", type=int, default=0, help="threads per particle in the contact stage (0: auto)")
     ap.add_argument("--bandwidth", type=float, default=0.0, help="device copy bandwidth [GB/s] for the floor")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
@@ -47,14 +48,14 @@ def main() -> None:
     rows = []
     print(f"device: {args.device} ({wp.get_device(args.device).name}), case {args.case}, {precision.PRECISION}")
     print(
-        f"{'N':>4} {'kernel':>10} {'block':>5} {'steps/s':>10} {'us/step':>9} {'1-s case [s]':>13} {'set-up':>7}"
-        f" {'kB/step':>8} {'% of floor':>10}"
+        f"{'N':>4} {'kernel':>10} {'block':>5} {'lanes':>5} {'steps/s':>10} {'us/step':>9} {'1-s case [s]':>13}"
+        f" {'set-up':>7} {'kB/step':>8} {'% of floor':>10}"
     )
     variants = [
         (n, k, b) for n in args.substeps for k in args.step_kernel for b in (args.block_dim if k != "graph" else [256])
     ]
     for n, kind, block in variants:
-        p = module.Params(fluid_substeps=n, step_kernel=kind, block_dim=block)
+        p = module.Params(fluid_substeps=n, step_kernel=kind, block_dim=block, contact_lanes=args.contact_lanes)
         with tempfile.TemporaryDirectory() as tmp:
             data, _ = seed_shaking.settled_packing(p, Path(tmp), args.device, quiet=True)
         t0 = time.perf_counter()
@@ -75,14 +76,15 @@ def main() -> None:
         moved = coupled_bytes_per_step(sim, sim.fluid.stats()["mean_iterations"])
         floor = f"{100 * moved / (args.bandwidth * 1e9) * rate:.3f}" if args.bandwidth > 0 else "-"
         print(
-            f"{n:>4} {used:>10} {b:>5} {rate:>10.0f} {1e6 / rate:>9.1f} {full:>13.1f} {setup:>7.1f} "
-            f"{moved / 1e3:>8.1f} {floor:>10}"
+            f"{n:>4} {used:>10} {b:>5} {sim.contact_lanes:>5} {rate:>10.0f} {1e6 / rate:>9.1f} {full:>13.1f}"
+            f" {setup:>7.1f} {moved / 1e3:>8.1f} {floor:>10}"
         )
         rows.append(
             {
                 "fluid_substeps": n,
                 "step_kernel": used,
                 "block_dim": block,
+                "contact_lanes": sim.contact_lanes,
                 "steps_per_s": rate,
                 "us_per_step": 1e6 / rate,
                 "case_wall_s": full,

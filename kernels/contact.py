@@ -140,6 +140,172 @@ def find_history(
     return wp.vec3(0.0)
 
 
+@wp.struct
+class ContactSum:
+    force: wp.vec3
+    torque: wp.vec3
+    max_overlap: float
+    count: int
+
+
+@wp.func
+def particle_contacts(
+    i: int,
+    first: int,
+    stride: int,
+    particle_radius: wp.array(dtype=float),
+    particle_inv_mass: wp.array(dtype=float),
+    particle_material: wp.array(dtype=int),
+    particle_fixed: wp.array(dtype=int),
+    material_pair: wp.array(dtype=wp.vec4),
+    material_count: int,
+    plane_point: wp.array(dtype=wp.vec3),
+    plane_normal: wp.array(dtype=wp.vec3),
+    plane_material: wp.array(dtype=int),
+    plane_count: int,
+    particle_count: int,
+    dt: float,
+    particle_x: wp.array(dtype=wp.vec3),
+    particle_x_residual: wp.array(dtype=wp.vec3),
+    particle_v: wp.array(dtype=wp.vec3),
+    particle_omega: wp.array(dtype=wp.vec3),
+    neighbor_count: wp.array(dtype=int),
+    neighbor_list: wp.array(dtype=int),
+    neighbor_capacity: int,
+    contact_count_in: wp.array(dtype=int),
+    contact_partner_in: wp.array(dtype=int),
+    contact_xi_in: wp.array(dtype=wp.vec3),
+    contact_capacity: int,
+    cell_force_enabled: int,
+    cell_origin: wp.vec3,
+    cell_inv_spacing: wp.vec3,
+    cell_shape: wp.vec3i,
+    cell_force_out: wp.array3d(dtype=wp.float64),
+    history_base: int,
+    partner_out: wp.array(dtype=int),
+    xi_out: wp.array(dtype=wp.vec3),
+    max_overlap_in: float,
+):
+    """The contacts of free particle ``i`` with its neighbour slots first, first + stride, ... and its
+    planes first, first + stride, ...: summed force and torque on i, largest overlap / smaller radius
+    (starting from ``max_overlap_in``) and the number of contacts; each contact's partner and spring
+    are written to ``partner_out``/``xi_out`` at ``history_base + c`` for c < ``contact_capacity``.
+    With first = 0, stride = 1 that is all of i's contacts, in list order (:data:`eval_contacts`)."""
+    out = ContactSum()
+    out.force = wp.vec3(0.0)
+    out.torque = wp.vec3(0.0)
+    out.max_overlap = max_overlap_in
+    out.count = 0
+    x_i = particle_x[i]
+    res_i = particle_x_residual[i]
+    r_i = particle_radius[i]
+    pair_row = particle_material[i] * material_count
+    inv_m_i = particle_inv_mass[i]
+    v_i = particle_v[i]
+    w_i = particle_omega[i]
+    f = wp.vec3(0.0)
+    tau = wp.vec3(0.0)
+    count = int(0)
+    max_overlap = max_overlap_in
+
+    # particle--particle contacts from the neighbour list
+    for s in range(first, wp.min(neighbor_count[i], neighbor_capacity), stride):
+        j = neighbor_list[i * neighbor_capacity + s]
+        # float32 difference of nearby centres is exact; the compensated remainders restore
+        # the bits below float32 resolution (overlaps of stiff beads are ~1e-8 m, an ulp of
+        # a 20 mm coordinate is 1.9e-9 m)
+        d_vec = (particle_x[j] - x_i) + (particle_x_residual[j] - res_i)
+        dist = wp.length(d_vec)
+        r_j = particle_radius[j]
+        delta = r_i + r_j - dist
+        if delta > 0.0 and dist > 0.0:
+            n = d_vec / dist
+            pair = material_pair[pair_row + particle_material[j]]
+            lever_i = r_i * n
+            v_rel = (v_i + wp.cross(w_i, lever_i)) - (particle_v[j] - wp.cross(particle_omega[j], r_j * n))
+            xi_old = find_history(i, j, contact_capacity, contact_count_in, contact_partner_in, contact_xi_in)
+            res = hertz_mindlin(
+                n,
+                delta,
+                v_rel,
+                lever_i,
+                xi_old,
+                pair[0],
+                pair[1],
+                r_i * r_j / (r_i + r_j),
+                1.0 / (inv_m_i + particle_inv_mass[j]),
+                pair[2],
+                pair[3],
+                dt,
+            )
+            f = f + res.force
+            tau = tau + res.torque
+            max_overlap = wp.max(max_overlap, delta / wp.min(r_i, r_j))
+            # each contact counted once: by the lower index, or by the free side of a wall contact
+            if cell_force_enabled != 0 and (i < j or particle_fixed[j] != 0):
+                add_cell_force(
+                    x_i + (r_i - 0.5 * delta) * n,
+                    res.normal_force,
+                    cell_origin,
+                    cell_inv_spacing,
+                    cell_shape,
+                    cell_force_out,
+                )
+            if count < contact_capacity:
+                partner_out[history_base + count] = j
+                xi_out[history_base + count] = res.xi
+            count += 1
+
+    # particle--plane contacts
+    for k in range(first, plane_count, stride):
+        m = plane_normal[k]
+        gap = wp.dot(x_i - plane_point[k], m) + wp.dot(res_i, m)
+        delta = r_i - gap
+        if delta > 0.0 and gap > -r_i:
+            n = -m
+            pair = material_pair[pair_row + plane_material[k]]
+            lever_i = r_i * n
+            v_rel = v_i + wp.cross(w_i, lever_i)
+            xi_old = find_history(
+                i, particle_count + k, contact_capacity, contact_count_in, contact_partner_in, contact_xi_in
+            )
+            res = hertz_mindlin(
+                n,
+                delta,
+                v_rel,
+                lever_i,
+                xi_old,
+                pair[0],
+                pair[1],
+                r_i,
+                1.0 / inv_m_i,
+                pair[2],
+                pair[3],
+                dt,
+            )
+            f = f + res.force
+            tau = tau + res.torque
+            max_overlap = wp.max(max_overlap, delta / r_i)
+            if cell_force_enabled != 0:
+                add_cell_force(
+                    x_i + (r_i - 0.5 * delta) * n,
+                    res.normal_force,
+                    cell_origin,
+                    cell_inv_spacing,
+                    cell_shape,
+                    cell_force_out,
+                )
+            if count < contact_capacity:
+                partner_out[history_base + count] = particle_count + k
+                xi_out[history_base + count] = res.xi
+            count += 1
+    out.force = f
+    out.torque = tau
+    out.max_overlap = max_overlap
+    out.count = count
+    return out
+
+
 @wp.kernel
 def eval_contacts(
     # Model:
@@ -181,113 +347,54 @@ def eval_contacts(
     particle_overlap_out: wp.array(dtype=float),
     overflow_out: wp.array(dtype=int),
 ):
+    """One thread per particle: all its contacts (:func:`particle_contacts`), written in place."""
     i = wp.tid()
     f = wp.vec3(0.0)
     tau = wp.vec3(0.0)
     count = int(0)
     max_overlap = particle_overlap_out[i]
     if particle_fixed[i] == 0:
-        dt = dt_in[0]
-        x_i = particle_x[i]
-        res_i = particle_x_residual[i]
-        r_i = particle_radius[i]
-        pair_row = particle_material[i] * material_count
-        inv_m_i = particle_inv_mass[i]
-        v_i = particle_v[i]
-        w_i = particle_omega[i]
-
-        # particle--particle contacts from the neighbour list
-        for s in range(wp.min(neighbor_count[i], neighbor_capacity)):
-            j = neighbor_list[i * neighbor_capacity + s]
-            # float32 difference of nearby centres is exact; the compensated remainders restore
-            # the bits below float32 resolution (overlaps of stiff beads are ~1e-8 m, an ulp of
-            # a 20 mm coordinate is 1.9e-9 m)
-            d_vec = (particle_x[j] - x_i) + (particle_x_residual[j] - res_i)
-            dist = wp.length(d_vec)
-            r_j = particle_radius[j]
-            delta = r_i + r_j - dist
-            if delta > 0.0 and dist > 0.0:
-                n = d_vec / dist
-                pair = material_pair[pair_row + particle_material[j]]
-                lever_i = r_i * n
-                v_rel = (v_i + wp.cross(w_i, lever_i)) - (particle_v[j] - wp.cross(particle_omega[j], r_j * n))
-                xi_old = find_history(i, j, contact_capacity, contact_count_in, contact_partner_in, contact_xi_in)
-                res = hertz_mindlin(
-                    n,
-                    delta,
-                    v_rel,
-                    lever_i,
-                    xi_old,
-                    pair[0],
-                    pair[1],
-                    r_i * r_j / (r_i + r_j),
-                    1.0 / (inv_m_i + particle_inv_mass[j]),
-                    pair[2],
-                    pair[3],
-                    dt,
-                )
-                f = f + res.force
-                tau = tau + res.torque
-                max_overlap = wp.max(max_overlap, delta / wp.min(r_i, r_j))
-                # each contact counted once: by the lower index, or by the free side of a wall contact
-                if cell_force_enabled != 0 and (i < j or particle_fixed[j] != 0):
-                    add_cell_force(
-                        x_i + (r_i - 0.5 * delta) * n,
-                        res.normal_force,
-                        cell_origin,
-                        cell_inv_spacing,
-                        cell_shape,
-                        cell_force_out,
-                    )
-                if count < contact_capacity:
-                    contact_partner_out[i * contact_capacity + count] = j
-                    contact_xi_out[i * contact_capacity + count] = res.xi
-                count += 1
-
-        # particle--plane contacts
-        for k in range(plane_count):
-            m = plane_normal[k]
-            gap = wp.dot(x_i - plane_point[k], m) + wp.dot(res_i, m)
-            delta = r_i - gap
-            if delta > 0.0 and gap > -r_i:
-                n = -m
-                pair = material_pair[pair_row + plane_material[k]]
-                lever_i = r_i * n
-                v_rel = v_i + wp.cross(w_i, lever_i)
-                xi_old = find_history(
-                    i, particle_count + k, contact_capacity, contact_count_in, contact_partner_in, contact_xi_in
-                )
-                res = hertz_mindlin(
-                    n,
-                    delta,
-                    v_rel,
-                    lever_i,
-                    xi_old,
-                    pair[0],
-                    pair[1],
-                    r_i,
-                    1.0 / inv_m_i,
-                    pair[2],
-                    pair[3],
-                    dt,
-                )
-                f = f + res.force
-                tau = tau + res.torque
-                max_overlap = wp.max(max_overlap, delta / r_i)
-                if cell_force_enabled != 0:
-                    add_cell_force(
-                        x_i + (r_i - 0.5 * delta) * n,
-                        res.normal_force,
-                        cell_origin,
-                        cell_inv_spacing,
-                        cell_shape,
-                        cell_force_out,
-                    )
-                if count < contact_capacity:
-                    contact_partner_out[i * contact_capacity + count] = particle_count + k
-                    contact_xi_out[i * contact_capacity + count] = res.xi
-                count += 1
-
+        r = particle_contacts(
+            i,
+            0,
+            1,
+            particle_radius,
+            particle_inv_mass,
+            particle_material,
+            particle_fixed,
+            material_pair,
+            material_count,
+            plane_point,
+            plane_normal,
+            plane_material,
+            plane_count,
+            particle_count,
+            dt_in[0],
+            particle_x,
+            particle_x_residual,
+            particle_v,
+            particle_omega,
+            neighbor_count,
+            neighbor_list,
+            neighbor_capacity,
+            contact_count_in,
+            contact_partner_in,
+            contact_xi_in,
+            contact_capacity,
+            cell_force_enabled,
+            cell_origin,
+            cell_inv_spacing,
+            cell_shape,
+            cell_force_out,
+            i * contact_capacity,
+            contact_partner_out,
+            contact_xi_out,
+            max_overlap,
+        )
+        f = r.force
+        tau = r.torque
+        count = r.count
+        max_overlap = r.max_overlap
         if count > contact_capacity:
             wp.atomic_max(overflow_out, 1, count)
 
@@ -297,8 +404,156 @@ def eval_contacts(
     particle_overlap_out[i] = max_overlap
 
 
+@wp.kernel
+def eval_contact_lanes(
+    # Model:
+    particle_radius: wp.array(dtype=float),
+    particle_inv_mass: wp.array(dtype=float),
+    particle_material: wp.array(dtype=int),
+    particle_fixed: wp.array(dtype=int),
+    material_pair: wp.array(dtype=wp.vec4),
+    material_count: int,
+    plane_point: wp.array(dtype=wp.vec3),
+    plane_normal: wp.array(dtype=wp.vec3),
+    plane_material: wp.array(dtype=int),
+    plane_count: int,
+    particle_count: int,
+    dt_in: wp.array(dtype=float),
+    # State in:
+    particle_x: wp.array(dtype=wp.vec3),
+    particle_x_residual: wp.array(dtype=wp.vec3),
+    particle_v: wp.array(dtype=wp.vec3),
+    particle_omega: wp.array(dtype=wp.vec3),
+    neighbor_count: wp.array(dtype=int),
+    neighbor_list: wp.array(dtype=int),
+    neighbor_capacity: int,
+    contact_count_in: wp.array(dtype=int),
+    contact_partner_in: wp.array(dtype=int),
+    contact_xi_in: wp.array(dtype=wp.vec3),
+    contact_capacity: int,
+    cell_force_enabled: int,
+    cell_origin: wp.vec3,
+    cell_inv_spacing: wp.vec3,
+    cell_shape: wp.vec3i,
+    particle_overlap: wp.array(dtype=float),
+    # Out:
+    cell_force_out: wp.array3d(dtype=wp.float64),
+    lane_partner_out: wp.array(dtype=int),
+    lane_xi_out: wp.array(dtype=wp.vec3),
+    lane_sum_out: wp.array(dtype=ContactSum),
+):
+    """Lane g of particle i (thread g n + i) takes i's neighbour slots and planes g, g + L, g + 2 L, ...
+    (L lanes per particle, the launch is over L n threads): partial sums and its own history slots.
+    :data:`merge_contact_lanes` adds the lanes up.  For tiny scenes run by one block, where a thread
+    per particle leaves most of the block idle and each thread walks ~10 slots in a row."""
+    t = wp.tid()
+    i = t % particle_count
+    r = ContactSum()
+    r.force = wp.vec3(0.0)
+    r.torque = wp.vec3(0.0)
+    r.max_overlap = particle_overlap[i]
+    r.count = 0
+    if particle_fixed[i] == 0:
+        r = particle_contacts(
+            i,
+            t // particle_count,
+            lane_sum_out.shape[0] // particle_count,
+            particle_radius,
+            particle_inv_mass,
+            particle_material,
+            particle_fixed,
+            material_pair,
+            material_count,
+            plane_point,
+            plane_normal,
+            plane_material,
+            plane_count,
+            particle_count,
+            dt_in[0],
+            particle_x,
+            particle_x_residual,
+            particle_v,
+            particle_omega,
+            neighbor_count,
+            neighbor_list,
+            neighbor_capacity,
+            contact_count_in,
+            contact_partner_in,
+            contact_xi_in,
+            contact_capacity,
+            cell_force_enabled,
+            cell_origin,
+            cell_inv_spacing,
+            cell_shape,
+            cell_force_out,
+            t * contact_capacity,
+            lane_partner_out,
+            lane_xi_out,
+            r.max_overlap,
+        )
+    lane_sum_out[t] = r
+
+
+@wp.kernel
+def merge_contact_lanes(
+    particle_count: int,
+    contact_capacity: int,
+    lane_partner: wp.array(dtype=int),
+    lane_xi: wp.array(dtype=wp.vec3),
+    lane_sum: wp.array(dtype=ContactSum),
+    # Out:
+    contact_count_out: wp.array(dtype=int),
+    contact_partner_out: wp.array(dtype=int),
+    contact_xi_out: wp.array(dtype=wp.vec3),
+    particle_f_out: wp.array(dtype=wp.vec3),
+    particle_torque_out: wp.array(dtype=wp.vec3),
+    particle_overlap_out: wp.array(dtype=float),
+    overflow_out: wp.array(dtype=int),
+):
+    """Particle i: the sums of its lanes (in lane order) and its history, lane after lane."""
+    i = wp.tid()
+    lanes = lane_sum.shape[0] // particle_count
+    f = wp.vec3(0.0)
+    tau = wp.vec3(0.0)
+    max_overlap = lane_sum[i].max_overlap
+    count = int(0)
+    for g in range(lanes):
+        t = g * particle_count + i
+        r = lane_sum[t]
+        f = f + r.force
+        tau = tau + r.torque
+        max_overlap = wp.max(max_overlap, r.max_overlap)
+        for c in range(wp.min(r.count, contact_capacity)):
+            if count + c < contact_capacity:
+                contact_partner_out[i * contact_capacity + count + c] = lane_partner[t * contact_capacity + c]
+                contact_xi_out[i * contact_capacity + count + c] = lane_xi[t * contact_capacity + c]
+        count += r.count
+    if count > contact_capacity:
+        wp.atomic_max(overflow_out, 1, count)
+    contact_count_out[i] = wp.min(count, contact_capacity)
+    particle_f_out[i] = f
+    particle_torque_out[i] = tau
+    particle_overlap_out[i] = max_overlap
+
+
+def contact_lane_buffers(particle_count: int, lanes: int, capacity: int, device):
+    """Scratch of :data:`eval_contact_lanes` (None for one lane: the contacts are written in place)."""
+    if lanes <= 1:
+        return None
+    from types import SimpleNamespace
+
+    k = particle_count * lanes
+    return SimpleNamespace(
+        lanes=lanes,
+        partner=wp.zeros(k * capacity, dtype=int, device=device),
+        xi=wp.zeros(k * capacity, dtype=wp.vec3, device=device),
+        sums=wp.zeros(k, dtype=ContactSum, device=device),
+    )
+
+
 def eval_contact_forces(model, state, contacts, neighbors, dt_array, parity: int, cell_force=None):
-    """Launch :data:`eval_contacts`; ``parity`` selects the history buffer to read.
+    """Launch :data:`eval_contacts` (or, with ``contacts.lanes`` set, :data:`eval_contact_lanes` and
+    :data:`merge_contact_lanes`); ``parity`` selects the history buffer to read.
 
     ``cell_force`` (optional): an object with ``origin``, ``inv_spacing`` (vec3), ``shape`` (vec3i) and
     a float64 3-D array ``sum``; each contact's normal force is then added to the cell of its
@@ -308,47 +563,57 @@ def eval_contact_forces(model, state, contacts, neighbors, dt_array, parity: int
     dst = contacts.buffers[1 - parity]
     if cell_force is None:
         cell_force = contacts.no_cell_force
+    common = [
+        model.particle_radius,
+        model.particle_inv_mass,
+        model.particle_material,
+        model.particle_fixed,
+        model.material_pair,
+        model.material_count,
+        model.plane_point,
+        model.plane_normal,
+        model.plane_material,
+        model.plane_count,
+        model.particle_count,
+        dt_array,
+        state.particle_x,
+        state.particle_x_residual,
+        state.particle_v,
+        state.particle_omega,
+        neighbors.count,
+        neighbors.indices,
+        neighbors.capacity,
+        src.count,
+        src.partner,
+        src.xi,
+        contacts.capacity,
+        int(cell_force is not contacts.no_cell_force),
+        cell_force.origin,
+        cell_force.inv_spacing,
+        cell_force.shape,
+    ]
+    results = [dst.count, dst.partner, dst.xi, state.particle_f, state.particle_torque, state.particle_overlap]
+    lanes = getattr(contacts, "lanes", None)
+    if lanes is None:
+        wp.launch(
+            eval_contacts,
+            dim=model.particle_count,
+            inputs=common,
+            outputs=[cell_force.sum, *results, contacts.overflow],
+            device=model.device,
+        )
+        return
     wp.launch(
-        eval_contacts,
+        eval_contact_lanes,
+        dim=model.particle_count * lanes.lanes,
+        inputs=[*common, state.particle_overlap],
+        outputs=[cell_force.sum, lanes.partner, lanes.xi, lanes.sums],
+        device=model.device,
+    )
+    wp.launch(
+        merge_contact_lanes,
         dim=model.particle_count,
-        inputs=[
-            model.particle_radius,
-            model.particle_inv_mass,
-            model.particle_material,
-            model.particle_fixed,
-            model.material_pair,
-            model.material_count,
-            model.plane_point,
-            model.plane_normal,
-            model.plane_material,
-            model.plane_count,
-            model.particle_count,
-            dt_array,
-            state.particle_x,
-            state.particle_x_residual,
-            state.particle_v,
-            state.particle_omega,
-            neighbors.count,
-            neighbors.indices,
-            neighbors.capacity,
-            src.count,
-            src.partner,
-            src.xi,
-            contacts.capacity,
-            int(cell_force is not contacts.no_cell_force),
-            cell_force.origin,
-            cell_force.inv_spacing,
-            cell_force.shape,
-        ],
-        outputs=[
-            cell_force.sum,
-            dst.count,
-            dst.partner,
-            dst.xi,
-            state.particle_f,
-            state.particle_torque,
-            state.particle_overlap,
-            contacts.overflow,
-        ],
+        inputs=[model.particle_count, contacts.capacity, lanes.partner, lanes.xi, lanes.sums],
+        outputs=[*results, contacts.overflow],
         device=model.device,
     )

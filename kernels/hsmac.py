@@ -178,28 +178,44 @@ def add_face(
 @wp.func(inline=True)
 def correct_faces(
     grid: MacGrid,
-    a: int,
     idx: wp.vec3i,
-    du: float,
+    du: wp.vec3,
     u: wp.array(dtype=float),
     v: wp.array(dtype=float),
     w: wp.array(dtype=float),
 ):
-    """The a-faces of cell ``idx`` after its pressure change: u_lo -= w_lo du, u_hi += w_hi du (and twins)."""
-    n = grid.shape[a]
-    x = idx[a]
-    stride = grid.face_strides[a, a]
-    lo = face_flat(grid, a, idx)
-    w_lo = face_weight_at(grid, a, x)
-    w_hi = face_weight_at(grid, a, x + 1)
-    if w_lo > 0.0:
-        add_face(u, v, w, a, lo, -w_lo * du)
-        if x == 0 and grid.bc_type[2 * a] == BC_PERIODIC:
-            add_face(u, v, w, a, lo + n * stride, -w_lo * du)
-    if w_hi > 0.0:
-        add_face(u, v, w, a, lo + stride, w_hi * du)
-        if x + 1 == n and grid.bc_type[2 * a + 1] == BC_PERIODIC:
-            add_face(u, v, w, a, lo + stride - n * stride, w_hi * du)
+    """The six faces of cell ``idx`` after its pressure change: along each axis a, u_lo -= w_lo du_a,
+    u_hi += w_hi du_a, then the periodic twins of boundary faces.
+
+    The six faces are read before any is written.  Written as six read--modify--writes, each read
+    would wait for the store before it (the compiler cannot rule out that u, v and w overlap), so
+    the sweep would pay six memory round trips in a row instead of one.  The faces are distinct
+    (different components, or lo != hi); a periodic twin can be one of them (one cell along a
+    periodic axis), so the twins are updated afterwards, from the stored values.
+    """
+    lo = wp.vec3i(0, 0, 0)
+    w_lo = wp.vec3(0.0)
+    w_hi = wp.vec3(0.0)
+    old_lo = wp.vec3(0.0)
+    old_hi = wp.vec3(0.0)
+    for a in range(3):
+        lo[a] = face_flat(grid, a, idx)
+        w_lo[a] = face_weight_at(grid, a, idx[a])
+        w_hi[a] = face_weight_at(grid, a, idx[a] + 1)
+        old_lo[a] = face_load(u, v, w, a, lo[a])  # every axis has n + 1 faces: lo + stride exists
+        old_hi[a] = face_load(u, v, w, a, lo[a] + grid.face_strides[a, a])
+    for a in range(3):
+        if w_lo[a] > 0.0:
+            face_store(u, v, w, a, lo[a], old_lo[a] + -w_lo[a] * du[a])
+        if w_hi[a] > 0.0:
+            face_store(u, v, w, a, lo[a] + grid.face_strides[a, a], old_hi[a] + w_hi[a] * du[a])
+    for a in range(3):
+        n = grid.shape[a]
+        stride = grid.face_strides[a, a]
+        if w_lo[a] > 0.0 and idx[a] == 0 and grid.bc_type[2 * a] == BC_PERIODIC:
+            add_face(u, v, w, a, lo[a] + n * stride, -w_lo[a] * du[a])
+        if w_hi[a] > 0.0 and idx[a] + 1 == n and grid.bc_type[2 * a + 1] == BC_PERIODIC:
+            add_face(u, v, w, a, lo[a] + stride - n * stride, w_hi[a] * du[a])
 
 
 @wp.kernel
@@ -379,9 +395,8 @@ def hsmac_cell_red_black(
     dp = pressure_correction(r, diagonal, relaxation)
     dp_step[c] = dp_cell + dp
     scale = dt / density
-    correct_faces(grid, 0, idx, scale * grid.inv_spacing[0] * dp, u, v, w)
-    correct_faces(grid, 1, idx, scale * grid.inv_spacing[1] * dp, u, v, w)
-    correct_faces(grid, 2, idx, scale * grid.inv_spacing[2] * dp, u, v, w)
+    du = wp.vec3(scale * grid.inv_spacing[0] * dp, scale * grid.inv_spacing[1] * dp, scale * grid.inv_spacing[2] * dp)
+    correct_faces(grid, idx, du, u, v, w)
 
 
 @wp.kernel

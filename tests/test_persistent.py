@@ -128,13 +128,15 @@ def test_a_step_that_reads_back_to_the_host_is_refused():
         PersistentSteps(launch_steps, 1, "cpu", 1)
 
 
-def _seed_sims(tmp_path, monkeypatch, fluid_substeps, block_dim):
+def _seed_sims(tmp_path, monkeypatch, fluid_substeps, block_dim, contact_lanes=1):
     monkeypatch.setenv("WARPDEM_CACHE", str(tmp_path / "cache"))
     p = seed_shaking.Params(particle_count=12, max_duration=0.02, settle_speed=1.0, fluid_substeps=fluid_substeps)
     data, _ = seed_shaking.settled_packing(p, tmp_path, "cpu", quiet=True)
     sims = []
     for kind in ("graph", "persistent"):
-        q = seed_shaking.Params(**{**p.__dict__, "step_kernel": kind, "block_dim": block_dim})
+        q = seed_shaking.Params(
+            **{**p.__dict__, "step_kernel": kind, "block_dim": block_dim, "contact_lanes": contact_lanes}
+        )
         sim, _ = seed_shaking.shaking_simulation(q, data, "cpu")
         assert sim.step_kernel == kind
         sims.append(sim)
@@ -162,9 +164,11 @@ def test_persistent_kernel_matches_the_captured_graph_bit_for_bit(tmp_path, monk
 
 def test_persistent_kernel_with_a_block_of_lanes(tmp_path, monkeypatch):
     """256 lanes (CPU fibers, run in lane order): every launch of the slab fits the block, so lane i
-    does index i and the result is again the graph's, bit for bit; a missing barrier would show."""
+    does index i and the result is again the graph's, bit for bit; a missing barrier would show.
+    Three threads per particle in the contact stage (the lanes' sums, then their merge), in both."""
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
-    graph, persistent = _seed_sims(tmp_path, monkeypatch, fluid_substeps=1, block_dim=256)
+    graph, persistent = _seed_sims(tmp_path, monkeypatch, fluid_substeps=1, block_dim=256, contact_lanes=3)
+    assert graph.contact_lanes == persistent.contact_lanes == 3
     for sim in (graph, persistent):
         sim.step(60)
     _assert_same_state(graph, persistent)

@@ -11,7 +11,7 @@ import numpy as np
 import warp as wp
 
 from .errors import ConfigError, SimulationError, check_positive, check_positive_int, check_vec3
-from .kernels.contact import eval_contact_forces
+from .kernels.contact import contact_lane_buffers, eval_contact_forces
 from .kernels.health import measure
 from .kernels.integrate import integrate, tick
 from .kernels.neighbors import ALL_PAIRS_MAX, CELL_CAPACITY, build_neighbors, update_neighbors
@@ -108,6 +108,11 @@ class Simulation:
                        cells <= block_dim; else "graph", which is faster once threads loop)
     block_dim          threads of the persistent kernel's block (1..1024; the CPU uses one lane unless
                        wp.config.enable_cpu_blocks is set)
+    contact_lanes      threads per particle in the contact stage (each takes every L-th neighbour slot
+                       and plane; a second launch adds the lanes up): "auto" (default: block_dim // n,
+                       at most 8, with the persistent kernel, where one thread per particle leaves most
+                       of the block idle; else 1) or 1..64.  More than one lane sums a particle's
+                       contact forces in another order (round-off only)
     """
 
     def __init__(
@@ -126,6 +131,7 @@ class Simulation:
         reorder_interval: int = 0,
         step_kernel: str = "auto",
         block_dim: int = 256,
+        contact_lanes: int | str = "auto",
     ) -> None:
         if not isinstance(model, Model):
             raise ConfigError(f"model must be a warpdem.Model (SceneBuilder.finalize()), got {type(model).__name__}")
@@ -214,6 +220,18 @@ class Simulation:
             tiny = n <= self.block_dim and cells <= self.block_dim
             step_kernel = "persistent" if wp.get_device(dev).is_cuda and tiny else "graph"
         self.step_kernel = step_kernel
+        if contact_lanes == "auto":
+            contact_lanes = min(8, max(1, self.block_dim // max(n, 1))) if step_kernel == "persistent" else 1
+        elif (
+            isinstance(contact_lanes, bool)
+            or not isinstance(contact_lanes, (int, np.integer))
+            or not 1 <= contact_lanes <= 64
+        ):
+            raise ConfigError(
+                f"contact_lanes = {contact_lanes!r} must be 'auto' or an integer in 1..64 (threads per particle)"
+            )
+        self.contact_lanes = int(contact_lanes)
+        self.contacts.lanes = contact_lane_buffers(n, self.contact_lanes, self.contacts.capacity, dev)
 
         self._steps = 0
         self._last_snapshot = None
@@ -467,6 +485,7 @@ class Simulation:
             keep = min(cap_old, new)
             self.contacts.capacity = new
             self.contacts.buffers = [_ContactBuffers(n, new, dev) for _ in range(2)]
+            self.contacts.lanes = contact_lane_buffers(n, self.contact_lanes, new, dev)
             for buf, (count, partner, xi) in zip(self.contacts.buffers, old, strict=True):
                 p = np.full((n, new), -1, np.int32)
                 x = np.zeros((n, new, 3), np_real)

@@ -34,7 +34,7 @@ def main() -> None:
     ap.add_argument("--case", choices=("slab", "3d"), default="slab")
     ap.add_argument("--substeps", type=int, default=1, help="fluid sub-cycling N")
     ap.add_argument("--block-dim", type=int, default=256)
-    ap.add_argument("--contact-lanes", type=int, default=0, help="threads per particle in the contact stage (0: auto)")
+    ap.add_argument("--contact-lanes", type=int, default=1, help="threads per particle in the contact stage")
     ap.add_argument("--steps", type=int, default=2000, help="steps of the profiled launch")
     ap.add_argument("--fast-math", action="store_true", help="compile the kernel with Warp's fast_math")
     ap.add_argument("--max-unroll", type=int, default=None, help="Warp's max_unroll in the kernel")

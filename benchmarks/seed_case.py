@@ -38,7 +38,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=1.0, help="simulated seconds to extrapolate to")
     ap.add_argument("--step-kernel", nargs="+", default=["auto"], choices=STEP_KERNELS)
     ap.add_argument("--block-dim", type=int, nargs="+", default=[256], help="persistent kernel's block sizes")
-    ap.add_argument("--contact-lanes", type=int, default=0, help="threads per particle in the contact stage (0: auto)")
+    ap.add_argument("--contact-lanes", type=int, nargs="+", default=[1], help="threads per particle, contact stage")
     ap.add_argument("--bandwidth", type=float, default=0.0, help="device copy bandwidth [GB/s] for the floor")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
@@ -52,10 +52,14 @@ def main() -> None:
         f" {'set-up':>7} {'kB/step':>8} {'% of floor':>10}"
     )
     variants = [
-        (n, k, b) for n in args.substeps for k in args.step_kernel for b in (args.block_dim if k != "graph" else [256])
+        (n, k, b, lanes)
+        for n in args.substeps
+        for k in args.step_kernel
+        for b in (args.block_dim if k != "graph" else [256])
+        for lanes in args.contact_lanes
     ]
-    for n, kind, block in variants:
-        p = module.Params(fluid_substeps=n, step_kernel=kind, block_dim=block, contact_lanes=args.contact_lanes)
+    for n, kind, block, lanes in variants:
+        p = module.Params(fluid_substeps=n, step_kernel=kind, block_dim=block, contact_lanes=lanes)
         with tempfile.TemporaryDirectory() as tmp:
             data, _ = seed_shaking.settled_packing(p, Path(tmp), args.device, quiet=True)
         t0 = time.perf_counter()

@@ -3,7 +3,9 @@
 The pair law is written once for one contact (:func:`hertz_mindlin`) and used for
 both particle--particle and particle--plane contacts.  The contact kernel is a
 *gather*: thread ``i`` loops over its own neighbour list and the planes and sums
-the forces that act on particle ``i`` only, so no atomics are needed.  Each
+the forces that act on particle ``i`` only, so no atomics are needed (with
+``contact_lanes`` L > 1, L threads share particle i's slots and a second kernel
+adds their sums up, in lane order).  Each
 free--free pair is therefore evaluated twice, once from each side; the two
 evaluations are exact mirror images in IEEE arithmetic (every quantity is built
 from antisymmetric differences and commutative sums), so Newton's third law
@@ -191,11 +193,6 @@ def particle_contacts(
     (starting from ``max_overlap_in``) and the number of contacts; each contact's partner and spring
     are written to ``partner_out``/``xi_out`` at ``history_base + c`` for c < ``contact_capacity``.
     With first = 0, stride = 1 that is all of i's contacts, in list order (:data:`eval_contacts`)."""
-    out = ContactSum()
-    out.force = wp.vec3(0.0)
-    out.torque = wp.vec3(0.0)
-    out.max_overlap = max_overlap_in
-    out.count = 0
     x_i = particle_x[i]
     res_i = particle_x_residual[i]
     r_i = particle_radius[i]
@@ -299,6 +296,7 @@ def particle_contacts(
                 partner_out[history_base + count] = particle_count + k
                 xi_out[history_base + count] = res.xi
             count += 1
+    out = ContactSum()
     out.force = f
     out.torque = tau
     out.max_overlap = max_overlap

@@ -65,7 +65,7 @@ class Params(deposit.Params):
     fluid_substeps: int = param(1, "advance the fluid every N DEM steps (1 reproduces the paper)")
     step_kernel: str = param("auto", "auto | graph | persistent: how stretches of steps are launched (Simulation)")
     block_dim: int = param(256, "threads of the persistent step kernel's block (1..1024)")
-    contact_lanes: int = param(0, "threads per particle in the contact stage (1..64; 0: auto, Simulation)")
+    contact_lanes: int = param(1, "threads per particle in the contact stage (1..64, Simulation contact_lanes)")
     shake_frame_interval: float = param(1.0e-3, "time between output frames while shaking [s]")
     figure_times: tuple = param((0.06, 0.116, 0.122), "times of the paper's Fig. 1 and 2 [s]")
     packing: str = param("", "settled packing to start from (.npz); empty: the cached deposition")
@@ -79,8 +79,8 @@ class Params(deposit.Params):
         if self.fluid_substeps < 1:
             raise ConfigError(f"fluid_substeps = {self.fluid_substeps} must be >= 1")
         check_step_kernel(self.step_kernel, self.block_dim)  # before the deposition, not after it
-        if not 0 <= self.contact_lanes <= 64:
-            raise ConfigError(f"contact_lanes = {self.contact_lanes} must be in 0..64 (0: auto)")
+        if not 1 <= self.contact_lanes <= 64:
+            raise ConfigError(f"contact_lanes = {self.contact_lanes} must be in 1..64 (threads per particle)")
         for t in self.figure_times:
             if not 0.0 <= t <= self.duration:
                 raise ConfigError(f"figure_times entry {t} s must lie in [0, duration = {self.duration} s]")
@@ -170,7 +170,7 @@ def shaking_simulation(p: Params, data: dict, device: str):
         fluid_substeps=p.fluid_substeps,
         step_kernel=p.step_kernel,
         block_dim=p.block_dim,
-        contact_lanes=p.contact_lanes or "auto",
+        contact_lanes=p.contact_lanes,
     )
     start_from_packing(sim, data)
     table = wd.Sinusoid(amplitude=p.amplitude, frequency=p.frequency, direction=(1.0, 0.0, 0.0))

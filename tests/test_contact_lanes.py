@@ -114,9 +114,10 @@ def test_contact_lanes_are_checked():
     b = wd.SceneBuilder()
     b.add_particles([[0.0, 0.0, 0.1]], 0.01, material=wd.Material(young=1e7, poisson=0.3, density=2500.0))
     model = b.finalize(device="cpu")
-    for bad in (0, 65, 2.5, "many", True):
+    for bad in (0, 65, 2.5, "auto", True):
         with pytest.raises(ConfigError, match="contact_lanes"):
             wd.Simulation(model, contact_lanes=bad, **sim_kw)
     assert wd.Simulation(model, contact_lanes=4, **sim_kw).contact_lanes == 4
-    assert wd.Simulation(model, step_kernel="graph", **sim_kw).contact_lanes == 1
-    assert wd.Simulation(model, step_kernel="persistent", block_dim=64, **sim_kw).contact_lanes == 8
+    assert wd.Simulation(model, **sim_kw).contact_lanes == 1
+    with pytest.raises(ConfigError, match="contact_lanes"):
+        seed_shaking.Params(contact_lanes=0).validate()

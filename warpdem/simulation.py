@@ -108,11 +108,12 @@ class Simulation:
                        cells <= block_dim; else "graph", which is faster once threads loop)
     block_dim          threads of the persistent kernel's block (1..1024; the CPU uses one lane unless
                        wp.config.enable_cpu_blocks is set)
-    contact_lanes      threads per particle in the contact stage (each takes every L-th neighbour slot
-                       and plane; a second launch adds the lanes up): "auto" (default: block_dim // n,
-                       at most 8, with the persistent kernel, where one thread per particle leaves most
-                       of the block idle; else 1) or 1..64.  More than one lane sums a particle's
-                       contact forces in another order (round-off only)
+    contact_lanes      threads per particle in the contact stage, 1..64 (default 1).  With L > 1 each
+                       takes every L-th neighbour slot and plane and a second launch adds the lanes
+                       up: meant for the persistent kernel, where one thread per particle leaves most
+                       of the block idle (e.g. L = block_dim // n).  A particle's contact forces are
+                       then summed in another order (round-off only).  Not yet timed on a GPU
+                       (benchmarks/NOTES-step.md, change 18), hence not the default
     """
 
     def __init__(
@@ -131,7 +132,7 @@ class Simulation:
         reorder_interval: int = 0,
         step_kernel: str = "auto",
         block_dim: int = 256,
-        contact_lanes: int | str = "auto",
+        contact_lanes: int = 1,
     ) -> None:
         if not isinstance(model, Model):
             raise ConfigError(f"model must be a warpdem.Model (SceneBuilder.finalize()), got {type(model).__name__}")
@@ -220,16 +221,12 @@ class Simulation:
             tiny = n <= self.block_dim and cells <= self.block_dim
             step_kernel = "persistent" if wp.get_device(dev).is_cuda and tiny else "graph"
         self.step_kernel = step_kernel
-        if contact_lanes == "auto":
-            contact_lanes = min(8, max(1, self.block_dim // max(n, 1))) if step_kernel == "persistent" else 1
-        elif (
+        if (
             isinstance(contact_lanes, bool)
             or not isinstance(contact_lanes, (int, np.integer))
             or not 1 <= contact_lanes <= 64
         ):
-            raise ConfigError(
-                f"contact_lanes = {contact_lanes!r} must be 'auto' or an integer in 1..64 (threads per particle)"
-            )
+            raise ConfigError(f"contact_lanes = {contact_lanes!r} must be an integer in 1..64 (threads per particle)")
         self.contact_lanes = int(contact_lanes)
         self.contacts.lanes = contact_lane_buffers(n, self.contact_lanes, self.contacts.capacity, dev)
 

@@ -185,6 +185,27 @@ def run_tiny(device: str, cuda: bool, json_path: str | None) -> None:
             json.dump({"device": wp.get_device(device).name, "warp": wp.__version__, "tiny": rows}, fh, indent=2)
 
 
+def run_ptxas(ptxas: str, module, arch: int, folder: Path, cubin: Path | None = None) -> str:
+    """Compiles a Warp module to PTX with Warp's NVRTC (no GPU needed) and assembles it with the CUDA
+    toolkit's ``ptxas -v`` for sm_<arch>, into ``cubin`` if given; returns ptxas's report (stderr)."""
+    paths = wp.compile_aot_module(module, arch=arch, module_dir=folder, use_ptx=True)
+    ptx = Path(paths[0])
+    text = ptx.read_bytes().rstrip(b"\0").decode()
+    for _ in range(2):
+        ptx.write_text(text)
+        out = str(cubin) if cubin is not None else "/dev/null"
+        run = subprocess.run([ptxas, f"-arch=sm_{arch}", "-v", str(ptx), "-o", out], capture_output=True)
+        err = run.stderr.decode()
+        old = re.search(r"current version is '([0-9.]+)'", err)
+        if run.returncode == 0 or old is None:
+            break
+        # Warp's NVRTC may be newer than the toolkit's ptxas: declare the ISA version ptxas knows
+        text = re.sub(r"^\.version [0-9.]+", f".version {old.group(1)}", text, flags=re.M)
+    if run.returncode != 0:
+        raise RuntimeError(f"ptxas failed on {ptx}:\n{err}")
+    return err
+
+
 def ptxas_report(arch: int) -> None:
     """Registers, stack frame and spills of the fluid kernels for sm_<arch> (needs ``ptxas``, no GPU)."""
     from warpdem.kernels import fluid_advection, hsmac
@@ -197,20 +218,7 @@ def ptxas_report(arch: int) -> None:
     print(f"{'kernel':>24} {'registers':>9} {'stack B':>8} {'spill st B':>10} {'spill ld B':>10}")
     with tempfile.TemporaryDirectory() as tmp:
         for module in (fluid_advection, hsmac):
-            paths = wp.compile_aot_module(module, arch=arch, module_dir=tmp, use_ptx=True)
-            ptx = Path(paths[0])
-            text = ptx.read_bytes().rstrip(b"\0").decode()
-            for _ in range(2):
-                ptx.write_text(text)
-                run = subprocess.run(
-                    [ptxas, f"-arch=sm_{arch}", "-v", str(ptx), "-o", "/dev/null"], capture_output=True
-                )
-                err = run.stderr.decode()
-                old = re.search(r"current version is '([0-9.]+)'", err)
-                if run.returncode == 0 or old is None:
-                    break
-                # Warp's NVRTC may be newer than the toolkit's ptxas: declare the ISA version ptxas knows
-                text = re.sub(r"^\.version [0-9.]+", f".version {old.group(1)}", text, flags=re.M)
+            err = run_ptxas(ptxas, module, arch, Path(tmp))
             name, frame = None, []
             for line in err.splitlines():
                 entry = re.search(r"Compiling entry function '(\w+?)_[0-9a-f]+_cuda_kernel_(forward|backward)'", line)

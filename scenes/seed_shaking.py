@@ -10,9 +10,12 @@ Steps: (1) the loose packing is made by raining the particles into the container
 letting them settle (scenes/deposit.py with ``water = true``), cached by its parameters and
 reused, so every shaking run starts from the same packing; (2) shaking in the table's frame
 (default: body force -a(t) on particles and fluid) or by moving the container's particles
-kinematically (``shaking = "kinematic"``), with the excess pore pressure model on (``gate``
-true: generation only where the contact-force sum rises) or off (the pure porosity rule), in the
-paper's closed domain or with an open top (``open_top``: p_ex = 0 on the top face).
+kinematically (``shaking = "kinematic"``: the container moves inside the fixed tank; a table that
+starts from rest with a(t) = A sin(2 pi f t) drifts at A / (2 pi f) on average, into the tank's
+wall at 0.23 s, so that mode needs ``phase`` = pi/2: :func:`table_displacement`), with the
+excess pore pressure model on (``gate`` true: generation only where the contact-force sum rises)
+or off (the pure porosity rule), in the paper's closed domain or with an open top (``open_top``:
+p_ex = 0 on the top face).
 
 Outputs in OUT: ``shaking.usdc`` (particles, and fluid cells with velocity, pressure, p_ex,
 porosity); ``history.csv`` (p_ex of every cell, mean p_ex, particles outside the container,
@@ -61,6 +64,7 @@ class Params(deposit.Params):
     gate: bool = param(True, "generate p_ex only where the contact-force sum rose (false: pure porosity rule)")
     open_top: bool = param(False, "free water surface on top (p_ex = 0) instead of the paper's closed domain")
     shaking: str = param("frame", "'frame' (body force -a(t) in the table frame) or 'kinematic' (move the container)")
+    phase: float = param(0.0, "phase of the table acceleration a(t) = A sin(2 pi f t + phase) [rad] (0: the paper)")
     drag: str = param("ergun_wen_yu", "drag law: ergun_wen_yu | di_felice")
     fluid_substeps: int = param(1, "advance the fluid every N DEM steps (1 reproduces the paper)")
     step_kernel: str = param("auto", "auto | graph | persistent: how stretches of steps are launched (Simulation)")
@@ -76,6 +80,8 @@ class Params(deposit.Params):
             check_positive(name, getattr(self, name))
         if self.shaking not in ("frame", "kinematic"):
             raise ConfigError(f"shaking = {self.shaking!r} must be 'frame' or 'kinematic'")
+        if self.shaking == "kinematic":
+            self.check_table_travel()
         if self.fluid_substeps < 1:
             raise ConfigError(f"fluid_substeps = {self.fluid_substeps} must be >= 1")
         check_step_kernel(self.step_kernel, self.block_dim)  # before the deposition, not after it
@@ -87,6 +93,34 @@ class Params(deposit.Params):
             steps = t / self.shake_frame_interval
             if abs(steps - round(steps)) > 1e-6:
                 raise ConfigError(f"figure_times entry {t} s must be a multiple of shake_frame_interval")
+
+    def check_table_travel(self) -> None:
+        """Kinematic shaking moves the container inside the fixed tank: refuse a table motion that takes
+        the container's outer wall into the tank's side wall before the run ends."""
+        lo, _hi = deposit.container_geometry(deposit_params(self))
+        gap = lo[0] - self.wall_diameter  # from the container's outer face to the tank's side wall
+        t = np.linspace(0.0, self.duration, 20_001)
+        travel = np.abs(table_displacement(t, self.amplitude, self.frequency, self.phase))
+        if travel.max() >= gap:
+            k = int(np.argmax(travel >= gap))
+            omega = 2.0 * np.pi * self.frequency
+            raise ConfigError(
+                f"shaking = 'kinematic' with phase = {self.phase:g} rad: the container, starting from rest, "
+                f"drifts at (A / 2 pi f) cos(phase) = {self.amplitude / omega * np.cos(self.phase):.4g} m/s and "
+                f"reaches the tank's side wall ({1e3 * gap:.1f} mm away) at t = {t[k]:.3f} s, before the end of "
+                f"the run (duration = {self.duration:g} s). Take phase = pi/2 = {np.pi / 2:.7f} (a = A cos 2 pi f t: "
+                f"the displacement stays in [0, 2A/(2 pi f)^2] = [0, {2e3 * self.amplitude / omega**2:.2f}] mm), "
+                "or a shorter duration"
+            )
+
+
+def table_displacement(t, amplitude: float, frequency: float, phase: float):
+    """Displacement [m] of a table that starts from rest at x = 0 with acceleration A sin(w t + phase),
+    w = 2 pi f: X(t) = (A/w) cos(phase) t - (A/w^2) (sin(w t + phase) - sin(phase)).  The first term
+    is the drift of a start from rest; with phase = pi/2 it vanishes and X = (A/w^2)(1 - cos w t)."""
+    omega = 2.0 * np.pi * frequency
+    t = np.asarray(t, np.float64)
+    return amplitude / omega * np.cos(phase) * t - amplitude / omega**2 * (np.sin(omega * t + phase) - np.sin(phase))
 
 
 def deposit_params(p: Params) -> deposit.Params:
@@ -173,10 +207,10 @@ def shaking_simulation(p: Params, data: dict, device: str):
         contact_lanes=p.contact_lanes,
     )
     start_from_packing(sim, data)
-    table = wd.Sinusoid(amplitude=p.amplitude, frequency=p.frequency, direction=(1.0, 0.0, 0.0))
+    table = wd.Sinusoid(amplitude=p.amplitude, frequency=p.frequency, direction=(1.0, 0.0, 0.0), phase=p.phase)
     if p.shaking == "frame":
         # in the table's frame every body feels -a_table(t); the fluid's hydrostatic part follows it
-        sim.set_body_acceleration(wd.Sinusoid(amplitude=p.amplitude, frequency=p.frequency, direction=(-1.0, 0, 0)))
+        sim.set_body_acceleration(dataclasses.replace(table, direction=(-1.0, 0.0, 0.0)))
     else:
         sim.set_table_motion(table)
     return sim, table
@@ -299,6 +333,7 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
         "gate": p.gate,
         "open_top": p.open_top,
         "shaking": p.shaking,
+        "phase": p.phase,
         "fluid_substeps": p.fluid_substeps,
         "step_kernel": sim.step_kernel,  # what step_kernel = "auto" chose
         "packing": packing,

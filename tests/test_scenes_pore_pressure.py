@@ -90,3 +90,43 @@ def test_a_cached_packing_is_keyed_on_the_code_that_made_it(tmp_path):
     (code / "c.txt").write_text("not code")
     assert source_digest([code]) == first  # only the Python sources count
     assert deposit.packing_key(deposit.Params())["code"] == source_digest()
+
+
+def test_kinematic_shaking_keeps_the_container_in_the_tank(tmp_path, monkeypatch):
+    """Kinematic shaking moves the container inside the fixed tank.  A table starting from rest with the
+    paper's a(t) = A sin(2 pi f t) drifts at A/(2 pi f) = 6.4 cm/s: its outer wall, 13 mm from the tank's
+    side wall, would reach it at t = 0.23 s, so the 1-s run is refused before any deposition, naming
+    ``phase`` (it used to fail at 0.29 s with a 2-radius overlap).  With phase = pi/2 the container
+    follows X(t) = (A/w^2)(1 - cos w t), checked against the fixed particles' positions after 4 ms
+    (analytic, within the first-order bound dt max|V| of the position update, 0.4 % of X here); in the
+    table frame the phase enters the body acceleration -a(0)."""
+    monkeypatch.setenv("WARPDEM_CACHE", str(tmp_path / "cache"))
+    with pytest.raises(wd.ConfigError, match=r"phase = 0 rad.*side wall \(13\.0 mm away\) at t = 0\.230 s"):
+        seed_shaking.Params(shaking="kinematic").validate()
+    seed_shaking.Params(shaking="kinematic", duration=0.2).validate()  # 12.7 mm of drift: still inside
+    # the displacement formula against a double integral of a(t) (trapezoids, 2e5 intervals)
+    t = np.linspace(0.0, 1.0, 200_001)
+    a = 2.0 * np.sin(2 * np.pi * 5.0 * t + 0.3)
+    v = np.concatenate([[0.0], np.cumsum(0.5 * (a[1:] + a[:-1]) * np.diff(t))])
+    x = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(t))])
+    assert np.abs(seed_shaking.table_displacement(t, 2.0, 5.0, 0.3) - x).max() < 1e-9
+
+    p = seed_shaking.Params(
+        particle_count=12, max_duration=0.02, settle_speed=1.0, duration=1.0, shaking="kinematic", phase=np.pi / 2
+    )
+    p.validate()
+    data, _ = seed_shaking.settled_packing(p, tmp_path, "cpu", quiet=True)
+    sim, _table = seed_shaking.shaking_simulation(p, data, "cpu")
+    fixed = sim.model.host.fixed != 0
+    x0 = sim.state().x[fixed]
+    sim.step(4000)
+    moved = sim.state().x[fixed] - x0
+    expected = seed_shaking.table_displacement(sim.time, 2.0, 5.0, np.pi / 2)  # 16.0 um
+    assert expected == pytest.approx(2.0 / (2 * np.pi * 5.0) ** 2 * (1 - np.cos(2 * np.pi * 5.0 * 0.004)))
+    # x += dt V per step is a rectangle rule of the table velocity: first order, within dt max|V| = 64 nm
+    assert np.abs(moved[:, 0] - expected).max() < sim.dt * 2.0 / (2 * np.pi * 5.0)
+    assert np.abs(moved[:, 1:]).max() < 1e-12
+
+    frame = seed_shaking.Params(particle_count=12, max_duration=0.02, settle_speed=1.0, phase=np.pi / 2)
+    sim, _table = seed_shaking.shaking_simulation(frame, data, "cpu")
+    assert sim.clock.body_acceleration.numpy()[0] == pytest.approx([-2.0, 0.0, 0.0], abs=1e-6)

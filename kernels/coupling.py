@@ -418,9 +418,11 @@ def porosity_from_solid(
     gate_mode: int,
     # State in:
     cell_solid: wp.array3d(dtype=wp.float64),
+    cell_wall: wp.array3d(dtype=wp.float64),
     cell_force: wp.array3d(dtype=wp.float64),
     # In/out: the values of the last fluid step in, this step's out
     cell_solid_prev: wp.array3d(dtype=wp.float64),
+    cell_wall_prev: wp.array3d(dtype=wp.float64),
     cell_force_prev: wp.array3d(dtype=wp.float64),
     # Out:
     cell_gate_out: wp.array3d(dtype=int),
@@ -431,11 +433,22 @@ def porosity_from_solid(
 ):
     """eps = 1 - V_s / V_cell (float64, floored); the gate G (GATE_*: 1, or 1 where the sum of contact
     normal forces in the cell rose since the last fluid step (SEED.md sec. 2), or 0); the volume
-    source s = -G d(eps)/dt_f of the continuity, d(eps) kept in float64 for the pore-pressure stage;
-    then this step's solid volume and force sum become the "last" ones."""
+    source s = -[G (d(eps) - d(eps)_wall) + d(eps)_wall] / dt_f of the continuity (none with GATE_NONE),
+    d(eps) kept in float64 for the pore-pressure stage; then this step's solid volume, wall volume and
+    force sum become the "last" ones.
+
+    ``cell_wall`` is the part of ``cell_solid`` held by the fixed particles without a prescribed velocity
+    (a container).  It changes only while a table moves them (kinematic shaking), and then the water it
+    displaces is a source in every cell, gate or no gate: a wall driven through the water displaces it
+    whether or not any contact is loaded.  The gate sorts the free particles' porosity change alone
+    (compaction of the skeleton against particles moving through the water).  Without it, a container
+    shaken kinematically in a closed box would add its displaced volume only in the cells where contact
+    forces happened to rise and ratchet the mean pressure up (30 MPa in the 1-s seed case)."""
     i, j, k = wp.tid()
     solid = cell_solid[i, j, k]
+    wall = cell_wall[i, j, k]
     d_eps = (cell_solid_prev[i, j, k] - solid) / cell_volume
+    d_wall = (cell_wall_prev[i, j, k] - wall) / cell_volume
     eps = wp.float64(1.0) - solid / cell_volume
     eps32 = float(eps)
     if eps32 < porosity_floor:
@@ -444,15 +457,19 @@ def porosity_from_solid(
     cell_porosity_out[i, j, k] = eps32
     force = cell_force[i, j, k]
     gate = int(1)
+    sourced = wp.float64(1.0)
     if gate_mode == GATE_NONE:
         gate = 0
+        sourced = wp.float64(0.0)
     elif gate_mode == GATE_CONTACT:
         if force <= cell_force_prev[i, j, k]:
             gate = 0
     cell_gate_out[i, j, k] = gate
-    cell_source_out[i, j, k] = -float(d_eps) / fluid_dt_in[0] * float(gate)
+    d_source = sourced * (wp.float64(gate) * (d_eps - d_wall) + d_wall)
+    cell_source_out[i, j, k] = -float(d_source) / fluid_dt_in[0]
     cell_delta_porosity_out[i, j, k] = d_eps
     cell_solid_prev[i, j, k] = solid
+    cell_wall_prev[i, j, k] = wall
     cell_force_prev[i, j, k] = force
 
 

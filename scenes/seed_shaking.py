@@ -193,6 +193,14 @@ def outside_container(x: np.ndarray, lo, hi) -> np.ndarray:
     return (x[:, 0] < lo[0]) | (x[:, 0] > hi[0]) | (x[:, 1] < lo[1]) | (x[:, 1] > hi[1]) | (x[:, 2] > hi[2])
 
 
+def count_outside(p: Params, t: float, x_free: np.ndarray, lo, hi) -> int:
+    """Free particles outside the container at time t: with kinematic shaking, outside the box where the
+    table has carried it by then (``table_displacement``), else outside its fixed box."""
+    if p.shaking == "kinematic":
+        x_free = x_free - np.array([table_displacement(t, p.amplitude, p.frequency, p.phase), 0.0, 0.0])
+    return int(outside_container(x_free, lo, hi).sum())
+
+
 def shaking_simulation(p: Params, data: dict, device: str):
     """The shaking run's Simulation, started from the settled packing ``data``, with the shaking set
     (in the table frame or kinematic, ``p.shaking``); returns (sim, the table's acceleration a(t))."""
@@ -218,6 +226,15 @@ def shaking_simulation(p: Params, data: dict, device: str):
 
 def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | None = None) -> dict:
     p.validate()
+    if p.shaking == "kinematic" and p.gate:
+        # measured 2026-12-16, CPU, 1 s, phase = pi/2: closed 14.6 MPa at 1 s, open top -30 kPa; gate off: -1.1 kPa
+        log.warning(
+            "shaking = 'kinematic' with gate = true: the contact-force gate is the paper's rule in the table's "
+            "frame. With the container carried through the fixed cells, the gate also sorts the packing's rigid "
+            "transport from cell to cell, so p_ex ratchets (the 1-s case: 14.6 MPa at 1 s in the closed box, "
+            "-30 kPa peak with the open top, against -1.1 kPa with gate = false). Use shaking = 'frame' for the "
+            "paper's model"
+        )
     data, packing = settled_packing(p, out, device, quiet)
     sim, table = shaking_simulation(p, data, device)
     model = sim.model
@@ -248,7 +265,7 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
         vel = fluid.cell_velocity().reshape(-1, 3)
         eps = fluid.porosity().reshape(-1)
         force = s.coupling.cell_force.sum.numpy().reshape(-1).copy()
-        out_count = int(outside_container(st.x[free], lo, hi).sum())
+        out_count = count_outside(p, s.time, st.x[free], lo, hi)
         history.add(
             time=s.time,
             table_acceleration=float(table(s.time)[0]),

@@ -176,3 +176,46 @@ def test_packing_at_rest_keeps_zero_excess_pressure(device, tmp_path, request):
             sim.step(1000)
             peak = max(peak, float(np.abs(sim.fluid.pressure()).max()))
         assert peak < 0.05 * sigma, (dt, peak)
+
+
+def moving_wall_box(device, volume_source):
+    """A sealed, water-filled box of 2 x 1 x 1 cells; a wall of two fixed spheres on the face between
+    them, moved along +x by the table (set_table_motion, a = A cos w t: X = (A/w^2)(1 - cos w t)); no
+    free particle, so no contact and the gate is closed everywhere."""
+    k_w = 2.04e9
+    h = 4e-3
+    grid = FluidGrid(shape=(2, 1, 1), spacing=(h, 3e-3, h), origin=(0.0, 0.0, 0.0))
+    cfg = FluidConfig(density=RHO_F, viscosity=1e-6, velocity_scale=0.01, inverse_bulk_modulus=1.0 / k_w)
+    b = wd.SceneBuilder()
+    b.add_particles([[h, 1.5e-3, 1e-3], [h, 1.5e-3, 3e-3]], 0.9e-3, wd.Material(1e9, 0.3, 2500.0), fixed=True)
+    b.set_fluid(grid, cfg, CouplingConfig(volume_source=volume_source))
+    sim = wd.Simulation(b.finalize(device=device), dt=1e-5, gravity=(0.0, 0.0, -9.81))
+    sim.set_table_motion(wd.Sinusoid(amplitude=2.0, frequency=5.0, direction=(1, 0, 0), phase=np.pi / 2))
+    return sim
+
+
+def test_a_wall_moved_by_the_table_displaces_water_whatever_the_gate(device):
+    """Walls moved by the table (kinematic shaking) displace the water they cross whether or not any
+    contact is loaded: their porosity change is a volume source in every cell, and the gate sorts only
+    the free particles' (kernels.coupling.porosity_from_solid).  With no free particle, the gated run
+    must therefore equal the pure porosity rule (bit for bit), and in both the water pushed out of
+    cell 1 as the wall enters it leaves through the middle face: eps u A there = -dV_s1/dt (volume
+    conservation; the storage term's share is K_w^-1 V dp/dt, below 1e-6 of it here), within 1e-3.
+    Before this rule the gated run dropped the wall's source in every cell with no rising contact
+    force, and the seed case shaken kinematically in its closed box ratcheted up to 30 MPa."""
+    runs = {}
+    for mode in ("gated", "full"):
+        sim = moving_wall_box(device, mode)
+        sim.step(2000)  # 20 ms: the wall moves by 0.39 mm
+        c = sim.coupling
+        v_before = c.cell_solid.numpy()[1, 0, 0]
+        sim.step(1)  # one more fluid step: the solid volume's rate over it
+        v_after = c.cell_solid.numpy()[1, 0, 0]
+        u = sim.fluid.face_velocities()[0][1, 0, 0]
+        eps = float(sim.fluid.face_porosity[0].numpy()[1, 0, 0])
+        runs[mode] = (u, eps, (v_after - v_before) / sim.dt, sim.fluid.pressure())
+    (u, eps, rate, p), (u_full, _, _, p_full) = runs["gated"], runs["full"]
+    assert u == u_full and np.array_equal(p, p_full)
+    assert rate > 0.0  # the wall enters cell 1
+    area = 3e-3 * 4e-3
+    assert eps * u * area == pytest.approx(-rate, rel=1e-3)

@@ -140,8 +140,8 @@ def test_volume_beyond_a_face_folds_or_wraps(device):
 def test_static_base_plus_moving_particles_equals_the_full_sum(device, table_motion):
     """The coupling adds the volume of fixed, unmoving particles once (a static base) and only the
     other particles each fluid step.  Reference: the full sum over every particle at the same
-    positions (relative 1e-12).  With the table moving the fixed particles (kinematic shaking) there
-    is no static base: checked after they have moved by more than a tenth of a cell."""
+    positions (relative 1e-12).  With the table moving the fixed particles (kinematic shaking) their
+    base is recomputed every fluid step: checked after they have moved by more than a tenth of a cell."""
     from warpdem.coupling import CouplingConfig
     from warpdem.fluid import FluidConfig, FluidGrid
 

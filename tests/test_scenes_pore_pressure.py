@@ -8,7 +8,7 @@ import pytest
 from pxr import Usd
 
 import warpdem as wd
-from warpdem.scenes import liquefaction_column, seed_shaking, seed_shaking_3d
+from warpdem.scenes import deposit, liquefaction_column, seed_shaking, seed_shaking_3d
 
 
 @pytest.mark.parametrize("module", [seed_shaking, seed_shaking_3d])
@@ -130,3 +130,21 @@ def test_kinematic_shaking_keeps_the_container_in_the_tank(tmp_path, monkeypatch
     frame = seed_shaking.Params(particle_count=12, max_duration=0.02, settle_speed=1.0, phase=np.pi / 2)
     sim, _table = seed_shaking.shaking_simulation(frame, data, "cpu")
     assert sim.clock.body_acceleration.numpy()[0] == pytest.approx([-2.0, 0.0, 0.0], abs=1e-6)
+
+
+def test_kinematic_shaking_counts_particles_against_the_moving_container(tmp_path, monkeypatch):
+    """With kinematic shaking the container moves 4 mm in 0.1 s and carries its beads: the count of
+    particles outside follows it (none), where a count against its starting box finds some (the beads
+    near its +x wall are then beyond that box's wall)."""
+    monkeypatch.setenv("WARPDEM_CACHE", str(tmp_path / "cache"))
+    p = seed_shaking.Params(
+        particle_count=12, max_duration=0.02, settle_speed=1.0, duration=0.1, shaking="kinematic", phase=np.pi / 2
+    )
+    data, _ = seed_shaking.settled_packing(p, tmp_path, "cpu", quiet=True)
+    sim, _table = seed_shaking.shaking_simulation(p, data, "cpu")
+    sim.step(100_000)
+    x = sim.state().x[sim.model.host.fixed == 0]
+    lo, hi = deposit.container_geometry(seed_shaking.deposit_params(p))
+    assert seed_shaking.table_displacement(sim.time, 2.0, 5.0, np.pi / 2) == pytest.approx(4.05e-3, rel=1e-3)
+    assert seed_shaking.outside_container(x, lo, hi).sum() >= 1
+    assert seed_shaking.count_outside(p, sim.time, x, lo, hi) == 0

@@ -78,7 +78,10 @@ class Coupling:
     Device arrays:
         cell_solid, cell_solid_prev   float64 (nx, ny, nz) [m^3], solid volume now / at the last fluid step
         cell_solid_static             float64 (nx, ny, nz) [m^3], the part of cell_solid from fixed particles
-                                      that never move (added once; zero while the table moves them)
+                                      without a prescribed velocity (a container): added once while they stay
+                                      put, recomputed every fluid step while the table moves them
+        cell_solid_static_prev        the same at the last fluid step (the water such walls displace is a
+                                      volume source whatever the gate: kernels.coupling.porosity_from_solid)
         cell_delta_porosity           float64 (nx, ny, nz) [-], eps change over the last fluid interval
         cell_gate                     int (nx, ny, nz), 1 where the volume source is applied ("gated")
         cell_force.sum, cell_force_prev  float64 (nx, ny, nz) [N], sum of the normal forces of the contacts
@@ -102,8 +105,9 @@ class Coupling:
         #: axes whose solid volume wraps round (periodic fluid boundaries)
         self.periodic = tuple(int(fluid.config.boundary(f"{a}-").kind == "periodic") for a in "xyz")
         self.cell_solid = wp.zeros(shape, dtype=wp.float64, device=dev)
-        #: solid volume of the fixed particles that never move (no prescribed velocity, no table motion)
+        #: solid volume of the fixed particles without a prescribed velocity (static unless the table moves them)
         self.cell_solid_static = wp.zeros(shape, dtype=wp.float64, device=dev)
+        self.cell_solid_static_prev = wp.zeros(shape, dtype=wp.float64, device=dev)
         self.fixed_particles_move = False
         self.cell_solid_prev = wp.zeros(shape, dtype=wp.float64, device=dev)
         self.cell_delta_porosity = wp.zeros(shape, dtype=wp.float64, device=dev)
@@ -137,14 +141,10 @@ class Coupling:
     def reset(self, state) -> None:
         """Porosity, fluid samples and no source from the particles' current positions (a new start)."""
         fluid = self.fluid
-        if self.fixed_particles_move:
-            self.cell_solid_static.zero_()
-        else:
-            compute_solid_volume(
-                self.grid, self.model, state, self.cell_solid_static, periodic=self.periodic, select=SELECT_STATIC
-            )
+        self._static_volume(state)
         self._solid_volume(state)
         wp.copy(self.cell_solid_prev, self.cell_solid)
+        wp.copy(self.cell_solid_static_prev, self.cell_solid_static)
         self._porosity()
         for a in range(3):
             wp.copy(fluid.face_porosity_prev[a], fluid.face_porosity[a])
@@ -235,10 +235,12 @@ class Coupling:
                 self.interval_dt,
                 mode,
                 self.cell_solid,
+                self.cell_solid_static,
                 self.cell_force.sum,
             ],
             outputs=[
                 self.cell_solid_prev,
+                self.cell_solid_static_prev,
                 self.cell_force_prev,
                 self.cell_gate,
                 f.cell_porosity,
@@ -258,15 +260,21 @@ class Coupling:
         )
 
     def set_fixed_particles_move(self, state) -> None:
-        """The table moves the fixed particles (Simulation.set_table_motion): no static solid volume."""
+        """The table moves the fixed particles (Simulation.set_table_motion): their solid volume is
+        recomputed every fluid step."""
         self.fixed_particles_move = True
         self.reset(state)
 
+    def _static_volume(self, state) -> None:
+        compute_solid_volume(
+            self.grid, self.model, state, self.cell_solid_static, periodic=self.periodic, select=SELECT_STATIC
+        )
+
     def _solid_volume(self, state) -> None:
-        """cell_solid at the current positions: the static base plus the particles that move."""
+        """cell_solid at the current positions: the fixed particles' base (recomputed first while the
+        table moves them) plus the other particles."""
         if self.fixed_particles_move:
-            compute_solid_volume(self.grid, self.model, state, self.cell_solid, periodic=self.periodic)
-            return
+            self._static_volume(state)
         compute_solid_volume(
             self.grid,
             self.model,
@@ -305,6 +313,8 @@ class Coupling:
         return {
             "coupling_cell_solid": self.cell_solid,
             "coupling_cell_solid_prev": self.cell_solid_prev,
+            "coupling_cell_solid_static": self.cell_solid_static,
+            "coupling_cell_solid_static_prev": self.cell_solid_static_prev,
             "coupling_cell_delta_porosity": self.cell_delta_porosity,
             "coupling_cell_gate": self.cell_gate,
             "coupling_cell_force": self.cell_force.sum,

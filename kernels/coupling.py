@@ -443,7 +443,9 @@ def porosity_from_solid(
     whether or not any contact is loaded.  The gate sorts the free particles' porosity change alone
     (compaction of the skeleton against particles moving through the water).  Without it, a container
     shaken kinematically in a closed box would add its displaced volume only in the cells where contact
-    forces happened to rise and ratchet the mean pressure up (30 MPa in the 1-s seed case)."""
+    forces happened to rise and ratchet the mean pressure up (30 MPa in the 1-s seed case).  The
+    packing's own rigid transport through the fixed cells is still gated (14.6 MPa in that case): the
+    gate is the paper's rule in the table's frame, and the seed scene warns on kinematic shaking with it."""
     i, j, k = wp.tid()
     solid = cell_solid[i, j, k]
     wall = cell_wall[i, j, k]

@@ -200,7 +200,8 @@ def test_a_wall_moved_by_the_table_displaces_water_whatever_the_gate(device):
     the free particles' (kernels.coupling.porosity_from_solid).  With no free particle, the gated run
     must therefore equal the pure porosity rule (bit for bit), and in both the water pushed out of
     cell 1 as the wall enters it leaves through the middle face: eps u A there = -dV_s1/dt (volume
-    conservation; the storage term's share is K_w^-1 V dp/dt, below 1e-6 of it here), within 1e-3.
+    conservation; the storage term's share, K_w^-1 V dp/dt, is ~1.4e-6 of it here), within 1e-4
+    (measured 9e-7).
     Before this rule the gated run dropped the wall's source in every cell with no rising contact
     force, and the seed case shaken kinematically in its closed box ratcheted up to 30 MPa."""
     runs = {}
@@ -218,4 +219,4 @@ def test_a_wall_moved_by_the_table_displaces_water_whatever_the_gate(device):
     assert u == u_full and np.array_equal(p, p_full)
     assert rate > 0.0  # the wall enters cell 1
     area = 3e-3 * 4e-3
-    assert eps * u * area == pytest.approx(-rate, rel=1e-3)
+    assert eps * u * area == pytest.approx(-rate, rel=1e-4)

@@ -206,6 +206,23 @@ def run_ptxas(ptxas: str, module, arch: int, folder: Path, cubin: Path | None = 
     return err
 
 
+def resources(report: str) -> dict[str, dict]:
+    """{entry function: registers, stack frame, spill stores and loads [bytes]} from a ``ptxas -v`` report."""
+    out, name, frame = {}, None, ["0", "0", "0"]
+    for line in report.splitlines():
+        entry = re.search(r"Compiling entry function '(\w+)'", line)
+        if entry:
+            name, frame = entry.group(1), ["0", "0", "0"]
+        elif name and "stack frame" in line:
+            frame = re.findall(r"(\d+) bytes", line)[:3]
+        elif name and "Used" in line:
+            regs = int(re.search(r"Used (\d+) registers", line).group(1))
+            stack, spill_st, spill_ld = (int(v) for v in frame)
+            out[name] = {"registers": regs, "stack": stack, "spill_st": spill_st, "spill_ld": spill_ld}
+            name = None
+    return out
+
+
 def ptxas_report(arch: int) -> None:
     """Registers, stack frame and spills of the fluid kernels for sm_<arch> (needs ``ptxas``, no GPU)."""
     from warpdem.kernels import fluid_advection, hsmac
@@ -218,19 +235,11 @@ def ptxas_report(arch: int) -> None:
     print(f"{'kernel':>24} {'registers':>9} {'stack B':>8} {'spill st B':>10} {'spill ld B':>10}")
     with tempfile.TemporaryDirectory() as tmp:
         for module in (fluid_advection, hsmac):
-            err = run_ptxas(ptxas, module, arch, Path(tmp))
-            name, frame = None, []
-            for line in err.splitlines():
-                entry = re.search(r"Compiling entry function '(\w+?)_[0-9a-f]+_cuda_kernel_(forward|backward)'", line)
-                if entry:
-                    name = entry.group(1) if entry.group(2) == "forward" else None
-                    frame = ["0", "0", "0"]
-                elif name and "stack frame" in line:
-                    frame = re.findall(r"(\d+) bytes", line)  # stack frame, spill stores, spill loads
-                elif name and "Used" in line:
-                    regs = re.search(r"Used (\d+) registers", line).group(1)
-                    print(f"{name:>24} {regs:>9} {frame[0]:>8} {frame[1]:>10} {frame[2]:>10}")
-                    name = None
+            for entry, r in resources(run_ptxas(ptxas, module, arch, Path(tmp))).items():
+                kernel = re.fullmatch(r"(\w+?)_[0-9a-f]+_cuda_kernel_forward", entry)
+                if kernel:
+                    name = kernel.group(1)
+                    print(f"{name:>24} {r['registers']:>9} {r['stack']:>8} {r['spill_st']:>10} {r['spill_ld']:>10}")
 
 
 def main(argv=None) -> None:

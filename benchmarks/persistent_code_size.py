@@ -23,14 +23,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import shutil
 import struct
 import tempfile
 from pathlib import Path
 
 import warp as wp
-from fluid_throughput import run_ptxas
+from fluid_throughput import resources, run_ptxas
 
 from warpdem import precision
 from warpdem.persistent import PersistentSteps, _If, _Launch, _While, record
@@ -52,23 +51,6 @@ def text_sections(cubin: Path) -> dict[str, int]:
         name = b[names_at + h[0] : b.index(b"\0", names_at + h[0])].decode()
         if name.startswith(".text."):
             out[name[len(".text.") :]] = h[5]
-    return out
-
-
-def resources(report: str) -> dict[str, dict]:
-    """{kernel name: registers, stack frame, spill stores and loads [bytes]} from ``ptxas -v``."""
-    out, name, frame = {}, None, ["0", "0", "0"]
-    for line in report.splitlines():
-        entry = re.search(r"Compiling entry function '(\w+)'", line)
-        if entry:
-            name, frame = entry.group(1), ["0", "0", "0"]
-        elif name and "stack frame" in line:
-            frame = re.findall(r"(\d+) bytes", line)[:3]
-        elif name and "Used" in line:
-            regs = int(re.search(r"Used (\d+) registers", line).group(1))
-            stack, spill_st, spill_ld = (int(v) for v in frame)
-            out[name] = {"registers": regs, "stack": stack, "spill_st": spill_st, "spill_ld": spill_ld}
-            name = None
     return out
 
 

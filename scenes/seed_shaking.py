@@ -12,7 +12,7 @@ reused, so every shaking run starts from the same packing; (2) shaking in the ta
 (default: body force -a(t) on particles and fluid) or by moving the container's particles
 kinematically (``shaking = "kinematic"``: the container moves inside the fixed tank; a table that
 starts from rest with a(t) = A sin(2 pi f t) drifts at A / (2 pi f) on average, into the tank's
-wall at 0.23 s, so that mode needs ``phase`` = pi/2: :func:`table_displacement`), with the
+wall at 0.23 s, so that mode needs ``phase`` = pi/2: ``Sinusoid.displacement``), with the
 excess pore pressure model on (``gate`` true: generation only where the contact-force sum rises)
 or off (the pure porosity rule), in the paper's closed domain or with an open top (``open_top``:
 p_ex = 0 on the top face).
@@ -100,7 +100,7 @@ class Params(deposit.Params):
         lo, _hi = deposit.container_geometry(deposit_params(self))
         gap = lo[0] - self.wall_diameter  # from the container's outer face to the tank's side wall
         t = np.linspace(0.0, self.duration, 20_001)
-        travel = np.abs(table_displacement(t, self.amplitude, self.frequency, self.phase))
+        travel = np.abs(table_acceleration(self).displacement(t)[:, 0])
         if travel.max() >= gap:
             k = int(np.argmax(travel >= gap))
             omega = 2.0 * np.pi * self.frequency
@@ -112,15 +112,6 @@ class Params(deposit.Params):
                 f"the displacement stays in [0, 2A/(2 pi f)^2] = [0, {2e3 * self.amplitude / omega**2:.2f}] mm), "
                 "or a shorter duration"
             )
-
-
-def table_displacement(t, amplitude: float, frequency: float, phase: float):
-    """Displacement [m] of a table that starts from rest at x = 0 with acceleration A sin(w t + phase),
-    w = 2 pi f: X(t) = (A/w) cos(phase) t - (A/w^2) (sin(w t + phase) - sin(phase)).  The first term
-    is the drift of a start from rest; with phase = pi/2 it vanishes and X = (A/w^2)(1 - cos w t)."""
-    omega = 2.0 * np.pi * frequency
-    t = np.asarray(t, np.float64)
-    return amplitude / omega * np.cos(phase) * t - amplitude / omega**2 * (np.sin(omega * t + phase) - np.sin(phase))
 
 
 def deposit_params(p: Params) -> deposit.Params:
@@ -193,11 +184,16 @@ def outside_container(x: np.ndarray, lo, hi) -> np.ndarray:
     return (x[:, 0] < lo[0]) | (x[:, 0] > hi[0]) | (x[:, 1] < lo[1]) | (x[:, 1] > hi[1]) | (x[:, 2] > hi[2])
 
 
+def table_acceleration(p: Params) -> wd.Sinusoid:
+    """The table's acceleration a(t) = A sin(2 pi f t + phase) along +x."""
+    return wd.Sinusoid(amplitude=p.amplitude, frequency=p.frequency, direction=(1.0, 0.0, 0.0), phase=p.phase)
+
+
 def count_outside(p: Params, t: float, x_free: np.ndarray, lo, hi) -> int:
     """Free particles outside the container at time t: with kinematic shaking, outside the box where the
-    table has carried it by then (``table_displacement``), else outside its fixed box."""
+    table has carried it by then (``Sinusoid.displacement``), else outside its fixed box."""
     if p.shaking == "kinematic":
-        x_free = x_free - np.array([table_displacement(t, p.amplitude, p.frequency, p.phase), 0.0, 0.0])
+        x_free = x_free - table_acceleration(p).displacement(t)
     return int(outside_container(x_free, lo, hi).sum())
 
 
@@ -215,7 +211,7 @@ def shaking_simulation(p: Params, data: dict, device: str):
         contact_lanes=p.contact_lanes,
     )
     start_from_packing(sim, data)
-    table = wd.Sinusoid(amplitude=p.amplitude, frequency=p.frequency, direction=(1.0, 0.0, 0.0), phase=p.phase)
+    table = table_acceleration(p)
     if p.shaking == "frame":
         # in the table's frame every body feels -a_table(t); the fluid's hydrostatic part follows it
         sim.set_body_acceleration(dataclasses.replace(table, direction=(-1.0, 0.0, 0.0)))

@@ -109,7 +109,7 @@ def test_kinematic_shaking_keeps_the_container_in_the_tank(tmp_path, monkeypatch
     a = 2.0 * np.sin(2 * np.pi * 5.0 * t + 0.3)
     v = np.concatenate([[0.0], np.cumsum(0.5 * (a[1:] + a[:-1]) * np.diff(t))])
     x = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(t))])
-    assert np.abs(seed_shaking.table_displacement(t, 2.0, 5.0, 0.3) - x).max() < 1e-9
+    assert np.abs(wd.Sinusoid(2.0, 5.0, phase=0.3).displacement(t)[:, 0] - x).max() < 1e-9
 
     p = seed_shaking.Params(
         particle_count=12, max_duration=0.02, settle_speed=1.0, duration=1.0, shaking="kinematic", phase=np.pi / 2
@@ -121,7 +121,7 @@ def test_kinematic_shaking_keeps_the_container_in_the_tank(tmp_path, monkeypatch
     x0 = sim.state().x[fixed]
     sim.step(4000)
     moved = sim.state().x[fixed] - x0
-    expected = seed_shaking.table_displacement(sim.time, 2.0, 5.0, np.pi / 2)  # 16.0 um
+    expected = wd.Sinusoid(2.0, 5.0, phase=np.pi / 2).displacement(sim.time)[0]  # 16.0 um
     assert expected == pytest.approx(2.0 / (2 * np.pi * 5.0) ** 2 * (1 - np.cos(2 * np.pi * 5.0 * 0.004)))
     # x += dt V per step is a rectangle rule of the table velocity: first order, within dt max|V| = 64 nm
     assert np.abs(moved[:, 0] - expected).max() < sim.dt * 2.0 / (2 * np.pi * 5.0)
@@ -145,6 +145,6 @@ def test_kinematic_shaking_counts_particles_against_the_moving_container(tmp_pat
     sim.step(100_000)
     x = sim.state().x[sim.model.host.fixed == 0]
     lo, hi = deposit.container_geometry(seed_shaking.deposit_params(p))
-    assert seed_shaking.table_displacement(sim.time, 2.0, 5.0, np.pi / 2) == pytest.approx(4.05e-3, rel=1e-3)
+    assert wd.Sinusoid(2.0, 5.0, phase=np.pi / 2).displacement(sim.time)[0] == pytest.approx(4.05e-3, rel=1e-3)
     assert seed_shaking.outside_container(x, lo, hi).sum() >= 1
     assert seed_shaking.count_outside(p, sim.time, x, lo, hi) == 0

@@ -141,7 +141,8 @@ class Coupling:
     def reset(self, state) -> None:
         """Porosity, fluid samples and no source from the particles' current positions (a new start)."""
         fluid = self.fluid
-        self._static_volume(state)
+        if not self.fixed_particles_move:  # (else _solid_volume recomputes it)
+            self._static_volume(state)
         self._solid_volume(state)
         wp.copy(self.cell_solid_prev, self.cell_solid)
         wp.copy(self.cell_solid_static_prev, self.cell_solid_static)

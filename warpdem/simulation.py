@@ -66,6 +66,16 @@ class Sinusoid:
         a0, amp, omega, phi = self.vectors()
         return a0 + amp * math.sin(omega * t + phi)
 
+    def displacement(self, t) -> np.ndarray:
+        """Displacement [m] at time(s) t of a table that starts from rest at the origin with this
+        acceleration (what :meth:`Simulation.set_table_motion` moves the fixed particles by), shape
+        t.shape + (3,): X = a_0 t^2/2 + (A/w) cos(phi) t - (A/w^2)(sin(w t + phi) - sin(phi)).  The
+        linear term is the drift of a start from rest; with phi = pi/2 it vanishes."""
+        a0, amp, omega, phi = self.vectors()
+        t = np.asarray(t, np.float64)[..., None]
+        drift = math.cos(phi) / omega * t
+        return 0.5 * a0 * t**2 + amp * (drift - (np.sin(omega * t + phi) - math.sin(phi)) / omega**2)
+
 
 class _ContactBuffers:
     """One side of the double-buffered contact history (per-particle slots)."""

@@ -49,7 +49,7 @@ def main() -> None:
     print(f"device: {args.device} ({wp.get_device(args.device).name}), case {args.case}, {precision.PRECISION}")
     print(
         f"{'N':>4} {'kernel':>10} {'block':>5} {'lanes':>5} {'steps/s':>10} {'us/step':>9} {'1-s case [s]':>13}"
-        f" {'set-up':>7} {'kB/step':>8} {'% of floor':>10}"
+        f" {'set-up':>7} {'kB/step':>8} {'% of floor':>10} {'sweeps':>6}"
     )
     variants = [
         (n, k, b, lanes)
@@ -77,11 +77,12 @@ def main() -> None:
         full = args.duration / p.dt / rate
         used = sim.step_kernel
         b = block if used == "persistent" else "-"
-        moved = coupled_bytes_per_step(sim, sim.fluid.stats()["mean_iterations"])
+        sweeps = sim.fluid.stats()["mean_iterations"]  # HSMAC sweeps per solve
+        moved = coupled_bytes_per_step(sim, sweeps)
         floor = f"{100 * moved / (args.bandwidth * 1e9) * rate:.3f}" if args.bandwidth > 0 else "-"
         print(
             f"{n:>4} {used:>10} {b:>5} {sim.contact_lanes:>5} {rate:>10.0f} {1e6 / rate:>9.1f} {full:>13.1f}"
-            f" {setup:>7.1f} {moved / 1e3:>8.1f} {floor:>10}"
+            f" {setup:>7.1f} {moved / 1e3:>8.1f} {floor:>10} {sweeps:>6.2f}"
         )
         rows.append(
             {
@@ -94,6 +95,7 @@ def main() -> None:
                 "case_wall_s": full,
                 "setup_s": setup,
                 "bytes_per_step": moved,
+                "hsmac_sweeps_per_solve": sweeps,
             }
         )
     if args.json:

@@ -409,6 +409,30 @@ GATE_CONTACT = wp.constant(1)  # only where the contact-force sum rose ("gated")
 GATE_NONE = wp.constant(2)  # no volume source ("none")
 
 
+@wp.func
+def table_step(dt: float, velocity: wp.vec3):
+    """The table's displacement over one step, dt V, in float64."""
+    return wp.float64(dt) * wp.vec3d(wp.float64(velocity[0]), wp.float64(velocity[1]), wp.float64(velocity[2]))
+
+
+@wp.kernel
+def table_shift(
+    dt_in: wp.array(dtype=float),
+    table_velocity: wp.array(dtype=wp.vec3),
+    table_travel: wp.array(dtype=wp.vec3d),
+    # In/out: the table's travel at the last fluid step in, this one's out
+    travel_prev: wp.array(dtype=wp.vec3d),
+    # Out:
+    shift_out: wp.array(dtype=wp.vec3d),
+):
+    """The table's displacement over the fluid interval that ends with this step's integration
+    (kinematic shaking): its travel so far (the clock's, which lacks this step's dt V until the clock
+    ticks) minus its travel at the last fluid step.  One thread."""
+    now = table_travel[0] + table_step(dt_in[0], table_velocity[0])
+    shift_out[0] = now - travel_prev[0]
+    travel_prev[0] = now
+
+
 @wp.kernel
 def porosity_from_solid(
     # Model:
@@ -418,6 +442,7 @@ def porosity_from_solid(
     gate_mode: int,
     # State in:
     cell_solid: wp.array3d(dtype=wp.float64),
+    cell_carried: wp.array3d(dtype=wp.float64),
     cell_wall: wp.array3d(dtype=wp.float64),
     cell_force: wp.array3d(dtype=wp.float64),
     # In/out: the values of the last fluid step in, this step's out
@@ -433,24 +458,38 @@ def porosity_from_solid(
 ):
     """eps = 1 - V_s / V_cell (float64, floored); the gate G (GATE_*: 1, or 1 where the sum of contact
     normal forces in the cell rose since the last fluid step (SEED.md sec. 2), or 0); the volume
-    source s = -[G (d(eps) - d(eps)_wall) + d(eps)_wall] / dt_f of the continuity (none with GATE_NONE),
-    d(eps) kept in float64 for the pore-pressure stage; then this step's solid volume, wall volume and
-    force sum become the "last" ones.
+    source of the continuity (none with GATE_NONE)
 
-    ``cell_wall`` is the part of ``cell_solid`` held by the fixed particles without a prescribed velocity
-    (a container).  It changes only while a table moves them (kinematic shaking), and then the water it
-    displaces is a source in every cell, gate or no gate: a wall driven through the water displaces it
-    whether or not any contact is loaded.  The gate sorts the free particles' porosity change alone
-    (compaction of the skeleton against particles moving through the water).  Without it, a container
-    shaken kinematically in a closed box would add its displaced volume only in the cells where contact
-    forces happened to rise and ratchet the mean pressure up (30 MPa in the 1-s seed case).  The
-    packing's own rigid transport through the fixed cells is still gated (14.6 MPa in that case): the
-    gate is the paper's rule in the table's frame, and the seed scene warns on kinematic shaking with it."""
+        s = -[G (V_c - V_s^prev) + (V_s - V_c)] / (V_cell dt_f),
+
+    d(eps) = (V_s^prev - V_s) / V_cell kept in float64 for the pore-pressure stage; then this step's
+    solid volume, wall volume ``cell_wall`` and force sum become the "last" ones.
+
+    ``cell_carried`` V_c is the solid volume the last fluid step's solids would have if the shaking
+    table had carried them, rigidly, to where it is now: the fixed particles at their last positions
+    (``cell_wall_prev``; they move with the table alone) plus the free particles at x - dX, dX the
+    table's displacement over the interval (:func:`table_shift`).  Without a moving table V_c = V_s
+    (the caller passes ``cell_solid``) and s = -G d(eps) / dt_f, the seed's rule.  With kinematic
+    shaking the rule is the seed's in the table's frame: the gate sorts the change of the solids
+    relative to the table (compaction of the skeleton against particles moving through the water),
+    and what the table's own motion does -- walls driven through the water, the packing carried
+    through the fixed cells -- displaces water in every cell, gate or no gate.  Gating that transport
+    as well kept the displaced volume only where contact forces happened to rise, and the seed case
+    shaken kinematically in its closed box ratcheted up to 30 MPa (14.6 MPa with the walls alone
+    ungated; +2.9 MPa with this rule, against +4.9 kPa in the frame mode: pushed through the tank's
+    still water, the beads shift against the container several times as much, and the gate keeps
+    each compaction).  The contact-force sums are still binned in the fixed cells: over one
+    interval the table moves N dt V (0.06 um per step in the seed case), a few parts in 1e6 of a
+    10-mm cell, so hardly a contact changes cell by it (binning them moved back by dX as well left
+    the seed case's pressures unchanged to all printed digits at 0.3 s).  The rule's premise: the
+    free particles ride with the table; one that stays behind (a bead suspended in the water)
+    counts its motion relative to the table as gated, and the same motion with the opposite sign
+    as transport."""
     i, j, k = wp.tid()
     solid = cell_solid[i, j, k]
-    wall = cell_wall[i, j, k]
-    d_eps = (cell_solid_prev[i, j, k] - solid) / cell_volume
-    d_wall = (cell_wall_prev[i, j, k] - wall) / cell_volume
+    prev = cell_solid_prev[i, j, k]
+    carried = cell_carried[i, j, k]
+    d_eps = (prev - solid) / cell_volume
     eps = wp.float64(1.0) - solid / cell_volume
     eps32 = float(eps)
     if eps32 < porosity_floor:
@@ -467,11 +506,13 @@ def porosity_from_solid(
         if force <= cell_force_prev[i, j, k]:
             gate = 0
     cell_gate_out[i, j, k] = gate
-    d_source = sourced * (wp.float64(gate) * (d_eps - d_wall) + d_wall)
+    d_relative = (prev - carried) / cell_volume
+    d_carried = (carried - solid) / cell_volume
+    d_source = sourced * (wp.float64(gate) * d_relative + d_carried)
     cell_source_out[i, j, k] = -float(d_source) / fluid_dt_in[0]
     cell_delta_porosity_out[i, j, k] = d_eps
     cell_solid_prev[i, j, k] = solid
-    cell_wall_prev[i, j, k] = wall
+    cell_wall_prev[i, j, k] = cell_wall[i, j, k]
     cell_force_prev[i, j, k] = force
 
 

@@ -27,7 +27,7 @@ next step, so changing time never requires re-capturing a graph.
 
 import warp as wp
 
-from .coupling import drag_gamma
+from .coupling import drag_gamma, table_step
 from .neighbors import flag_rebuild
 
 
@@ -126,10 +126,12 @@ def advance_clock(
     sim_time_out: wp.array(dtype=wp.float64),
     body_acceleration_out: wp.array(dtype=wp.vec3),
     table_velocity_out: wp.array(dtype=wp.vec3),
+    table_travel_out: wp.array(dtype=wp.vec3d),
 ):
     """step += 1; t = step dt (float64); a_body(t) = a_0 + A sin(omega t + phi) of the frame; the
     kinematic table velocity V(t) = b_0 t + (B / w)(cos psi - cos(w t + psi)), the integral from 0 of
-    the table acceleration b_0 + B sin(w t + psi).
+    the table acceleration b_0 + B sin(w t + psi); the table's travel (float64) += dt V of the step
+    that ends here, the displacement ``integrate_particles`` gave the fixed particles.
 
     accel_vectors = [a_0, A] [m/s^2], accel_scalars = [omega [rad/s], phi [rad]];
     table_vectors = [b_0, B] [m/s^2], table_scalars = [w [rad/s], psi [rad]] (w = 0: no table motion).
@@ -143,6 +145,7 @@ def advance_clock(
     w = table_scalars[0]
     vel = wp.vec3(0.0)
     if w > wp.float64(0.0):
+        table_travel_out[0] = table_travel_out[0] + table_step(dt_in[0], table_velocity_out[0])
         c = (wp.cos(table_scalars[1]) - wp.cos(w * t + table_scalars[1])) / w
         vel = float(t) * table_vectors[0] + float(c) * table_vectors[1]
     table_velocity_out[0] = vel
@@ -193,6 +196,6 @@ def tick(clock):
         advance_clock,
         dim=1,
         inputs=[clock.dt, clock.accel_vectors, clock.accel_scalars, clock.table_vectors, clock.table_scalars],
-        outputs=[clock.step_index, clock.time, clock.body_acceleration, clock.table_velocity],
+        outputs=[clock.step_index, clock.time, clock.body_acceleration, clock.table_velocity, clock.table_travel],
         device=clock.dt.device,
     )

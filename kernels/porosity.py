@@ -96,9 +96,11 @@ def accumulate_solid_volume(
     particle_prescribed_velocity: wp.array(dtype=wp.vec3),
     weighted: int,
     select: int,
+    shifted: int,
     # State in:
     particle_x: wp.array(dtype=wp.vec3),
     particle_weight: wp.array(dtype=float),
+    shift: wp.array(dtype=wp.vec3d),
     # Out (accumulated; zero it first):
     cell_solid_out: wp.array3d(dtype=wp.float64),
 ):
@@ -113,6 +115,8 @@ def accumulate_solid_volume(
     r = wp.float64(particle_radius[p])
     xf = particle_x[p]
     x = wp.vec3d(wp.float64(xf[0]), wp.float64(xf[1]), wp.float64(xf[2]))
+    if shifted != 0:
+        x = x - shift[0]
     volume = wp.float64(4.0) * wp.float64(wp.pi) / wp.float64(3.0) * r * r * r
     if weighted != 0:
         volume = volume * wp.float64(particle_weight[p])
@@ -134,12 +138,13 @@ def accumulate_solid_volume(
 
 
 def compute_solid_volume(
-    grid, model, state, cell_solid, weight=None, periodic=(0, 0, 0), select=SELECT_ALL, base=None
+    grid, model, state, cell_solid, weight=None, periodic=(0, 0, 0), select=SELECT_ALL, base=None, shift=None
 ) -> None:
     """Set ``cell_solid`` (float64 [m^3], shape of the grid) to zero, or to a copy of ``base``, and add
     the share of every particle of ``select`` (SELECT_*); with ``weight`` (one float per particle)
     each share is multiplied by the particle's weight; ``periodic`` (3 flags) marks the axes whose
-    volume wraps round instead of folding into the boundary cells."""
+    volume wraps round instead of folding into the boundary cells; with ``shift`` (a device array of
+    one ``wp.vec3d`` [m]) every particle counts as if it sat at x - shift."""
     if base is None:
         cell_solid.zero_()
     else:
@@ -158,8 +163,10 @@ def compute_solid_volume(
             model.particle_prescribed_velocity,
             int(weight is not None),
             int(select),
+            int(shift is not None),
             state.particle_x,
             model.particle_radius if weight is None else weight,
+            shift,  # (None: a null array, never read)
         ],
         outputs=[cell_solid],
         device=model.device,

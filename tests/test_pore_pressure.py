@@ -220,3 +220,60 @@ def test_a_wall_moved_by_the_table_displaces_water_whatever_the_gate(device):
     assert rate > 0.0  # the wall enters cell 1
     area = 3e-3 * 4e-3
     assert eps * u * area == pytest.approx(-rate, rel=1e-4)
+
+
+def carried_packing_box(device, volume_source):
+    """A sealed, water-filled box of 4 x 1 x 2 cells: a wall of two fixed spheres on the face between
+    cells 0 and 1, moved along +x by the table (a = A cos w t), and two free spheres on the face
+    between cells 2 and 3 that the test moves with the table (no gravity, no drag, no pressure force,
+    no added mass; their velocity set to the table's before each step).  No contact: the gate is
+    closed everywhere."""
+    k_w = 2.04e9
+    h = 4e-3
+    grid = FluidGrid(shape=(4, 1, 2), spacing=(h, 3e-3, h), origin=(0.0, 0.0, 0.0))
+    cfg = FluidConfig(density=RHO_F, viscosity=1e-6, velocity_scale=0.1, inverse_bulk_modulus=1.0 / k_w)
+    coupling = CouplingConfig(
+        volume_source=volume_source, drag="none", pressure_force=False, added_mass_coefficient=0.0
+    )
+    b = wd.SceneBuilder()
+    mat = wd.Material(1e9, 0.3, 2500.0)
+    b.add_particles([[h, 1.5e-3, 2e-3], [h, 1.5e-3, 6e-3]], 0.9e-3, mat, fixed=True)
+    b.add_particles([[3 * h, 1.5e-3, 2e-3], [3 * h, 1.5e-3, 6e-3]], 0.9e-3, mat)
+    b.set_fluid(grid, cfg, coupling)
+    sim = wd.Simulation(b.finalize(device=device), dt=1e-5, gravity=(0.0, 0.0, 0.0), fluid_substeps=10)
+    sim.set_table_motion(wd.Sinusoid(amplitude=20.0, frequency=5.0, direction=(1, 0, 0), phase=np.pi / 2))
+    return sim
+
+
+def test_a_packing_carried_by_the_table_displaces_water_whatever_the_gate(device):
+    """With kinematic shaking the gate sorts the solids' change relative to the table; what the table
+    carries displaces water in every cell, gate or no gate (kernels.coupling.porosity_from_solid:
+    the free particles' share is told from their volume moved back by the table's displacement over
+    the interval).  Two free spheres moved exactly with the table through the face between cells 2
+    and 3, where no wall reaches: the gated run's volume source there must equal the pure porosity
+    rule's within 1e-3 of its largest value (measured 8.6e-6: float32 rounding of the positions
+    against the float64 displacement), and be -d(eps)/dt of those cells over the interval.  Before
+    this rule the gated run had no source there at all (no contact, so the gate is closed), and the
+    seed case shaken kinematically in its closed box ratcheted up to 14.6 MPa in 1 s."""
+    runs = {}
+    x0 = np.array([4e-3, 4e-3, 12e-3, 12e-3])
+    for mode in ("gated", "full"):
+        sim = carried_packing_box(device, mode)
+        s, c = sim.state_data, sim.coupling
+        for _ in range(80):  # 8 ms in fluid intervals of 10 steps: the table moves by 0.64 mm
+            v_before = c.cell_solid.numpy()[2:, 0, :].copy()
+            for _ in range(10):
+                v = s.particle_v.numpy()
+                v[2:] = sim.clock.table_velocity.numpy()[0]
+                s.particle_v.assign(v)
+                sim.step(1)
+        runs[mode] = (sim.fluid.cell_source.numpy()[2:, 0, :].copy(), c.cell_solid.numpy()[2:, 0, :] - v_before)
+        moved = sim.state().x[:, 0] - x0
+        np.testing.assert_allclose(moved[2:], moved[:2].mean(), rtol=0.0, atol=1e-9)
+        assert moved.min() > 5e-4
+    (s_gated, dv), (s_full, _) = runs["gated"], runs["full"]
+    scale = np.abs(s_full).max()
+    assert scale > 0.0
+    np.testing.assert_allclose(s_gated, s_full, rtol=0.0, atol=1e-3 * scale)
+    # the source is -d(eps)/dt = (dV_s/dt) / V_cell over the last fluid interval (10 steps of 1e-5 s)
+    np.testing.assert_allclose(s_full, dv / (4e-3 * 3e-3 * 4e-3) / 1e-4, rtol=0.0, atol=1e-6 * scale)

@@ -32,6 +32,7 @@ from .kernels.coupling import (
     porosity_from_solid,
     sample_fluid,
     scatter_exchange,
+    table_shift,
     vec5,
     vec5i,
 )
@@ -80,8 +81,13 @@ class Coupling:
         cell_solid_static             float64 (nx, ny, nz) [m^3], the part of cell_solid from fixed particles
                                       without a prescribed velocity (a container): added once while they stay
                                       put, recomputed every fluid step while the table moves them
-        cell_solid_static_prev        the same at the last fluid step (the water such walls displace is a
-                                      volume source whatever the gate: kernels.coupling.porosity_from_solid)
+        cell_solid_static_prev        the same at the last fluid step
+        cell_carried                  float64 (nx, ny, nz) [m^3], while the table moves: the last fluid step's
+                                      solids carried rigidly by the table to where it is now (the water the
+                                      table's motion displaces is a volume source whatever the gate, the gate
+                                      sorts the rest: kernels.coupling.porosity_from_solid)
+        table_shift, table_travel_prev  (1,) vec3d [m]: the table's displacement over the last fluid interval,
+                                      and its travel at the last fluid step
         cell_delta_porosity           float64 (nx, ny, nz) [-], eps change over the last fluid interval
         cell_gate                     int (nx, ny, nz), 1 where the volume source is applied ("gated")
         cell_force.sum, cell_force_prev  float64 (nx, ny, nz) [N], sum of the normal forces of the contacts
@@ -109,6 +115,10 @@ class Coupling:
         self.cell_solid_static = wp.zeros(shape, dtype=wp.float64, device=dev)
         self.cell_solid_static_prev = wp.zeros(shape, dtype=wp.float64, device=dev)
         self.fixed_particles_move = False
+        self.clock = None  # (the Simulation's clock, once a table moves the fixed particles)
+        self.cell_carried = wp.zeros(shape, dtype=wp.float64, device=dev)
+        self.table_shift = wp.zeros(1, dtype=wp.vec3d, device=dev)
+        self.table_travel_prev = wp.zeros(1, dtype=wp.vec3d, device=dev)
         self.cell_solid_prev = wp.zeros(shape, dtype=wp.float64, device=dev)
         self.cell_delta_porosity = wp.zeros(shape, dtype=wp.float64, device=dev)
         self.cell_gate = wp.ones(shape, dtype=int, device=dev)
@@ -146,7 +156,9 @@ class Coupling:
         self._solid_volume(state)
         wp.copy(self.cell_solid_prev, self.cell_solid)
         wp.copy(self.cell_solid_static_prev, self.cell_solid_static)
-        self._porosity()
+        if self.clock is not None:
+            wp.copy(self.table_travel_prev, self.clock.table_travel)
+        self._porosity(carried=self.cell_solid)
         for a in range(3):
             wp.copy(fluid.face_porosity_prev[a], fluid.face_porosity[a])
         fluid.cell_source.zero_()
@@ -222,9 +234,11 @@ class Coupling:
         )
 
     # ------------------------------------------------------------------ stage 5
-    def _porosity(self) -> None:
-        """Porosity of cells and faces, gate and volume source from ``cell_solid``; the solid volume and
-        contact-force sums become the "last" ones; the faces' momentum sources are cleared."""
+    def _porosity(self, carried) -> None:
+        """Porosity of cells and faces, gate and volume source from ``cell_solid`` and ``carried`` (the
+        last step's solids carried by the table: ``cell_carried``, or ``cell_solid`` while no table
+        moves); the solid volume and contact-force sums become the "last" ones; the faces' momentum
+        sources are cleared."""
         f, dev = self.fluid, self.model.device
         mode = {"full": GATE_ALL, "gated": GATE_CONTACT, "none": GATE_NONE}[self.config.volume_source]
         wp.launch(
@@ -236,6 +250,7 @@ class Coupling:
                 self.interval_dt,
                 mode,
                 self.cell_solid,
+                carried,
                 self.cell_solid_static,
                 self.cell_force.sum,
             ],
@@ -260,11 +275,35 @@ class Coupling:
             device=dev,
         )
 
-    def set_fixed_particles_move(self, state) -> None:
+    def set_fixed_particles_move(self, state, clock) -> None:
         """The table moves the fixed particles (Simulation.set_table_motion): their solid volume is
-        recomputed every fluid step."""
+        recomputed every fluid step, and the volume the table carries is told from the rest."""
         self.fixed_particles_move = True
+        self.clock = clock
         self.reset(state)
+
+    def _carried_volume(self, state) -> None:
+        """cell_carried: the fixed particles' volume at the last fluid step plus the free particles
+        moved back by the table's displacement over the interval (before ``_solid_volume`` updates
+        the fixed particles' part)."""
+        c = self.clock
+        wp.launch(
+            table_shift,
+            dim=1,
+            inputs=[c.dt, c.table_velocity, c.table_travel],
+            outputs=[self.table_travel_prev, self.table_shift],
+            device=self.model.device,
+        )
+        compute_solid_volume(
+            self.grid,
+            self.model,
+            state,
+            self.cell_carried,
+            periodic=self.periodic,
+            select=SELECT_MOVING,
+            base=self.cell_solid_static_prev,
+            shift=self.table_shift,
+        )
 
     def _static_volume(self, state) -> None:
         compute_solid_volume(
@@ -290,8 +329,12 @@ class Coupling:
         """Stage 5: porosity, gate and volume source at the new positions (the solid volume and
         contact-force sums of this step then become the "last" ones); the interval's momentum exchange."""
         f, m = self.fluid, self.model
+        if self.fixed_particles_move:
+            self._carried_volume(state)
         self._solid_volume(state)
-        self._porosity()  # (and the faces' momentum sources cleared)
+        self._porosity(
+            self.cell_carried if self.fixed_particles_move else self.cell_solid
+        )  # (and the faces' momentum sources cleared)
         wp.launch(
             scatter_exchange,
             dim=m.particle_count,
@@ -316,6 +359,7 @@ class Coupling:
             "coupling_cell_solid_prev": self.cell_solid_prev,
             "coupling_cell_solid_static": self.cell_solid_static,
             "coupling_cell_solid_static_prev": self.cell_solid_static_prev,
+            "coupling_table_travel_prev": self.table_travel_prev,
             "coupling_cell_delta_porosity": self.cell_delta_porosity,
             "coupling_cell_gate": self.cell_gate,
             "coupling_cell_force": self.cell_force.sum,

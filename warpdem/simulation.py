@@ -165,6 +165,8 @@ class Simulation:
             table_velocity=wp.zeros(1, dtype=vec3, device=dev),
             table_vectors=wp.zeros(2, dtype=vec3, device=dev),
             table_scalars=wp.zeros(2, dtype=wp.float64, device=dev),
+            #: the table's displacement since t = 0 [m] (float64): what the fixed particles were moved by
+            table_travel=wp.zeros(1, dtype=wp.vec3d, device=dev),
         )
 
         skin = 0.2 * model.radius_min if skin is None else check_positive("skin", skin, "m")
@@ -527,6 +529,7 @@ class Simulation:
             "clock_table_velocity": c.table_velocity,
             "clock_table_vectors": c.table_vectors,
             "clock_table_scalars": c.table_scalars,
+            "clock_table_travel": c.table_travel,
         }
         for k, b in enumerate(self.contacts.buffers):
             arrays.update({f"contact{k}_count": b.count, f"contact{k}_partner": b.partner, f"contact{k}_xi": b.xi})
@@ -679,7 +682,7 @@ class Simulation:
         self.clock.table_vectors.assign(np.array([a0, amp], np_real))
         self.clock.table_scalars.assign(np.array([omega, phi], np.float64))
         if self.coupling is not None:  # the fixed particles' solid volume now changes every step
-            self.coupling.set_fixed_particles_move(self.state_data)
+            self.coupling.set_fixed_particles_move(self.state_data, self.clock)
 
     @property
     def time(self) -> float:

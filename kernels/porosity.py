@@ -26,7 +26,9 @@ volume is added once into a static base (SELECT_STATIC) and each fluid step star
 of it, adding only the other particles (SELECT_MOVING).
 
 The solid volume is accumulated in float64 (``atomic_add`` from each particle onto the
-at most (span)^3 cells it touches), so a packing at rest gives bit-identical volumes on
+at most (span)^3 cells it touches), each sphere taken at its centre plus the compensated
+remainder of the float32 position (so a creeping bead's porosity rate is smooth, not a step
+of an ulp every few dozen steps), so a packing at rest gives bit-identical volumes on
 the CPU and changes below 1e-16 relative on CUDA (atomic ordering): with K_w = 2.04e9
 Pa the porosity noise is far below a pascal.
 """
@@ -99,6 +101,7 @@ def accumulate_solid_volume(
     shifted: int,
     # State in:
     particle_x: wp.array(dtype=wp.vec3),
+    particle_x_residual: wp.array(dtype=wp.vec3),
     particle_weight: wp.array(dtype=float),
     shift: wp.array(dtype=wp.vec3d),
     # Out (accumulated; zero it first):
@@ -113,8 +116,15 @@ def accumulate_solid_volume(
         if (select == SELECT_STATIC) != (static == 1):
             return
     r = wp.float64(particle_radius[p])
+    # the centre with its compensated remainder (kernels/integrate.py), in float64: the float32
+    # coordinate alone moves in steps of an ulp (1.9e-9 m at 20 mm), and each step of a bead on a
+    # cell face changes the cell's porosity by ~3e-8 at once, a source of ~3e-2 1/s at dt = 1e-6 s
+    # where the bead's true rate is 1e-5 1/s -- noise the gate would sort into pressure
     xf = particle_x[p]
-    x = wp.vec3d(wp.float64(xf[0]), wp.float64(xf[1]), wp.float64(xf[2]))
+    xr = particle_x_residual[p]
+    x = wp.vec3d(wp.float64(xf[0]), wp.float64(xf[1]), wp.float64(xf[2])) + wp.vec3d(
+        wp.float64(xr[0]), wp.float64(xr[1]), wp.float64(xr[2])
+    )
     if shifted != 0:
         x = x - shift[0]
     volume = wp.float64(4.0) * wp.float64(wp.pi) / wp.float64(3.0) * r * r * r
@@ -165,6 +175,7 @@ def compute_solid_volume(
             int(select),
             int(shift is not None),
             state.particle_x,
+            state.particle_x_residual,
             model.particle_radius if weight is None else weight,
             shift,  # (None: a null array, never read)
         ],

@@ -170,3 +170,43 @@ def test_static_base_plus_moving_particles_equals_the_full_sum(device, table_mot
         assert moved > 0.1 * h
     else:
         assert moved < 1e-12 and c.cell_solid_static.numpy().sum() > 0.0
+
+
+def test_a_creeping_bead_gives_a_smooth_porosity_rate(device):
+    """A bead creeping across a cell face at 1e-5 m/s moves 1e-10 m per step of 1e-5 s, 1/19 of a
+    float32 ulp at its 16-mm coordinate: the float32 centre alone would stay put for ~19 steps and
+    then jump, so the porosity source -d(eps)/dt of the pure porosity rule would be 0 most steps and
+    19 times the rate at the others.  The solid volume is taken at the centre plus its compensated
+    remainder (kernels/integrate.py), so the source of every fluid step must be the exact rate of
+    the cap fraction, (Phi(t_n) - Phi(t_n-1)) V_p / (V_cell dt), t = (a - c) / R with the face at a
+    and c = c_0 + v t in float64, within 1e-3 (measured 3e-7; with the float32 centre alone the
+    worst step was off by 18 times the rate)."""
+    from warpdem.coupling import CouplingConfig
+    from warpdem.fluid import FluidConfig, FluidGrid
+
+    h, r, v, dt = 8e-3, 1e-3, 1e-5, 1e-5
+    grid = FluidGrid(shape=(3, 1, 1), spacing=(h, 3e-3, h), origin=(0.0, 0.0, 0.0))
+    b = wd.SceneBuilder()
+    c0 = 2 * h - 0.3 * r  # the bead straddles the face x = 2h between cells 1 and 2
+    b.add_particles([[c0, 1.5e-3, 0.5 * h]], r, MAT, velocities=[[v, 0.0, 0.0]])
+    cfg = FluidConfig(density=1000.0, viscosity=1e-6, velocity_scale=0.01, inverse_bulk_modulus=1.0 / 2.04e9)
+    coupling = CouplingConfig(volume_source="full", drag="none", pressure_force=False, added_mass_coefficient=0.0)
+    b.set_fluid(grid, cfg, coupling)
+    sim = wd.Simulation(b.finalize(device=device), dt=dt, gravity=(0.0, 0.0, 0.0))
+    v32 = float(np.float32(v))
+
+    def phi(t):
+        t = np.clip(t, -1.0, 1.0)
+        return (2.0 + 3.0 * t - t**3) / 4.0
+
+    volume, cell = 4.0 / 3.0 * np.pi * r**3, h * 3e-3 * h
+    worst, scale = 0.0, 0.0
+    for n in range(1, 61):
+        sim.step(1)
+        c_now, c_prev = c0 + v32 * dt * n, c0 + v32 * dt * (n - 1)
+        # cell 1 (x < 2h) loses the bead: its source is -d(eps)/dt = (dV_1/dt) / V_cell < 0
+        expected = (phi((2 * h - c_now) / r) - phi((2 * h - c_prev) / r)) * volume / (cell * dt)
+        got = float(sim.fluid.cell_source.numpy()[1, 0, 0])
+        worst, scale = max(worst, abs(got - expected)), max(scale, abs(expected))
+    assert scale > 0.0
+    assert worst <= 1e-3 * scale, (worst, scale)

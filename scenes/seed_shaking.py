@@ -223,14 +223,14 @@ def shaking_simulation(p: Params, data: dict, device: str):
 def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | None = None) -> dict:
     p.validate()
     if p.shaking == "kinematic" and p.gate:
-        # measured 2026-12-16, CPU, 1 s, phase = pi/2 (benchmarks/RESULTS.md): closed +2.87 MPa at 1 s,
-        # open top +13.5 kPa peak; the frame mode's closed box +4.9 kPa
+        # measured 2026-12-16, CPU, 1 s, phase = pi/2, the packing this code deposits (benchmarks/RESULTS.md):
+        # closed +5.98 MPa at 1 s against +192 kPa in the frame mode; open top +16.9 kPa peak
         log.warning(
             "shaking = 'kinematic' with gate = true: the gate sorts the beads' motion relative to the container; "
             "here the container has to push them through the tank's still water (their full inertia, added mass "
             "and drag, where the frame mode's water moves with them), so they shift against it several times as "
-            "much and the gate keeps the compaction: in the closed box p_ex ratchets (the 1-s case: +2.9 MPa at "
-            "1 s, against +4.9 kPa in the frame mode; the open top drains it). Use shaking = 'frame' for the "
+            "much and the gate keeps the compaction: in the closed box p_ex ratchets (the 1-s case: +6.0 MPa at "
+            "1 s, against +192 kPa in the frame mode; the open top drains it). Use shaking = 'frame' for the "
             "paper's model"
         )
     data, packing = settled_packing(p, out, device, quiet)

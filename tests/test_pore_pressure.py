@@ -143,11 +143,11 @@ def test_packing_at_rest_keeps_zero_excess_pressure(device, tmp_path, request):
     and contact geometry that resolves the beads' ~1e-8 m overlaps (the compensated positions; without
     them the contact forces jitter and the gate rectifies the jitter into ~500 Pa).
 
-    The rest phase runs at dt = 2.5e-7 s = 0.3 dt_R, the safe fraction of the Rayleigh step.  At the
-    seed's dt = 1e-6 s (1.23 dt_R) the float32 build's resting contacts keep a jitter of ~3e-6 m/s and
-    the gate rectifies it into 8-22 Pa over 1e4 steps (measured, 2026-12-13): a cost of running at the
-    Rayleigh limit in float32, reported in the README.  The float64 build (warpdem.precision) comes to
-    rest exactly, and is held to the same bound at the seed's dt as well (measured: 0 Pa at both)."""
+    The rest phase runs at dt = 2.5e-7 s = 0.3 dt_R, the safe fraction of the Rayleigh step, and at
+    the seed's dt = 1e-6 s (1.23 dt_R), where the float32 build's resting contacts keep a jitter of
+    ~3e-6 m/s.  Measured on the CPU: float32 0 Pa and 0.34 Pa, float64 0 Pa at both.  The float32
+    figure at 1e-6 s was 8-22 Pa (2026-12-13) while the solid volume took the float32 centres alone:
+    the jitter moved them in steps of an ulp, and the gate rectified the steps (kernels/porosity.py)."""
     from warpdem.scenes import deposit, seed_shaking
 
     if device != "cpu" and not precision.FLOAT64:
@@ -166,7 +166,7 @@ def test_packing_at_rest_keeps_zero_excess_pressure(device, tmp_path, request):
     sim.step(20_000)
     settled = sim.particle_state()
     p = seed_shaking.Params(particle_count=15, gate=True)
-    for dt in [2.5e-7] + ([1e-6] if precision.FLOAT64 else []):
+    for dt in (2.5e-7, 1e-6):
         sim = wd.Simulation(seed_shaking.build(p, d["x"], d["radius"], device).finalize(device), dt=dt)
         sim.load_particle_state(settled)
         sigma = seed_shaking.effective_stress(sim, p).max()

@@ -332,9 +332,8 @@ class Coupling:
         if self.fixed_particles_move:
             self._carried_volume(state)
         self._solid_volume(state)
-        self._porosity(
-            self.cell_carried if self.fixed_particles_move else self.cell_solid
-        )  # (and the faces' momentum sources cleared)
+        carried = self.cell_carried if self.fixed_particles_move else self.cell_solid
+        self._porosity(carried)  # (and the faces' momentum sources cleared)
         wp.launch(
             scatter_exchange,
             dim=m.particle_count,

@@ -179,6 +179,36 @@ def effective_stress(sim, p: Params) -> np.ndarray:
     return above + 0.5 * w
 
 
+def rest_drift(device: str, work: Path, dts=(2.5e-7, 1e-6), particles: int = 15) -> list[tuple[float, float, float]]:
+    """A packing at rest in still water, gated: the largest |p_ex| it gains (the check that rounding
+    generates no pore pressure).  ``particles`` beads of the seed case are deposited (in ``work``),
+    settled in water for 2e4 steps with the pure porosity rule and an incompressible fluid, then run
+    1e4 steps with the gate and K_w = 2.04e9 Pa at each time step of ``dts``.  Returns, per dt,
+    (dt [s], the largest initial vertical effective stress sigma'_v0 [Pa], peak |p_ex| [Pa])."""
+    dp = deposit.Params(particle_count=particles, settle_speed=2e-3, max_duration=0.6, frame_interval=0.005)
+    deposit.run(dp, work, device, quiet=True)
+    d = dict(np.load(work / "packing.npz"))
+    state = {k[len("state_") :]: v for k, v in d.items() if k.startswith("state_")}
+    # let it find its equilibrium in water (buoyancy) with the incompressible fluid first
+    wet = Params(particle_count=particles, gate=False, bulk_modulus=1e30)
+    sim = wd.Simulation(build(wet, d["x"], d["radius"], device).finalize(device), dt=1e-6)
+    sim.load_particle_state(state)
+    sim.step(20_000)
+    settled = sim.particle_state()
+    p = Params(particle_count=particles, gate=True)
+    rows = []
+    for dt in dts:
+        sim = wd.Simulation(build(p, d["x"], d["radius"], device).finalize(device), dt=dt)
+        sim.load_particle_state(settled)
+        sigma = float(effective_stress(sim, p).max())
+        peak = 0.0
+        for _ in range(10):
+            sim.step(1000)
+            peak = max(peak, float(np.abs(sim.fluid.pressure()).max()))
+        rows.append((dt, sigma, peak))
+    return rows
+
+
 def outside_container(x: np.ndarray, lo, hi) -> np.ndarray:
     """Free particles whose centre has left the container's inner box (over a wall or above its top)."""
     return (x[:, 0] < lo[0]) | (x[:, 0] > hi[0]) | (x[:, 1] < lo[1]) | (x[:, 1] > hi[1]) | (x[:, 2] > hi[2])

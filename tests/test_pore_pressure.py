@@ -148,33 +148,15 @@ def test_packing_at_rest_keeps_zero_excess_pressure(device, tmp_path, request):
     ~3e-6 m/s.  Measured on the CPU: float32 0 Pa and 0.34 Pa, float64 0 Pa at both.  The float32
     figure at 1e-6 s was 8-22 Pa (2026-12-13) while the solid volume took the float32 centres alone:
     the jitter moved them in steps of an ulp, and the gate rectified the steps (kernels/porosity.py)."""
-    from warpdem.scenes import deposit, seed_shaking
+    from warpdem.scenes import seed_shaking
 
     if device != "cpu" and not precision.FLOAT64:
         # float32, measured 2026-12-13: H100, rest phase at dt = 1e-6 s, peak 6.7 Pa = 0.6 sigma'_v0;
         # H200, at the safe 2.5e-7 s, 329 Pa. The GPU's deposition and contact sums differ from the
         # CPU's (atomic order); open, see the issue notes. The float64 build passes on the H200.
         request.applymarker(pytest.mark.xfail(strict=False, reason="p_ex drifts at rest on CUDA (6.7-329 Pa)"))
-    dp = deposit.Params(particle_count=15, settle_speed=2e-3, max_duration=0.6, frame_interval=0.005)
-    deposit.run(dp, tmp_path, device, quiet=True)
-    d = dict(np.load(tmp_path / "packing.npz"))
-    state = {k[len("state_") :]: v for k, v in d.items() if k.startswith("state_")}
-    # let it find its equilibrium in water (buoyancy) with the incompressible fluid first
-    wet = seed_shaking.Params(particle_count=15, gate=False, bulk_modulus=1e30)
-    sim = wd.Simulation(seed_shaking.build(wet, d["x"], d["radius"], device).finalize(device), dt=1e-6)
-    sim.load_particle_state(state)
-    sim.step(20_000)
-    settled = sim.particle_state()
-    p = seed_shaking.Params(particle_count=15, gate=True)
-    for dt in (2.5e-7, 1e-6):
-        sim = wd.Simulation(seed_shaking.build(p, d["x"], d["radius"], device).finalize(device), dt=dt)
-        sim.load_particle_state(settled)
-        sigma = seed_shaking.effective_stress(sim, p).max()
+    for dt, sigma, peak in seed_shaking.rest_drift(device, tmp_path):
         assert 5.0 < sigma < 20.0
-        peak = 0.0
-        for _ in range(10):
-            sim.step(1000)
-            peak = max(peak, float(np.abs(sim.fluid.pressure()).max()))
         assert peak < 0.05 * sigma, (dt, peak)
 
 

@@ -478,13 +478,13 @@ def porosity_from_solid(
     shaken kinematically in its closed box ratcheted up to 30 MPa (14.6 MPa with the walls alone
     ungated; +2.9 MPa with this rule on the same packing, against +4.9 kPa in the frame mode:
     pushed through the tank's still water, the beads shift against the container several times as
-    much, and the gate keeps each compaction).  The contact-force sums are still binned in the fixed cells: over one
-    interval the table moves N dt V (0.06 um per step in the seed case), a few parts in 1e6 of a
-    10-mm cell, so hardly a contact changes cell by it (binning them moved back by dX as well left
-    the seed case's pressures unchanged to all printed digits at 0.3 s).  The rule's premise: the
-    free particles ride with the table; one that stays behind (a bead suspended in the water)
-    counts its motion relative to the table as gated, and the same motion with the opposite sign
-    as transport."""
+    much, and the gate keeps each compaction).  The contact-force sums are still binned in the fixed
+    cells: over one interval the table moves N dt V (0.06 um per step in the seed case), a few
+    parts in 1e6 of a 10-mm cell, so hardly a contact changes cell by it (binning them moved back
+    by dX as well left the seed case's pressures unchanged to all printed digits at 0.3 s).  The
+    rule's premise: the free particles ride with the table; one that stays behind (a bead suspended
+    in the water) counts its motion relative to the table as gated, and the same motion with the
+    opposite sign as transport."""
     i, j, k = wp.tid()
     solid = cell_solid[i, j, k]
     prev = cell_solid_prev[i, j, k]

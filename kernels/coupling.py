@@ -443,11 +443,9 @@ def porosity_from_solid(
     # State in:
     cell_solid: wp.array3d(dtype=wp.float64),
     cell_carried: wp.array3d(dtype=wp.float64),
-    cell_wall: wp.array3d(dtype=wp.float64),
     cell_force: wp.array3d(dtype=wp.float64),
     # In/out: the values of the last fluid step in, this step's out
     cell_solid_prev: wp.array3d(dtype=wp.float64),
-    cell_wall_prev: wp.array3d(dtype=wp.float64),
     cell_force_prev: wp.array3d(dtype=wp.float64),
     # Out:
     cell_gate_out: wp.array3d(dtype=int),
@@ -463,11 +461,11 @@ def porosity_from_solid(
         s = -[G (V_c - V_s^prev) + (V_s - V_c)] / (V_cell dt_f),
 
     d(eps) = (V_s^prev - V_s) / V_cell kept in float64 for the pore-pressure stage; then this step's
-    solid volume, wall volume ``cell_wall`` and force sum become the "last" ones.
+    solid volume and force sum become the "last" ones.
 
     ``cell_carried`` V_c is the solid volume the last fluid step's solids would have if the shaking
     table had carried them, rigidly, to where it is now: the fixed particles at their last positions
-    (``cell_wall_prev``; they move with the table alone) plus the free particles at x - dX, dX the
+    (they move with the table alone) plus the free particles at x - dX, dX the
     table's displacement over the interval (:func:`table_shift`).  Without a moving table V_c = V_s
     (the caller passes ``cell_solid``) and s = -G d(eps) / dt_f, the seed's rule.  With kinematic
     shaking the rule is the seed's in the table's frame: the gate sorts the change of the solids
@@ -512,7 +510,6 @@ def porosity_from_solid(
     cell_source_out[i, j, k] = -float(d_source) / fluid_dt_in[0]
     cell_delta_porosity_out[i, j, k] = d_eps
     cell_solid_prev[i, j, k] = solid
-    cell_wall_prev[i, j, k] = cell_wall[i, j, k]
     cell_force_prev[i, j, k] = force
 
 

@@ -80,8 +80,8 @@ class Coupling:
         cell_solid, cell_solid_prev   float64 (nx, ny, nz) [m^3], solid volume now / at the last fluid step
         cell_solid_static             float64 (nx, ny, nz) [m^3], the part of cell_solid from fixed particles
                                       without a prescribed velocity (a container): added once while they stay
-                                      put, recomputed every fluid step while the table moves them
-        cell_solid_static_prev        the same at the last fluid step
+                                      put, recomputed every fluid step while the table moves them (until
+                                      then it holds their volume at the last fluid step)
         cell_carried                  float64 (nx, ny, nz) [m^3], while the table moves: the last fluid step's
                                       solids carried rigidly by the table to where it is now (the water the
                                       table's motion displaces is a volume source whatever the gate, the gate
@@ -113,7 +113,6 @@ class Coupling:
         self.cell_solid = wp.zeros(shape, dtype=wp.float64, device=dev)
         #: solid volume of the fixed particles without a prescribed velocity (static unless the table moves them)
         self.cell_solid_static = wp.zeros(shape, dtype=wp.float64, device=dev)
-        self.cell_solid_static_prev = wp.zeros(shape, dtype=wp.float64, device=dev)
         self.fixed_particles_move = False
         self.clock = None  # (the Simulation's clock, once a table moves the fixed particles)
         self.cell_carried = wp.zeros(shape, dtype=wp.float64, device=dev)
@@ -155,7 +154,6 @@ class Coupling:
             self._static_volume(state)
         self._solid_volume(state)
         wp.copy(self.cell_solid_prev, self.cell_solid)
-        wp.copy(self.cell_solid_static_prev, self.cell_solid_static)
         if self.clock is not None:
             wp.copy(self.table_travel_prev, self.clock.table_travel)
         self._porosity(carried=self.cell_solid)
@@ -251,12 +249,10 @@ class Coupling:
                 mode,
                 self.cell_solid,
                 carried,
-                self.cell_solid_static,
                 self.cell_force.sum,
             ],
             outputs=[
                 self.cell_solid_prev,
-                self.cell_solid_static_prev,
                 self.cell_force_prev,
                 self.cell_gate,
                 f.cell_porosity,
@@ -283,9 +279,9 @@ class Coupling:
         self.reset(state)
 
     def _carried_volume(self, state) -> None:
-        """cell_carried: the fixed particles' volume at the last fluid step plus the free particles
-        moved back by the table's displacement over the interval (before ``_solid_volume`` updates
-        the fixed particles' part)."""
+        """cell_carried: the fixed particles' volume at the last fluid step (``cell_solid_static``, which
+        ``_solid_volume`` updates after this) plus the free particles moved back by the table's
+        displacement over the interval."""
         c = self.clock
         wp.launch(
             table_shift,
@@ -301,7 +297,7 @@ class Coupling:
             self.cell_carried,
             periodic=self.periodic,
             select=SELECT_MOVING,
-            base=self.cell_solid_static_prev,
+            base=self.cell_solid_static,
             shift=self.table_shift,
         )
 
@@ -357,7 +353,6 @@ class Coupling:
             "coupling_cell_solid": self.cell_solid,
             "coupling_cell_solid_prev": self.cell_solid_prev,
             "coupling_cell_solid_static": self.cell_solid_static,
-            "coupling_cell_solid_static_prev": self.cell_solid_static_prev,
             "coupling_table_travel_prev": self.table_travel_prev,
             "coupling_cell_delta_porosity": self.cell_delta_porosity,
             "coupling_cell_gate": self.cell_gate,

@@ -227,6 +227,55 @@ def count_outside(p: Params, t: float, x_free: np.ndarray, lo, hi) -> int:
     return int(outside_container(x_free, lo, hi).sum())
 
 
+def side_contrast(centers, time, acceleration, p_ex, lo, hi, times=()) -> dict:
+    """Is p_ex higher on one side of the container in step with the shaking? (SEED.md sec. 6: the
+    paper's p_ex rises on the leading side at the largest displacements.)
+
+    The -x side is the cells that hold the container's inner face x = lo[0], the +x side those that
+    hold x = hi[0], in both cases those whose centre lies within the container's y and z range;
+    dp(t) = mean p_ex on the -x side - mean on the +x side [Pa].  Returned: the Pearson correlation
+    of dp with the table's acceleration a(t) (> 0: higher on the -x side while the table accelerates
+    toward +x, i.e. on the side whose wall pushes the soil; for a sinusoid the displacement about its
+    mean is -a / omega^2, so this is also the largest displacements' phase) and with its velocity
+    about its mean (from a by the trapezoid rule; > 0: higher on the -x side while the table moves
+    toward +x, so on the trailing side); the rms of dp and of p_ex on both sides; dp at ``times``.
+    The first 2 ms (p_ex still zero) are left out.  ``centers`` (n, 3) [m], ``time`` (m,) [s],
+    ``acceleration`` (m,) [m/s^2] along x, ``p_ex`` (m, n) [Pa]."""
+    c = np.asarray(centers, dtype=float)
+    t = np.asarray(time, dtype=float)
+    a = np.asarray(acceleration, dtype=float)
+    p = np.asarray(p_ex, dtype=float)
+    lo, hi = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
+    # cell size along x from the centres (a regular grid)
+    xs = np.unique(np.round(c[:, 0], 9))
+    hx = float(np.min(np.diff(xs))) if xs.size > 1 else np.inf
+    tol = 1e-9
+    inside = np.all((c[:, 1:] >= lo[1:] - tol) & (c[:, 1:] <= hi[1:] + tol), axis=1)
+    minus = inside & (np.abs(c[:, 0] - lo[0]) <= 0.5 * hx + tol)
+    plus = inside & (np.abs(c[:, 0] - hi[0]) <= 0.5 * hx + tol)
+    if not minus.any() or not plus.any() or (minus & plus).any():
+        raise ValueError("side_contrast: the container's two x faces do not lie in distinct cells")
+    dp = p[:, minus].mean(axis=1) - p[:, plus].mean(axis=1)
+    v = np.concatenate([[0.0], np.cumsum(0.5 * (a[1:] + a[:-1]) * np.diff(t))])
+    keep = t > 0.002
+    v = v - v[keep].mean()
+
+    def corr(x, y):
+        x, y = x - x.mean(), y - y.mean()
+        d = np.sqrt(np.sum(x * x) * np.sum(y * y))
+        return float(np.sum(x * y) / d) if d > 0 else float("nan")
+
+    return {
+        "cells_minus_x": [int(k) for k in np.flatnonzero(minus)],
+        "cells_plus_x": [int(k) for k in np.flatnonzero(plus)],
+        "corr_with_acceleration": corr(dp[keep], a[keep]),
+        "corr_with_velocity": corr(dp[keep], v[keep]),
+        "rms_difference_Pa": float(np.sqrt(np.mean(dp[keep] ** 2))),
+        "rms_p_ex_sides_Pa": float(np.sqrt(np.mean(p[keep][:, minus | plus] ** 2))),
+        "difference_at_Pa": {f"{s:.3f}": float(np.interp(s, t, dp)) for s in times},
+    }
+
+
 def shaking_simulation(p: Params, data: dict, device: str):
     """The shaking run's Simulation, started from the settled packing ``data``, with the shaking set
     (in the table frame or kinematic, ``p.shaking``); returns (sim, the table's acceleration a(t))."""
@@ -383,6 +432,9 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
         "step_kernel": sim.step_kernel,  # what step_kernel = "auto" chose
         "packing": packing,
         "hsmac": fluid.stats(),
+        "side_contrast": side_contrast(
+            centers, h["time"], h["table_acceleration"], pcells, lo, hi, times=p.figure_times
+        ),
     }
 
 

@@ -24,6 +24,7 @@ def test_seed_shaking_smoke(tmp_path, monkeypatch, module):
     assert summary["steps"] == 4000 and summary["particles"] == 12
     assert summary["step_kernel"] == "graph"  # auto on the CPU
     assert summary["hsmac"]["not_converged"] == 0 and summary["hsmac"]["nonfinite"] == 0
+    assert summary["side_contrast"]["cells_minus_x"] and summary["side_contrast"]["cells_plus_x"]
     for name in (
         "history.csv",
         "cells.npz",
@@ -45,6 +46,40 @@ def test_seed_shaking_smoke(tmp_path, monkeypatch, module):
     out2.mkdir()
     module.run(p, out2, "cpu", quiet=True)
     assert not (out2 / "deposit").exists()
+
+
+def test_the_side_contrast_finds_a_pressure_difference_in_step_with_the_table():
+    """seed_shaking.side_contrast on made-up histories of the slab's 5 x 1 x 5 cells of 10 mm (cell
+    (i, 0, k) is row 5 i + k) and the 20-mm container at x = 15..35 mm, z = 2..22 mm: its -x face lies
+    in the cells of column i = 1, its +x face in i = 3, rows k = 0, 1 (centres inside z).  Over the
+    paper's 1 s of a = A sin(2 pi 5 t), a difference dp = p_-x - p_+x of c sin(omega t) correlates
+    with a by exactly 1 and with the table's velocity about its mean, -(A / omega) cos(omega t), by 0
+    over whole periods; dp = -c cos(omega t) the other way round.  Tolerance 1e-3 on the correlations
+    (the trapezoid rule's velocity on 1-ms samples and the 2-ms start left out, which breaks whole
+    periods, give ~1e-4)."""
+    h = 0.01
+    centers = np.array([[(i + 0.5) * h, 0.00115, (k + 0.5) * h] for i in range(5) for k in range(5)])
+    lo, hi = (0.015, 0.0, 0.002), (0.035, 0.0023, 0.022)
+    t = np.arange(1001) * 1e-3
+    omega = 2 * np.pi * 5.0
+    a = 2.0 * np.sin(omega * t)
+    rng = np.random.default_rng(7)
+    for signal, key, other in (
+        (np.sin(omega * t), "corr_with_acceleration", "corr_with_velocity"),
+        (-np.cos(omega * t), "corr_with_velocity", "corr_with_acceleration"),
+    ):
+        p = rng.normal(0.0, 1e-3, (t.size, 25)) + 100.0  # a common level cancels
+        p[:, [5, 6]] += 30.0 * signal[:, None]
+        r = seed_shaking.side_contrast(centers, t, a, p, lo, hi, times=(0.05,))
+        assert r["cells_minus_x"] == [5, 6] and r["cells_plus_x"] == [15, 16]
+        assert abs(r[key] - 1.0) < 1e-3 and abs(r[other]) < 1e-3, r
+        # rms of c sin: c / sqrt(2) over whole periods; the 998 samples kept are 2 ms short of 5 periods
+        assert r["rms_difference_Pa"] == pytest.approx(30.0 / np.sqrt(2.0), rel=3e-3)
+        assert r["difference_at_Pa"]["0.050"] == pytest.approx(30.0 * signal[50], abs=1e-2)
+    # a difference that does not follow the table correlates with neither (1000 samples: |r| ~ 0.03)
+    p = rng.normal(0.0, 1.0, (t.size, 25))
+    r = seed_shaking.side_contrast(centers, t, a, p, lo, hi)
+    assert abs(r["corr_with_acceleration"]) < 0.15 and abs(r["corr_with_velocity"]) < 0.15
 
 
 def small_column(**overrides) -> liquefaction_column.Params:

@@ -232,7 +232,9 @@ def side_contrast(centers, time, acceleration, p_ex, lo, hi, times=()) -> dict:
     paper's p_ex rises on the leading side at the largest displacements.)
 
     The -x side is the cells that hold the container's inner face x = lo[0], the +x side those that
-    hold x = hi[0], in both cases those whose centre lies within the container's y and z range;
+    hold x = hi[0] (the container where it stands at rest: kinematic shaking with phase = pi/2
+    carries it at most 2 A / omega^2 = 4 mm, within those cells for the paper's geometry), in both
+    cases those whose centre lies within the container's y and z range;
     dp(t) = mean p_ex on the -x side - mean on the +x side [Pa].  Returned: the Pearson correlation
     of dp with the table's acceleration a(t) (> 0: higher on the -x side while the table accelerates
     toward +x, i.e. on the side whose wall pushes the soil; for a sinusoid the displacement about its

@@ -241,7 +241,9 @@ def side_contrast(centers, time, acceleration, p_ex, lo, hi, times=()) -> dict:
     mean is -a / omega^2, so this is also the largest displacements' phase) and with its velocity
     about its mean (from a by the trapezoid rule; > 0: higher on the -x side while the table moves
     toward +x, so on the trailing side); the rms of dp and of p_ex on both sides; dp at ``times``.
-    The first 2 ms (p_ex still zero) are left out.  ``centers`` (n, 3) [m], ``time`` (m,) [s],
+    The first 2 ms (p_ex still zero) are left out; a correlation with a constant series is None, and
+    a geometry whose two faces share a cell gives the cells and ``undefined`` (why) instead of the
+    figures.  ``centers`` (n, 3) [m], ``time`` (m,) [s],
     ``acceleration`` (m,) [m/s^2] along x, ``p_ex`` (m, n) [Pa]."""
     c = np.asarray(centers, dtype=float)
     t = np.asarray(time, dtype=float)
@@ -255,8 +257,14 @@ def side_contrast(centers, time, acceleration, p_ex, lo, hi, times=()) -> dict:
     inside = np.all((c[:, 1:] >= lo[1:] - tol) & (c[:, 1:] <= hi[1:] + tol), axis=1)
     minus = inside & (np.abs(c[:, 0] - lo[0]) <= 0.5 * hx + tol)
     plus = inside & (np.abs(c[:, 0] - hi[0]) <= 0.5 * hx + tol)
+    cells = {
+        "cells_minus_x": [int(k) for k in np.flatnonzero(minus)],
+        "cells_plus_x": [int(k) for k in np.flatnonzero(plus)],
+    }
     if not minus.any() or not plus.any() or (minus & plus).any():
-        raise ValueError("side_contrast: the container's two x faces do not lie in distinct cells")
+        # a geometry whose container's two faces share a cell has no sides to compare: say so (at the
+        # end of a run, not an error that would cost its summary)
+        return {**cells, "undefined": "the container's -x and +x faces do not lie in distinct cells"}
     dp = p[:, minus].mean(axis=1) - p[:, plus].mean(axis=1)
     v = np.concatenate([[0.0], np.cumsum(0.5 * (a[1:] + a[:-1]) * np.diff(t))])
     keep = t > 0.002
@@ -265,11 +273,10 @@ def side_contrast(centers, time, acceleration, p_ex, lo, hi, times=()) -> dict:
     def corr(x, y):
         x, y = x - x.mean(), y - y.mean()
         d = np.sqrt(np.sum(x * x) * np.sum(y * y))
-        return float(np.sum(x * y) / d) if d > 0 else float("nan")
+        return float(np.sum(x * y) / d) if d > 0 else None  # (JSON has no NaN)
 
     return {
-        "cells_minus_x": [int(k) for k in np.flatnonzero(minus)],
-        "cells_plus_x": [int(k) for k in np.flatnonzero(plus)],
+        **cells,
         "corr_with_acceleration": corr(dp[keep], a[keep]),
         "corr_with_velocity": corr(dp[keep], v[keep]),
         "rms_difference_Pa": float(np.sqrt(np.mean(dp[keep] ** 2))),

@@ -80,6 +80,10 @@ def test_the_side_contrast_finds_a_pressure_difference_in_step_with_the_table():
     p = rng.normal(0.0, 1.0, (t.size, 25))
     r = seed_shaking.side_contrast(centers, t, a, p, lo, hi)
     assert abs(r["corr_with_acceleration"]) < 0.15 and abs(r["corr_with_velocity"]) < 0.15
+    # a container narrower than a cell has no two sides to compare, and says so instead of failing the run
+    r = seed_shaking.side_contrast(centers, t, a, p, (0.012, 0.0, 0.002), (0.018, 0.0023, 0.022))
+    assert r["cells_minus_x"] == r["cells_plus_x"] == [5, 6] and "undefined" in r
+    assert "corr_with_acceleration" not in r
 
 
 def small_column(**overrides) -> liquefaction_column.Params:

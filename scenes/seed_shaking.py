@@ -227,7 +227,7 @@ def count_outside(p: Params, t: float, x_free: np.ndarray, lo, hi) -> int:
     return int(outside_container(x_free, lo, hi).sum())
 
 
-def side_contrast(centers, time, acceleration, p_ex, lo, hi, times=()) -> dict:
+def side_contrast(centers, cell_size, time, acceleration, p_ex, lo, hi, times=()) -> dict:
     """Is p_ex higher on one side of the container in step with the shaking? (SEED.md sec. 6: the
     paper's p_ex rises on the leading side at the largest displacements.)
 
@@ -243,20 +243,17 @@ def side_contrast(centers, time, acceleration, p_ex, lo, hi, times=()) -> dict:
     toward +x, so on the trailing side); the rms of dp and of p_ex on both sides; dp at ``times``.
     The first 2 ms (p_ex still zero) are left out; a correlation with a constant series is None, and
     a geometry whose two faces share a cell gives the cells and ``undefined`` (why) instead of the
-    figures.  ``centers`` (n, 3) [m], ``time`` (m,) [s],
+    figures.  ``centers`` (n, 3) [m], ``cell_size`` the cells' width along x [m], ``time`` (m,) [s],
     ``acceleration`` (m,) [m/s^2] along x, ``p_ex`` (m, n) [Pa]."""
     c = np.asarray(centers, dtype=float)
     t = np.asarray(time, dtype=float)
     a = np.asarray(acceleration, dtype=float)
     p = np.asarray(p_ex, dtype=float)
     lo, hi = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
-    # cell size along x from the centres (a regular grid)
-    xs = np.unique(np.round(c[:, 0], 9))
-    hx = float(np.min(np.diff(xs))) if xs.size > 1 else np.inf
-    tol = 1e-9
+    tol, half = 1e-9, 0.5 * float(cell_size)
     inside = np.all((c[:, 1:] >= lo[1:] - tol) & (c[:, 1:] <= hi[1:] + tol), axis=1)
-    minus = inside & (np.abs(c[:, 0] - lo[0]) <= 0.5 * hx + tol)
-    plus = inside & (np.abs(c[:, 0] - hi[0]) <= 0.5 * hx + tol)
+    minus = inside & (np.abs(c[:, 0] - lo[0]) <= half + tol)
+    plus = inside & (np.abs(c[:, 0] - hi[0]) <= half + tol)
     cells = {
         "cells_minus_x": [int(k) for k in np.flatnonzero(minus)],
         "cells_plus_x": [int(k) for k in np.flatnonzero(plus)],
@@ -442,7 +439,7 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
         "packing": packing,
         "hsmac": fluid.stats(),
         "side_contrast": side_contrast(
-            centers, h["time"], h["table_acceleration"], pcells, lo, hi, times=p.figure_times
+            centers, grid.spacing[0], h["time"], h["table_acceleration"], pcells, lo, hi, times=p.figure_times
         ),
     }
 

@@ -70,7 +70,7 @@ def test_the_side_contrast_finds_a_pressure_difference_in_step_with_the_table():
     ):
         p = rng.normal(0.0, 1e-3, (t.size, 25)) + 100.0  # a common level cancels
         p[:, [5, 6]] += 30.0 * signal[:, None]
-        r = seed_shaking.side_contrast(centers, t, a, p, lo, hi, times=(0.05,))
+        r = seed_shaking.side_contrast(centers, h, t, a, p, lo, hi, times=(0.05,))
         assert r["cells_minus_x"] == [5, 6] and r["cells_plus_x"] == [15, 16]
         assert abs(r[key] - 1.0) < 1e-3 and abs(r[other]) < 1e-3, r
         # rms of c sin: c / sqrt(2) over whole periods; the 998 samples kept are 2 ms short of 5 periods
@@ -78,10 +78,10 @@ def test_the_side_contrast_finds_a_pressure_difference_in_step_with_the_table():
         assert r["difference_at_Pa"]["0.050"] == pytest.approx(30.0 * signal[50], abs=1e-2)
     # a difference that does not follow the table correlates with neither (1000 samples: |r| ~ 0.03)
     p = rng.normal(0.0, 1.0, (t.size, 25))
-    r = seed_shaking.side_contrast(centers, t, a, p, lo, hi)
+    r = seed_shaking.side_contrast(centers, h, t, a, p, lo, hi)
     assert abs(r["corr_with_acceleration"]) < 0.15 and abs(r["corr_with_velocity"]) < 0.15
     # a container narrower than a cell has no two sides to compare, and says so instead of failing the run
-    r = seed_shaking.side_contrast(centers, t, a, p, (0.012, 0.0, 0.002), (0.018, 0.0023, 0.022))
+    r = seed_shaking.side_contrast(centers, h, t, a, p, (0.012, 0.0, 0.002), (0.018, 0.0023, 0.022))
     assert r["cells_minus_x"] == r["cells_plus_x"] == [5, 6] and "undefined" in r
     assert "corr_with_acceleration" not in r
 

@@ -588,7 +588,9 @@ class PersistentSteps:
             + f"wp.set_module_options({ {'enable_backward': False, **(module_options or {})}!r})\n"
             + "".join(line + "\n" for line in gen.imports)
             + "".join(f"{alias} = {expr}\n" for expr, alias in gen.types.items() if ":" not in expr)
-            + "\n\n@wp.kernel\n"
+            # launch_bounds: ptxas fits the registers to the block (at 512 threads, 128 a thread, spilling
+            # the rest) instead of taking up to 255, which CUDA then refuses to launch above 256 threads
+            + f"\n\n@wp.kernel(launch_bounds=({self.block_dim}, 1))\n"
             "def persistent_steps(_P: wp.array(dtype=wp.uint64), _I: wp.array(dtype=wp.int32), "
             f"_F: wp.array(dtype=wp.float64){structs}, _first: int, _count: int, _period: int):\n"
             "    _block, _lane = wp.tid()\n"
@@ -645,7 +647,7 @@ class PersistentSteps:
                 raise
             raise UnsupportedStep(
                 f"block_dim = {self.block_dim}: the persistent step kernel needs more registers than a block of "
-                f"that size has on {self.device} (take 512 or less, or step_kernel='graph')"
+                f"that size has on {self.device} (take a smaller one, or step_kernel='graph')"
             ) from None
 
     def profile(self, count: int) -> list[tuple[str, float, int]]:

@@ -20,8 +20,9 @@ How -- the physics stays written once.  Nothing here knows what a step does:
    flag, waits, and branches (every lane takes the same branch); a ``capture_while`` becomes a
    ``while`` on its flag.  Arguments are not baked into the source: array pointers and shapes,
    scalars and launch dimensions sit in three device tables, so the kernel compiles once per step
-   *structure* (cached by Warp), not per scene.  Steps of one period with the same structure (e.g.
-   the two parities of the contact-history buffers) share their code and differ by table offsets.
+   *structure* and block size (``__launch_bounds__``; cached by Warp), not per scene.  Steps of one
+   period with the same structure (e.g. the two parities of the contact-history buffers) share their
+   code and differ by table offsets.
 
 Order of work on the CPU: without ``wp.config.enable_cpu_blocks`` a block has one lane and the
 kernel runs every launch's indices in order, exactly as the captured graph does, so the two are

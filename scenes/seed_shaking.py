@@ -66,6 +66,9 @@ class Params(deposit.Params):
     shaking: str = param("frame", "'frame' (body force -a(t) in the table frame) or 'kinematic' (move the container)")
     phase: float = param(0.0, "phase of the table acceleration a(t) = A sin(2 pi f t + phase) [rad] (0: the paper)")
     drag: str = param("ergun_wen_yu", "drag law: ergun_wen_yu | di_felice")
+    pressure_gradient_force: bool = param(
+        True, "push the particles by -V_p grad p of p_ex and the dynamic pressure (false: buoyancy alone, a diagnostic)"
+    )
     fluid_substeps: int = param(1, "advance the fluid every N DEM steps (1 reproduces the paper)")
     step_kernel: str = param("auto", "auto | graph | persistent: how stretches of steps are launched (Simulation)")
     block_dim: int = param(256, "threads of the persistent step kernel's block (1..1024)")
@@ -160,7 +163,9 @@ def build(p: Params, positions, radii, device: str) -> wd.SceneBuilder:
     b = wd.SceneBuilder()
     deposit.add_container(b, dp)
     b.add_particles(positions, radii, deposit.particle_material(dp))
-    coupling = CouplingConfig(drag=p.drag, volume_source="gated" if p.gate else "full")
+    coupling = CouplingConfig(
+        drag=p.drag, volume_source="gated" if p.gate else "full", pressure_gradient_force=p.pressure_gradient_force
+    )
     b.set_fluid(deposit.fluid_grid(dp), deposit.fluid_config(dp, p.open_top, p.bulk_modulus), coupling)
     return b
 

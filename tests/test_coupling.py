@@ -149,3 +149,34 @@ def test_closed_box_sources_balance_with_a_sphere_on_the_boundary(device):
     stats = sim.fluid.stats()
     assert stats["not_converged"] == 0 and stats["solves"] == 20
     assert sim.coupling.cell_solid.numpy().sum() == pytest.approx(math.pi / 6 * 1e-9, rel=1e-6)
+
+
+@pytest.mark.parametrize("gradient_force", [True, False])
+def test_pressure_gradient_force_and_buoyancy_on_a_bead_at_rest(device, gradient_force):
+    """A bead at rest in still water (drag off) with an imposed relative pressure p = G x: in its first
+    step it must gain dv = -dt [G/(rho_s + C_M rho_f), 0, g (rho_s - rho_f)/(rho_s + C_M rho_f)]
+    (-V_p grad p and buoyancy, with the added mass C_M rho_f V_p in the inertia) within 1e-5, the
+    gradient read exactly from the cells (a linear field).  With pressure_gradient_force = False the
+    x part must be 0 and buoyancy stay as it was."""
+    h, n, slope, dt = 2e-3, 4, 1.0e4, 1e-5
+    grid = FluidGrid(shape=(n, n, n), spacing=(h, h, h), origin=(0.0, 0.0, 0.0))
+    coupling = CouplingConfig(drag="none", pressure_gradient_force=gradient_force)
+    b = wd.SceneBuilder()
+    b.add_particles([[2 * h, 2 * h, 2 * h]], 0.4e-3, wd.Material(1e7, 0.3, RHO_P))
+    b.set_fluid(grid, FluidConfig(density=RHO_F, viscosity=1e-6, velocity_scale=0.05), coupling)
+    sim = wd.Simulation(b.finalize(device=device), dt=dt, gravity=(0.0, 0.0, -G))
+    x_cells = (np.arange(n) + 0.5) * h
+    sim.fluid.set_pressure(slope * x_cells[:, None, None] * np.ones((n, n, n)))
+    sim.coupling.sample(sim.state_data)  # what the particle sees in the next interval
+    sim.step(1)
+    dv = sim.state().v[0]
+    inertia = RHO_P + C_M * RHO_F
+    expected_x = -dt * slope / inertia if gradient_force else 0.0
+    assert dv[0] == pytest.approx(expected_x, rel=1e-5, abs=1e-12)
+    assert dv[2] == pytest.approx(-dt * G * (RHO_P - RHO_F) / inertia, rel=1e-5)
+    assert abs(dv[1]) < 1e-12
+
+
+def test_coupling_config_refuses_a_non_boolean_pressure_switch():
+    with pytest.raises(wd.ConfigError, match="pressure_gradient_force"):
+        CouplingConfig(pressure_gradient_force="no")

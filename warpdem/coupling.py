@@ -56,6 +56,9 @@ class CouplingConfig:
                             step (the seed's excess-pore-pressure gate, "gate on");
                             "none": the seed's plain div(eps u) = 0
     pressure_force          apply -V_p grad p (buoyancy and the dynamic/excess pressure) to particles
+    pressure_gradient_force with pressure_force: include the gradient of the pressure relative to the
+                            frame-hydrostatic one (dynamic and excess, p_ex); false keeps buoyancy alone
+                            (a diagnostic: what the p_ex field's push on the particles does; not the seed)
     """
 
     drag: str = "ergun_wen_yu"
@@ -63,12 +66,16 @@ class CouplingConfig:
     porosity_floor: float = 0.1
     volume_source: str = "full"
     pressure_force: bool = True
+    pressure_gradient_force: bool = True
 
     def __post_init__(self) -> None:
         if self.drag not in DRAG_LAWS:
             raise ConfigError(f"CouplingConfig.drag = {self.drag!r} must be one of {sorted(DRAG_LAWS)}")
         check_nonnegative("CouplingConfig.added_mass_coefficient", self.added_mass_coefficient)
         check_open_range("CouplingConfig.porosity_floor", self.porosity_floor, 0.0, 1.0)
+        for name in ("pressure_force", "pressure_gradient_force"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ConfigError(f"CouplingConfig.{name} = {getattr(self, name)!r} must be True or False")
         if self.volume_source not in VOLUME_SOURCES:
             raise ConfigError(f"CouplingConfig.volume_source = {self.volume_source!r} must be one of {VOLUME_SOURCES}")
 
@@ -216,7 +223,7 @@ class Coupling:
                 m.particle_radius,
                 self.interval_dt,
                 int(first),
-                int(self.config.pressure_force),
+                int(self.config.pressure_force and self.config.pressure_gradient_force),
                 state.particle_x,
                 *flat(self.velocity_pad),
                 *flat(self.pressure_gradient_pad),

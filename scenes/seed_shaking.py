@@ -44,7 +44,7 @@ from warpdem.coupling import CouplingConfig
 from warpdem.errors import ConfigError, check_positive
 from warpdem.kernels.porosity import compute_solid_volume
 from warpdem.precision import cache_root, np_real, real
-from warpdem.runner import History, run_frames
+from warpdem.runner import FrameRecord, History, run_frames
 from warpdem.scene import atomic_save_npz, param, scene_main
 from warpdem.scenes import deposit
 from warpdem.simulation import check_step_kernel
@@ -70,7 +70,9 @@ class Params(deposit.Params):
         True, "push the particles by -V_p grad p of p_ex and the dynamic pressure (false: buoyancy alone, a diagnostic)"
     )
     fluid_substeps: int = param(1, "advance the fluid every N DEM steps (1 reproduces the paper)")
-    step_kernel: str = param("auto", "auto | graph | persistent: how stretches of steps are launched (Simulation)")
+    step_kernel: str = param(
+        "auto", "auto | graph | persistent: how steps are launched (auto: Simulation's, given the run's steps)"
+    )
     block_dim: int = param(256, "threads of the persistent step kernel's block (1..1024)")
     contact_lanes: int = param(1, "threads per particle in the contact stage (1..64, Simulation contact_lanes)")
     shake_frame_interval: float = param(1.0e-3, "time between output frames while shaking [s]")
@@ -267,9 +269,11 @@ def side_contrast(centers, cell_size, time, acceleration, p_ex, lo, hi, times=()
         # a geometry whose container's two faces share a cell has no sides to compare: say so (at the
         # end of a run, not an error that would cost its summary)
         return {**cells, "undefined": "the container's -x and +x faces do not lie in distinct cells"}
+    keep = t > 0.002
+    if not keep.any():
+        return {**cells, "undefined": "no sample after the first 2 ms (p_ex still zero) that are left out"}
     dp = p[:, minus].mean(axis=1) - p[:, plus].mean(axis=1)
     v = np.concatenate([[0.0], np.cumsum(0.5 * (a[1:] + a[:-1]) * np.diff(t))])
-    keep = t > 0.002
     v = v - v[keep].mean()
 
     def corr(x, y):
@@ -299,6 +303,7 @@ def shaking_simulation(p: Params, data: dict, device: str):
         step_kernel=p.step_kernel,
         block_dim=p.block_dim,
         contact_lanes=p.contact_lanes,
+        run_steps=round(p.duration / p.dt),  # on the CPU, "auto" takes the persistent kernel for a long run
     )
     start_from_packing(sim, data)
     table = table_acceleration(p)
@@ -337,8 +342,8 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
     columns = ["time", "table_acceleration", "mean_p_ex", "max_abs_p_ex", "outside", "kinetic_energy"]
     columns += [f"p_ex_{k}" for k in range(ncell)]
     history = History(columns)
-    cells = {"p_ex": [], "r_u": [], "porosity": [], "velocity": [], "contact_force": []}
-    snapshots: dict[str, np.ndarray] = {}
+    # per-frame cell fields and the figures' snapshots, kept in the checkpoint (a resumed run continues them)
+    record = FrameRecord(["p_ex", "r_u", "porosity", "velocity", "contact_force"])
     figure_frames = {round(t / p.shake_frame_interval): t for t in p.figure_times}
     usd = UsdWriter(
         out / "shaking.usdc", frame_rate=1.0 / p.shake_frame_interval, save_every=20, append=resume is not None
@@ -363,14 +368,7 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
             kinetic_energy=0.5 * np.sum(mass * np.sum(v * v, axis=1)),
             **{f"p_ex_{c}": p_ex[c] for c in range(ncell)},
         )
-        for name, val in (
-            ("p_ex", p_ex),
-            ("r_u", p_ex * r_u_scale),
-            ("porosity", eps),
-            ("velocity", vel),
-            ("contact_force", force),
-        ):
-            cells[name].append(val)
+        record.add(p_ex=p_ex, r_u=p_ex * r_u_scale, porosity=eps, velocity=vel, contact_force=force)
         usd.add_particle_frame(k, st.x, model.host.radius, st.v, st.x - x0, model.host.fixed)
         usd.add_fluid_frame(
             k,
@@ -383,10 +381,8 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
         )
         if k in figure_frames:
             tag = f"{figure_frames[k]:.3f}"
-            snapshots[f"x_{tag}"] = st.x
-            snapshots[f"disp_{tag}"] = st.x - x0
-            snapshots[f"p_ex_{tag}"] = p_ex
-            snapshots[f"velocity_{tag}"] = vel
+            for name, val in (("x", st.x), ("disp", st.x - x0), ("p_ex", p_ex), ("velocity", vel)):
+                record.snap(f"{name}_{tag}", val)
 
     try:
         stats = run_frames(
@@ -396,6 +392,7 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
             on_frame=on_frame,
             quiet=quiet,
             history=history,
+            record=record,
             checkpoint=out / "checkpoint.npz",
             resume=resume,
         )
@@ -406,7 +403,7 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
             out / "cells.npz",
             centers=centers,
             sigma_v0=sigma_v0,
-            **{k: np.asarray(v) for k, v in cells.items()},
+            **{name: record.stacked(name) for name in record.series},
             time=history.column("time"),
         )
         atomic_save_npz(
@@ -418,7 +415,7 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
             centers=centers,
             spacing=np.asarray(grid.spacing),
             shape=np.asarray(grid.shape),
-            **snapshots,
+            **record.snapshots,
         )
     plot(out)
     h = np.genfromtxt(out / "history.csv", delimiter=",", names=True)

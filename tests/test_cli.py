@@ -145,3 +145,18 @@ def test_resume_refuses_a_foreign_checkpoint(tmp_path):
     with pytest.raises(wd.ConfigError, match="1 particles"):
         sim2.load_checkpoint(tmp_path / "one.npz")
     assert Path(tmp_path / "one.npz").stat().st_size > 0
+
+
+def test_ctrl_c_outside_the_time_loop_exits_130_with_a_message(tmp_path, monkeypatch, capsys):
+    """A KeyboardInterrupt outside run_frames (compiling, plotting) ends the command with status 130
+    and a line saying what is kept, not a traceback."""
+    from warpdem import cli
+    from warpdem.scenes import deposit
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(deposit, "run", interrupted)
+    assert cli.main(["run", "deposit", *SMALL, "--out", str(tmp_path / "x")]) == 130
+    err = capsys.readouterr().err
+    assert "interrupted outside the time loop" in err and "Traceback" not in err

@@ -13,6 +13,7 @@ import warpdem as wd
 from warpdem.errors import ConfigError
 from warpdem.persistent import PersistentSteps, UnsupportedStep, _twin
 from warpdem.scenes import seed_shaking
+from warpdem.simulation import PERSISTENT_CPU_MIN_STEPS
 
 
 @wp.kernel
@@ -179,6 +180,17 @@ def test_step_kernel_choices_are_checked():
     b.add_particles([[0.0, 0.0, 0.1]], 0.01, material=wd.Material(young=1e7, poisson=0.3, density=2500.0))
     model = b.finalize(device="cpu")
     assert wd.Simulation(model, dt=1e-5).step_kernel == "graph"  # auto on the CPU
+    # a long run on the CPU: the persistent kernel's compile is repaid (PERSISTENT_CPU_MIN_STEPS)
+    assert wd.Simulation(model, dt=1e-5, run_steps=PERSISTENT_CPU_MIN_STEPS).step_kernel == "persistent"
+    assert wd.Simulation(model, dt=1e-5, run_steps=PERSISTENT_CPU_MIN_STEPS - 1).step_kernel == "graph"
+    # one particle fits a block of one thread; two do not (not tiny: graphs)
+    assert wd.Simulation(model, dt=1e-5, block_dim=1, run_steps=10**6).step_kernel == "persistent"
+    b2 = wd.SceneBuilder()
+    b2.add_particles([[0.0, 0.0, 0.1], [0.0, 0.0, 0.2]], 0.01, material=wd.Material(1e7, 0.3, 2500.0))
+    assert wd.Simulation(b2.finalize(device="cpu"), dt=1e-5, block_dim=1, run_steps=10**6).step_kernel == "graph"
+    for bad in (-1, 2.5, True):
+        with pytest.raises(ConfigError, match="run_steps"):
+            wd.Simulation(b.finalize(device="cpu"), dt=1e-5, run_steps=bad)
     with pytest.raises(ConfigError, match="step_kernel"):
         wd.Simulation(model, dt=1e-5, step_kernel="fused")
     with pytest.raises(ConfigError, match="block_dim"):

@@ -48,6 +48,32 @@ def test_seed_shaking_smoke(tmp_path, monkeypatch, module):
     assert not (out2 / "deposit").exists()
 
 
+def test_a_resumed_shaking_run_keeps_the_frames_before_its_checkpoint(tmp_path, monkeypatch):
+    """Stopped at 2 ms and resumed to 4 ms, the run's cells.npz, snapshots.npz and history.csv must
+    equal those of one uninterrupted 4-ms run, bit for bit (CPU): the per-frame cell fields and the
+    figure snapshots taken before the checkpoint travel in it (runner.FrameRecord)."""
+    monkeypatch.setenv("WARPDEM_CACHE", str(tmp_path / "cache"))
+    kw = dict(particle_count=12, max_duration=0.02, settle_speed=1.0)
+    runs = {}
+    for name in ("full", "part"):
+        runs[name] = tmp_path / name
+        runs[name].mkdir()
+    seed_shaking.run(
+        seed_shaking.Params(duration=0.004, figure_times=(0.001, 0.002, 0.004), **kw), runs["full"], "cpu", True
+    )
+    first = seed_shaking.Params(duration=0.002, figure_times=(0.001, 0.002, 0.002), **kw)
+    seed_shaking.run(first, runs["part"], "cpu", quiet=True)
+    rest = seed_shaking.Params(duration=0.004, figure_times=(0.001, 0.002, 0.004), **kw)
+    seed_shaking.run(rest, runs["part"], "cpu", quiet=True, resume=runs["part"] / "checkpoint.npz")
+    for file in ("cells.npz", "snapshots.npz"):
+        a, b = np.load(runs["full"] / file), np.load(runs["part"] / file)
+        assert sorted(a.keys()) == sorted(b.keys()), file
+        for key in a.keys():
+            assert np.array_equal(a[key], b[key], equal_nan=a[key].dtype.kind == "f"), (file, key)
+    assert np.load(runs["part"] / "cells.npz")["p_ex"].shape[0] == 5  # frames 0..4
+    assert (runs["full"] / "history.csv").read_text() == (runs["part"] / "history.csv").read_text()
+
+
 def test_the_side_contrast_finds_a_pressure_difference_in_step_with_the_table():
     """seed_shaking.side_contrast on made-up histories of the slab's 5 x 1 x 5 cells of 10 mm (cell
     (i, 0, k) is row 5 i + k) and the 20-mm container at x = 15..35 mm, z = 2..22 mm: its -x face lies
@@ -84,6 +110,9 @@ def test_the_side_contrast_finds_a_pressure_difference_in_step_with_the_table():
     r = seed_shaking.side_contrast(centers, h, t, a, p, (0.012, 0.0, 0.002), (0.018, 0.0023, 0.022))
     assert r["cells_minus_x"] == r["cells_plus_x"] == [5, 6] and "undefined" in r
     assert "corr_with_acceleration" not in r
+    # a run no longer than the 2 ms left out has no samples to correlate (and no NaN in its summary)
+    r = seed_shaking.side_contrast(centers, h, t[:3], a[:3], p[:3], lo, hi)
+    assert "undefined" in r and "corr_with_acceleration" not in r
 
 
 def small_column(**overrides) -> liquefaction_column.Params:

@@ -187,6 +187,13 @@ def main(argv: list[str] | None = None) -> int:
     except Interrupted as exc:
         print(f"interrupted by {exc}; the checkpoint in the output folder resumes the run", file=sys.stderr)
         return 130
+    except KeyboardInterrupt:  # Ctrl-C outside the time loop (deposition set-up, compiling, plotting)
+        print(
+            "interrupted outside the time loop: the files written so far are kept; a checkpoint.npz in the "
+            "output folder, if there is one, resumes the run (warpdem run --resume <it>)",
+            file=sys.stderr,
+        )
+        return 130
 
 
 if __name__ == "__main__":

@@ -135,6 +135,45 @@ class History:
         atomic_write_text(path, "\n".join(lines) + "\n")
 
 
+class FrameRecord:
+    """Fields sampled at output frames: named series (one array per frame, the same shape each
+    time) and named snapshots (one array each, taken at chosen frames).
+
+    Stored in checkpoints beside the :class:`History` (so a resumed run continues them instead of
+    starting its files from the frame it resumed at)."""
+
+    def __init__(self, series: list[str]) -> None:
+        self.series: dict[str, list[np.ndarray]] = {name: [] for name in series}
+        self.snapshots: dict[str, np.ndarray] = {}
+
+    def add(self, **values) -> None:
+        if set(values) != set(self.series):
+            raise KeyError(f"frame record row has {sorted(values)}, expected {sorted(self.series)}")
+        for name, value in values.items():
+            self.series[name].append(np.array(value, copy=True))
+
+    def snap(self, name: str, value) -> None:
+        self.snapshots[name] = np.array(value, copy=True)
+
+    def stacked(self, name: str) -> np.ndarray:
+        """The series ``name`` as one array, frames first."""
+        rows = self.series[name]
+        return np.stack(rows) if rows else np.zeros(0)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Everything as flat named arrays (the checkpoint's form)."""
+        out = {f"series_{name}": self.stacked(name) for name in self.series}
+        out.update({f"snap_{name}": v for name, v in self.snapshots.items()})
+        return out
+
+    def restore(self, data: dict[str, np.ndarray]) -> None:
+        """Take back what :meth:`arrays` gave (other keys are ignored)."""
+        for name in self.series:
+            a = np.asarray(data.get(f"series_{name}", np.zeros(0)))
+            self.series[name] = [] if a.size == 0 else [np.array(r) for r in a]
+        self.snapshots = {k[len("snap_") :]: np.asarray(v) for k, v in data.items() if k.startswith("snap_")}
+
+
 def run_frames(
     sim,
     until: float,
@@ -143,6 +182,7 @@ def run_frames(
     quiet: bool = False,
     stop_when: Callable[[object], bool] | None = None,
     history: History | None = None,
+    record: FrameRecord | None = None,
     checkpoint: str | os.PathLike | None = None,
     checkpoint_every: int = 20,
     resume: str | os.PathLike | None = None,
@@ -152,7 +192,9 @@ def run_frames(
     Frame 0 is written before the first step of a new run.  ``stop_when(sim)`` is evaluated at frames
     and ends the run early when it returns True.  With ``checkpoint`` (a path), the whole state --
     the simulation, ``history`` and the frame counter -- is saved every ``checkpoint_every`` frames
-    and at the end; ``resume`` (a path written that way) continues a run from its checkpoint.
+    and at the end, with ``record`` (a :class:`FrameRecord` the caller fills at its frames) if given;
+    ``resume`` (a path written that way) continues a run from its checkpoint, history and record
+    included.
     On SIGINT/SIGTERM the current frame is finished, the checkpoint written, and :class:`Interrupted`
     raised.
     """
@@ -164,6 +206,8 @@ def run_frames(
         frame = int(extra.get("frame", 0))
         if history is not None and "history" in extra:
             history.restore(extra["history"])
+        if record is not None:
+            record.restore({k[len("record_") :]: v for k, v in extra.items() if k.startswith("record_")})
         log.info("resumed from %s at t = %.6g s (frame %d)", resume, sim.time, frame)
     steps_per_frame = max(1, round(frame_interval / sim.dt))
     total_steps = max(0, round((until - sim.time) / sim.dt))
@@ -174,6 +218,8 @@ def run_frames(
             extra = {"frame": np.array(frame)}
             if history is not None:
                 extra["history"] = history.array()
+            if record is not None:
+                extra.update({f"record_{k}": v for k, v in record.arrays().items()})
             sim.save_checkpoint(checkpoint, extra)
 
     stats = RunStats()

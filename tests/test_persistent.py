@@ -183,11 +183,11 @@ def test_step_kernel_choices_are_checked():
     # a long run on the CPU: the persistent kernel's compile is repaid (PERSISTENT_CPU_MIN_STEPS)
     assert wd.Simulation(model, dt=1e-5, run_steps=PERSISTENT_CPU_MIN_STEPS).step_kernel == "persistent"
     assert wd.Simulation(model, dt=1e-5, run_steps=PERSISTENT_CPU_MIN_STEPS - 1).step_kernel == "graph"
-    # one particle fits a block of one thread; two do not (not tiny: graphs)
-    assert wd.Simulation(model, dt=1e-5, block_dim=1, run_steps=10**6).step_kernel == "persistent"
+    # on the CPU one lane runs every index in order: the size does not matter (two particles, block of one)
     b2 = wd.SceneBuilder()
     b2.add_particles([[0.0, 0.0, 0.1], [0.0, 0.0, 0.2]], 0.01, material=wd.Material(1e7, 0.3, 2500.0))
-    assert wd.Simulation(b2.finalize(device="cpu"), dt=1e-5, block_dim=1, run_steps=10**6).step_kernel == "graph"
+    sim = wd.Simulation(b2.finalize(device="cpu"), dt=1e-5, block_dim=1, run_steps=10**6)
+    assert sim.step_kernel == "persistent"
     for bad in (-1, 2.5, True):
         with pytest.raises(ConfigError, match="run_steps"):
             wd.Simulation(b.finalize(device="cpu"), dt=1e-5, run_steps=bad)

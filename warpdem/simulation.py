@@ -24,8 +24,9 @@ log = logging.getLogger("warpdem")
 #: Simulation(step_kernel=...): how a stretch of steps is launched
 STEP_KERNELS = ("auto", "graph", "persistent")
 #: Simulation(run_steps=...): from this many steps on, step_kernel="auto" takes the persistent kernel on
-#: the CPU too (its one compile, ~30 s when Warp's kernel cache is cold, is then repaid: the seed case's
-#: 10^6 steps took 40.6 s of shaking against 53.6 s with captured graphs, benchmarks/RESULTS.md)
+#: the CPU (its one compile, ~10-30 s when Warp's kernel cache is cold, is then repaid: the seed case's
+#: 10^6 steps took 40.6 s of shaking against 53.6 s with captured graphs, the 3-D case 333 against 439
+#: us per step, benchmarks/RESULTS.md)
 PERSISTENT_CPU_MIN_STEPS = 100_000
 
 
@@ -119,14 +120,14 @@ class Simulation:
                        block runs the same stages with a barrier between them, for tiny scenes:
                        warpdem/persistent.py) or "auto" (default: "persistent" on CUDA when every
                        particle and every fluid cell has a thread of its own, n <= block_dim and
-                       cells <= block_dim, and on the CPU for such a scene when ``run_steps`` >=
-                       PERSISTENT_CPU_MIN_STEPS; else "graph", which is faster once threads loop and
-                       shares its compiled kernels between step structures)
+                       cells <= block_dim (else "graph", faster once threads loop); on the CPU
+                       "persistent" when ``run_steps`` >= PERSISTENT_CPU_MIN_STEPS, else "graph",
+                       which shares its compiled kernels between step structures)
     block_dim          threads of the persistent kernel's block (1..1024; the CPU uses one lane unless
                        wp.config.enable_cpu_blocks is set)
     run_steps          how many steps the caller means to run, an integer >= 0 (default 0: not said); a
-                       hint for step_kernel = "auto" on the CPU, where the persistent kernel runs a tiny
-                       scene's steps in the same order as the graphs (bit for bit) with less overhead
+                       hint for step_kernel = "auto" on the CPU, where the persistent kernel (one lane)
+                       runs the steps in the same order as the graphs (bit for bit) with less overhead
                        per step, but compiles once per step structure (gate, boundaries, N)
     contact_lanes      threads per particle in the contact stage, 1..64 (default 1).  With L > 1 each
                        takes every L-th neighbour slot and plane and a second launch adds the lanes
@@ -244,8 +245,10 @@ class Simulation:
         if step_kernel == "auto":
             cells = 0 if self.fluid is None else int(np.prod(self.fluid.grid.shape))
             tiny = n <= self.block_dim and cells <= self.block_dim
-            long_run = wp.get_device(dev).is_cuda or run_steps >= PERSISTENT_CPU_MIN_STEPS
-            step_kernel = "persistent" if tiny and long_run else "graph"
+            if wp.get_device(dev).is_cuda:
+                step_kernel = "persistent" if tiny else "graph"
+            else:  # one lane runs every index in order, whatever the size
+                step_kernel = "persistent" if run_steps >= PERSISTENT_CPU_MIN_STEPS else "graph"
         self.step_kernel = step_kernel
         if (
             isinstance(contact_lanes, bool)

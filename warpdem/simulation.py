@@ -24,7 +24,7 @@ log = logging.getLogger("warpdem")
 #: Simulation(step_kernel=...): how a stretch of steps is launched
 STEP_KERNELS = ("auto", "graph", "persistent")
 #: Simulation(run_steps=...): from this many steps on, step_kernel="auto" takes the persistent kernel on
-#: the CPU (its one compile, ~10-30 s when Warp's kernel cache is cold, is then repaid: the seed case's
+#: the CPU (its one compile, ~10 s when Warp's kernel cache is cold, is then repaid: the seed case's
 #: 10^6 steps took 40.6 s of shaking against 53.6 s with captured graphs, the 3-D case 333 against 439
 #: us per step, benchmarks/RESULTS.md)
 PERSISTENT_CPU_MIN_STEPS = 100_000

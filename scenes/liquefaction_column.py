@@ -37,6 +37,7 @@ from warpdem.usd import UsdWriter, write_particle_frame
 INSIDE_FRACTION = 0.05
 
 DESCRIPTION = "beyond the paper: a shaken saturated 3-D deposit (1e4 beads), r_u by depth and settlement"
+CUDA_PRECISION = "float64"  # on CUDA, as the seed case (scenes/seed_shaking.py): r_u at rest must stay 0
 
 
 @dataclass(frozen=True)

@@ -51,6 +51,10 @@ from warpdem.simulation import check_step_kernel
 from warpdem.usd import UsdWriter
 
 DESCRIPTION = "the paper's case: 49 particles, 20 mm container, water, 200 gal at 5 Hz for 1 s (slab)"
+#: the build of a run on CUDA unless --precision or $WARPDEM_PRECISION says otherwise
+#: (warpdem.scene.scene_precision): in float32 on CUDA the settled packing at rest generates 234 Pa
+#: of p_ex within 10^4 steps (H100, benchmarks/rest_drift.py; sigma'_v0 is 11 Pa), in float64 none
+CUDA_PRECISION = "float64"
 log = logging.getLogger("warpdem")
 
 

@@ -152,9 +152,11 @@ def test_packing_at_rest_keeps_zero_excess_pressure(device, tmp_path, request):
 
     if device != "cpu" and not precision.FLOAT64:
         # float32, measured 2026-12-13: H100, rest phase at dt = 1e-6 s, peak 6.7 Pa = 0.6 sigma'_v0;
-        # H200, at the safe 2.5e-7 s, 329 Pa. The GPU's deposition and contact sums differ from the
-        # CPU's (atomic order); open, see the issue notes. The float64 build passes on the H200.
-        request.applymarker(pytest.mark.xfail(strict=False, reason="p_ex drifts at rest on CUDA (6.7-329 Pa)"))
+        # H200, at the safe 2.5e-7 s, 329 Pa; 2026-12-17, H100 (benchmarks/rest_drift.py): 234 Pa at
+        # 1e-6 s, 487 Pa at 2.5e-7 s. The GPU's deposition and contact sums differ from the CPU's
+        # (atomic order); open, see the issue notes. The float64 build passes on the H200, and the
+        # pore-pressure scenes take it on CUDA (their CUDA_PRECISION).
+        request.applymarker(pytest.mark.xfail(strict=False, reason="p_ex drifts at rest on CUDA (6.7-487 Pa)"))
     for dt, sigma, peak in seed_shaking.rest_drift(device, tmp_path):
         assert 5.0 < sigma < 20.0
         assert peak < 0.05 * sigma, (dt, peak)

@@ -13,6 +13,7 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -22,7 +23,7 @@ import warpdem as wd
 from warpdem import precision
 from warpdem.errors import ConfigError
 from warpdem.precision import rewrite_float64
-from warpdem.scene import select_precision
+from warpdem.scene import scene_precision, select_precision
 
 SNIPPET = '''
 import warp as wp
@@ -92,6 +93,27 @@ def test_a_python_caller_cannot_switch_the_build():
     select_precision(precision.PRECISION, command_line=False)  # the build it has: fine
     with pytest.raises(ConfigError, match="WARPDEM_PRECISION"):
         select_precision(other, command_line=False)
+
+
+def test_pore_pressure_scenes_take_float64_on_cuda_unless_told(monkeypatch):
+    """The rule of warpdem.scene.scene_precision: an explicit request wins, then $WARPDEM_PRECISION, then
+    the scene's CUDA_PRECISION on CUDA only; the three pore-pressure scenes declare float64."""
+    from warpdem.scenes import liquefaction_column, seed_shaking, seed_shaking_3d
+
+    monkeypatch.delenv("WARPDEM_PRECISION", raising=False)
+    for scene in (seed_shaking, seed_shaking_3d, liquefaction_column):
+        assert scene.CUDA_PRECISION == "float64"
+        assert scene_precision(scene, "cuda:0", None) == "float64"
+        assert scene_precision(scene, "cuda", None) == "float64"
+        assert scene_precision(scene, "cpu", None) is None  # the CPU keeps the process's build
+        assert scene_precision(scene, "cuda:0", "float32") == "float32"  # --precision / config.toml win
+    plain = SimpleNamespace()  # a scene without a preference
+    assert scene_precision(plain, "cuda:0", None) is None
+    monkeypatch.setenv("WARPDEM_PRECISION", "float32")  # the environment's choice wins too
+    assert scene_precision(seed_shaking, "cuda:0", None) is None
+    monkeypatch.delenv("WARPDEM_PRECISION")
+    with pytest.raises(ConfigError, match="CUDA_PRECISION = 'float16'"):
+        scene_precision(SimpleNamespace(CUDA_PRECISION="float16"), "cuda:0", None)
 
 
 def test_an_unknown_precision_is_refused_with_its_name_and_the_choices():

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from .errors import ConfigError, SimulationError
 from .runner import Interrupted
-from .scene import add_common_arguments, load_toml, run_scene, select_precision
+from .scene import add_common_arguments, load_toml, run_scene, scene_precision, select_precision
 
 log = logging.getLogger("warpdem")
 
@@ -74,6 +74,7 @@ def _cmd_run(args) -> int:
     if name is None:
         raise ConfigError("warpdem run needs a SCENE (or --config of a previous run)")
     module, name = load_scene(name)
+    select_precision(scene_precision(module, args.device, run_precision(args)), command_line=args.command_line)
     overrides = {}
     if args.duration is not None:
         fields = {f.name for f in dataclasses.fields(module.Params)}
@@ -175,8 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     quiet = getattr(args, "quiet", False)
     logging.basicConfig(level=logging.WARNING if quiet else logging.INFO, format="%(levelname)s %(message)s")
     try:
-        if args.command == "run":
-            select_precision(run_precision(args), command_line=argv is None)
+        args.command_line = argv is None  # (a run may restart itself in another build: select_precision)
         return args.func(args)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -217,8 +217,29 @@ def add_common_arguments(ap: argparse.ArgumentParser) -> None:
         "--precision",
         default=None,
         choices=precision.CHOICES,
-        help="floating-point build of the kernels (default: $WARPDEM_PRECISION, else float32)",
+        help="floating-point build of the kernels (default: $WARPDEM_PRECISION, else the scene's build on "
+        "CUDA, float64 for the pore-pressure scenes, else float32)",
     )
+
+
+def scene_precision(module, device: str | None, requested: str | None) -> str | None:
+    """The build a scene runs in: ``requested`` (``--precision``, or the build recorded in the
+    ``config.toml`` a run repeats or resumes); else, when ``$WARPDEM_PRECISION`` is unset and the run is on
+    CUDA, the scene's ``CUDA_PRECISION`` (the pore-pressure scenes: ``"float64"``, since in float32 on
+    CUDA a packing at rest generates hundreds of pascals, ``benchmarks/RESULTS.md``); else None (the
+    build this process has, float32 unless ``$WARPDEM_PRECISION`` says otherwise)."""
+    if requested is not None:
+        return requested
+    preferred = getattr(module, "CUDA_PRECISION", None)
+    if preferred is None or os.environ.get("WARPDEM_PRECISION", "").strip():
+        return None
+    if preferred not in precision.CHOICES:
+        raise ConfigError(f"CUDA_PRECISION = {preferred!r} of the scene must be one of {precision.CHOICES}")
+    if not str(device or default_device()).startswith("cuda"):
+        return None
+    if preferred != precision.PRECISION:
+        log.info("the %s build on CUDA, this scene's default there (--precision float32 to override)", preferred)
+    return preferred
 
 
 def select_precision(requested: str | None, command_line: bool) -> None:
@@ -279,12 +300,12 @@ def scene_main(module, name: str, argv: list[str] | None = None) -> int:
     for f in dataclasses.fields(module.Params):
         ap.add_argument("--" + f.name.replace("_", "-"), dest="p_" + f.name, default=None, help=f.metadata.get("help"))
     args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="%(levelname)s %(message)s")
     try:
-        select_precision(args.precision, command_line=argv is None)
+        select_precision(scene_precision(module, args.device, args.precision), command_line=argv is None)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="%(levelname)s %(message)s")
     flags = {k[2:]: v for k, v in vars(args).items() if k.startswith("p_") and v is not None}
     try:
         summary = run_scene(module, name, args, flags)

@@ -77,6 +77,21 @@ def test_bad_parameters_are_named(tmp_path, setting, needle):
     assert "Traceback" not in proc.stderr
 
 
+def test_a_device_the_machine_lacks_is_named_with_those_it_has(tmp_path, capsys):
+    """--device gpu (not a Warp device) and cuda:N past the machine's last GPU end with status 2 and the
+    devices there are, before anything is built (in process: warpdem.cli.main)."""
+    import warp as wp
+
+    from warpdem import cli
+
+    have = ", ".join(["cpu"] + [f"cuda:{k}" for k in range(wp.get_cuda_device_count())])
+    for bad in ("gpu", f"cuda:{wp.get_cuda_device_count()}"):
+        assert cli.main(["run", "deposit", "--device", bad, "--quiet", "--out", str(tmp_path / "x")]) == 2
+        err = capsys.readouterr().err
+        assert f"device = '{bad}' is not on this machine (it has: {have})" in err, err
+        assert not (tmp_path / "x").exists()
+
+
 def test_malformed_toml_names_file_and_line(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("particle_count = 10\ndiameter = = 2\n")

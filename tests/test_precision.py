@@ -97,9 +97,12 @@ def test_a_python_caller_cannot_switch_the_build():
 
 def test_pore_pressure_scenes_take_float64_on_cuda_unless_told(monkeypatch):
     """The rule of warpdem.scene.scene_precision: an explicit request wins, then $WARPDEM_PRECISION, then
-    the scene's CUDA_PRECISION on CUDA only; the three pore-pressure scenes declare float64."""
+    the scene's CUDA_PRECISION on CUDA only; the three pore-pressure scenes declare float64.  (The device
+    names are taken as given here: whether this machine has them is resolve_device's test, test_cli.py.)"""
+    from warpdem import scene as scene_module
     from warpdem.scenes import liquefaction_column, seed_shaking, seed_shaking_3d
 
+    monkeypatch.setattr(scene_module, "resolve_device", lambda device: device or "cpu")
     monkeypatch.delenv("WARPDEM_PRECISION", raising=False)
     for scene in (seed_shaking, seed_shaking_3d, liquefaction_column):
         assert scene.CUDA_PRECISION == "float64"

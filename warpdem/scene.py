@@ -206,6 +206,21 @@ def default_device() -> str:
     return "cuda:0" if wp.get_cuda_device_count() > 0 else "cpu"
 
 
+def resolve_device(device: str | None) -> str:
+    """``device`` (``cpu``, ``cuda`` or ``cuda:N``), else :func:`default_device`; a device this machine
+    does not have is refused by name, with the ones it has."""
+    import warp as wp
+
+    if device is None:
+        return default_device()
+    try:
+        wp.get_device(device)
+    except (RuntimeError, ValueError):
+        have = ["cpu"] + [f"cuda:{k}" for k in range(wp.get_cuda_device_count())]
+        raise ConfigError(f"device = {device!r} is not on this machine (it has: {', '.join(have)})") from None
+    return device
+
+
 def add_common_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--out", default=None, help="output folder (default: runs/<scene>)")
     ap.add_argument("--device", default=None, help="cpu | cuda | cuda:N (default: cuda:0 if present, else cpu)")
@@ -235,7 +250,7 @@ def scene_precision(module, device: str | None, requested: str | None) -> str | 
         return None
     if preferred not in precision.CHOICES:
         raise ConfigError(f"CUDA_PRECISION = {preferred!r} of the scene must be one of {precision.CHOICES}")
-    if not str(device or default_device()).startswith("cuda"):
+    if not resolve_device(device).startswith("cuda"):
         return None
     if preferred != precision.PRECISION:
         log.info("the %s build on CUDA, this scene's default there (--precision float32 to override)", preferred)
@@ -273,11 +288,11 @@ def run_scene(
     if args.config:
         params = apply_overrides(params, load_toml(args.config))
     params = apply_overrides(params, dict(flag_overrides or {}, **parse_set(args.set)))
+    device = resolve_device(args.device)
     if resume is not None:
         out = Path(resume).parent
     else:
         out = prepare_out(args.out or Path("runs") / name, args.force)
-    device = args.device or default_device()
     log.info("scene %s on device %s, output in %s", name, device, out)
     atomic_write_text(
         out / "config.toml", params_to_toml(name, params, {"device": device, "precision": precision.PRECISION})

@@ -3,7 +3,8 @@ device, printing the peak |p_ex| at both of its time steps instead of asserting 
 
 The test holds the peak over 1e4 gated steps below 5 % of sigma'_v0 (0.57 Pa) on the CPU; on CUDA
 the float32 build is marked as a known failure (6.7-329 Pa measured 2026-12-13, before the solid
-volume took each centre with its compensated remainder).  This prints what a device gives now:
+volume took each centre with its compensated remainder; 234 / 487 Pa on an H100 on 2026-12-17, before
+the scenario waited for every bead to be at rest).  This prints what a device gives now:
 
     python benchmarks/rest_drift.py cuda:0
     WARPDEM_PRECISION=float64 python benchmarks/rest_drift.py cuda:0

@@ -162,6 +162,21 @@ def test_packing_at_rest_keeps_zero_excess_pressure(device, tmp_path, request):
         assert peak < 0.05 * sigma, (dt, peak)
 
 
+@pytest.mark.skipif(not precision.FLOAT64, reason="the float64 build's property (run by test_precision.py)")
+@pytest.mark.parametrize("particles", [12, 16])
+def test_other_packings_at_rest_keep_zero_excess_pressure_in_float64(particles, tmp_path):
+    """The same scenario with 12 and 16 beads, in the float64 build (CPU), same bound.  The 12-bead deposit
+    stops while a bead is still rolling into its place: before rest_drift waited for every free bead to be
+    slower than REST_SPEED, it gained 554 / 421 Pa of real, gated compaction (float64; float32 455 / 310);
+    now 0 / 0.  The 16-bead packing at rest is one the float32 build does not hold (4.5 / 2.0 Pa against
+    0.65 Pa, CPU, 2026-12-17); float64 keeps 0 Pa in both, as with 15 beads."""
+    from warpdem.scenes import seed_shaking
+
+    for dt, sigma, peak in seed_shaking.rest_drift("cpu", tmp_path, particles=particles):
+        assert 5.0 < sigma < 20.0
+        assert peak < 0.05 * sigma, (dt, peak)
+
+
 def moving_wall_box(device, volume_source):
     """A sealed, water-filled box of 2 x 1 x 1 cells; a wall of two fixed spheres on the face between
     them, moved along +x by the table (set_table_motion, a = A cos w t: X = (A/w^2)(1 - cos w t)); no

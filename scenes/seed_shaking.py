@@ -52,9 +52,8 @@ from warpdem.usd import UsdWriter
 
 DESCRIPTION = "the paper's case: 49 particles, 20 mm container, water, 200 gal at 5 Hz for 1 s (slab)"
 #: the build of a run on CUDA unless --precision or $WARPDEM_PRECISION says otherwise
-#: (warpdem.scene.scene_precision): float32 does not hold every packing at rest at p_ex = 0 (CPU, 16
-#: beads: 4.5 Pa against a bound of 0.65; CUDA, H100: 234-487 Pa; benchmarks/rest_drift.py), float64
-#: keeps the packings tried at 0 Pa
+#: (warpdem.scene.scene_precision): on CUDA the float32 build has failed the rest scenario at every
+#: measurement (6.7-487 Pa against a bound of 0.57, benchmarks/rest_drift.py), the float64 build passed
 CUDA_PRECISION = "float64"
 log = logging.getLogger("warpdem")
 
@@ -191,19 +190,20 @@ def effective_stress(sim, p: Params) -> np.ndarray:
     return above + 0.5 * w
 
 
-#: a free bead slower than this is at rest for :func:`rest_drift` [m/s]: resting contacts keep a jitter of
-#: ~3e-6 m/s in float32 at dt = 1e-6 s, a bead still rolling into its place moves at ~1e-3
+#: a packing is at rest for :func:`rest_drift` when no free bead is faster than this [m/s] at any of ten
+#: samples 500 steps apart: resting contacts keep a jitter of ~3e-6 m/s in float32 at dt = 1e-6 s, a bead
+#: still rolling into its place, or rattling in its cage, moves at ~1e-3 (and passes through rest)
 REST_SPEED = 1e-4
 
 
 def rest_drift(device: str, work: Path, dts=(2.5e-7, 1e-6), particles: int = 15) -> list[tuple[float, float, float]]:
     """A packing at rest in still water, gated: the largest |p_ex| it gains (the check that rounding
     generates no pore pressure).  ``particles`` beads of the seed case are deposited (in ``work``),
-    settled in water with the pure porosity rule and an incompressible fluid for 2e4 steps and then, 5e3
-    steps at a time, until no free bead is faster than :data:`REST_SPEED` (a deposit that stopped while a
-    bead was still rolling into its place is not at rest, and its real compaction would be gated into
-    pressure; at most 2e5 steps, else an error), then run 1e4 steps with the gate and K_w = 2.04e9 Pa at
-    each time step of ``dts``.  Returns, per dt, (dt [s], the largest initial vertical effective stress
+    settled in water with the pure porosity rule and an incompressible fluid for 2e4 steps, and on in
+    windows of 5e3 steps until one in which no free bead is faster than :data:`REST_SPEED` (a deposit that
+    stopped while a bead was still rolling into its place is not at rest, and its real compaction would be
+    gated into pressure; at most 2e5 steps, else an error), then run 1e4 steps with the gate and K_w =
+    2.04e9 Pa at each time step of ``dts``.  Returns, per dt, (dt [s], the largest initial vertical effective stress
     sigma'_v0 [Pa], peak |p_ex| [Pa])."""
     dp = deposit.Params(particle_count=particles, settle_speed=2e-3, max_duration=0.6, frame_interval=0.005)
     deposit.run(dp, work, device, quiet=True)
@@ -214,13 +214,18 @@ def rest_drift(device: str, work: Path, dts=(2.5e-7, 1e-6), particles: int = 15)
     sim = wd.Simulation(build(wet, d["x"], d["radius"], device).finalize(device), dt=1e-6)
     sim.load_particle_state(state)
     free = sim.model.particle_fixed.numpy() == 0
-    sim.step(20_000)
-    steps = 20_000
-    while (speed := float(np.abs(sim.state().v[free]).max())) >= REST_SPEED:
+    sim.step(15_000)
+    steps = 15_000
+    while True:  # the window ending at step 2e4, then the next ones
+        speed = 0.0
+        for _ in range(10):
+            sim.step(500)
+            steps += 500
+            speed = max(speed, float(np.abs(sim.state().v[free]).max()))
+        if speed < REST_SPEED:
+            break
         if steps >= 200_000:
             raise wd.SimulationError(f"rest_drift: after {steps} steps in water a bead still moves at {speed:.3g} m/s")
-        sim.step(5_000)
-        steps += 5_000
     settled = sim.particle_state()
     p = Params(particle_count=particles, gate=True)
     rows = []

@@ -162,14 +162,14 @@ def test_packing_at_rest_keeps_zero_excess_pressure(device, tmp_path, request):
         assert peak < 0.05 * sigma, (dt, peak)
 
 
-@pytest.mark.skipif(not precision.FLOAT64, reason="the float64 build's property (run by test_precision.py)")
 @pytest.mark.parametrize("particles", [12, 16])
-def test_other_packings_at_rest_keep_zero_excess_pressure_in_float64(particles, tmp_path):
-    """The same scenario with 12 and 16 beads, in the float64 build (CPU), same bound.  The 12-bead deposit
-    stops while a bead is still rolling into its place: before rest_drift waited for every free bead to be
-    slower than REST_SPEED, it gained 554 / 421 Pa of real, gated compaction (float64; float32 455 / 310);
-    now 0 / 0.  The 16-bead packing at rest is one the float32 build does not hold (4.5 / 2.0 Pa against
-    0.65 Pa, CPU, 2026-12-17); float64 keeps 0 Pa in both, as with 15 beads."""
+def test_other_packings_at_rest_keep_zero_excess_pressure(particles, tmp_path):
+    """The same scenario with 12 and 16 beads (CPU; both builds: test_precision.py runs this file in
+    float64 too), same bound.  The 12-bead deposit stops while a bead is still rolling into its place,
+    and in the 16-bead one a bead rattles in its cage at ~2 mm/s: before rest_drift waited for a window of
+    5e3 steps with no free bead faster than REST_SPEED, they gained real, gated compaction (12 beads:
+    455 / 310 Pa in float32, 554 / 421 in float64; 16 beads, taken at the first instant a bead was
+    slow: 4.5 / 2.0 Pa in float32); at rest, 0 / 0 Pa in both builds (2026-12-17)."""
     from warpdem.scenes import seed_shaking
 
     for dt, sigma, peak in seed_shaking.rest_drift("cpu", tmp_path, particles=particles):

@@ -221,7 +221,7 @@ def rest_drift(device: str, work: Path, dts=(2.5e-7, 1e-6), particles: int = 15)
         for _ in range(10):
             sim.step(500)
             steps += 500
-            speed = max(speed, float(np.abs(sim.state().v[free]).max()))
+            speed = max(speed, float(np.linalg.norm(sim.state().v[free], axis=1).max()))
         if speed < REST_SPEED:
             break
         if steps >= 200_000:

@@ -213,19 +213,20 @@ def rest_drift(device: str, work: Path, dts=(2.5e-7, 1e-6), particles: int = 15)
     wet = Params(particle_count=particles, gate=False, bulk_modulus=1e30)
     sim = wd.Simulation(build(wet, d["x"], d["radius"], device).finalize(device), dt=1e-6)
     sim.load_particle_state(state)
-    free = sim.model.particle_fixed.numpy() == 0
     sim.step(15_000)
     steps = 15_000
     while True:  # the window ending at step 2e4, then the next ones
-        speed = 0.0
+        at_rest = True
         for _ in range(10):
             sim.step(500)
             steps += 500
-            speed = max(speed, float(np.linalg.norm(sim.state().v[free], axis=1).max()))
-        if speed < REST_SPEED:
+            at_rest = deposit.settled(sim, REST_SPEED) and at_rest
+        if at_rest:
             break
         if steps >= 200_000:
-            raise wd.SimulationError(f"rest_drift: after {steps} steps in water a bead still moves at {speed:.3g} m/s")
+            raise wd.SimulationError(
+                f"rest_drift: after {steps} steps in water a bead is still faster than REST_SPEED = {REST_SPEED} m/s"
+            )
     settled = sim.particle_state()
     p = Params(particle_count=particles, gate=True)
     rows = []

@@ -39,6 +39,10 @@ def main() -> None:
     ap.add_argument("--step-kernel", nargs="+", default=["auto"], choices=STEP_KERNELS)
     ap.add_argument("--block-dim", type=int, nargs="+", default=[256], help="persistent kernel's block sizes")
     ap.add_argument("--contact-lanes", type=int, nargs="+", default=[1], help="threads per particle, contact stage")
+    ap.add_argument(
+        "--concurrent", type=int, nargs="+", default=[0], choices=(0, 1),
+        help="persistent kernel: independent operations side by side (1) or one after another (0)",
+    )  # fmt: skip
     ap.add_argument("--bandwidth", type=float, default=0.0, help="device copy bandwidth [GB/s] for the floor")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
@@ -48,22 +52,24 @@ def main() -> None:
     rows = []
     print(f"device: {args.device} ({wp.get_device(args.device).name}), case {args.case}, {precision.PRECISION}")
     print(
-        f"{'N':>4} {'kernel':>10} {'block':>5} {'lanes':>5} {'steps/s':>10} {'us/step':>9} {'1-s case [s]':>13}"
-        f" {'set-up':>7} {'kB/step':>8} {'% of floor':>10} {'sweeps':>6}"
+        f"{'N':>4} {'kernel':>10} {'block':>5} {'lanes':>5} {'conc':>4} {'steps/s':>10} {'us/step':>9}"
+        f" {'1-s case [s]':>13} {'set-up':>7} {'kB/step':>8} {'% of floor':>10} {'sweeps':>6}"
     )
     variants = [
-        (n, k, b, lanes)
+        (n, k, b, lanes, c)
         for n in args.substeps
         for k in args.step_kernel
         for b in (args.block_dim if k != "graph" else [256])
         for lanes in args.contact_lanes
+        for c in (args.concurrent if k != "graph" else [0])
     ]
-    for n, kind, block, lanes in variants:
+    for n, kind, block, lanes, concurrent in variants:
         p = module.Params(fluid_substeps=n, step_kernel=kind, block_dim=block, contact_lanes=lanes)
         with tempfile.TemporaryDirectory() as tmp:
             data, _ = seed_shaking.settled_packing(p, Path(tmp), args.device, quiet=True)
         t0 = time.perf_counter()
         sim, _table = seed_shaking.shaking_simulation(p, data, args.device)
+        sim.persistent_options = {"concurrent": bool(concurrent)}
         sim.step(2 * sim.graph_steps)  # capture both parities, or build and compile the persistent kernel
         wp.synchronize_device(args.device)
         setup = time.perf_counter() - t0
@@ -81,8 +87,8 @@ def main() -> None:
         moved = coupled_bytes_per_step(sim, sweeps)
         floor = f"{100 * moved / (args.bandwidth * 1e9) * rate:.3f}" if args.bandwidth > 0 else "-"
         print(
-            f"{n:>4} {used:>10} {b:>5} {sim.contact_lanes:>5} {rate:>10.0f} {1e6 / rate:>9.1f} {full:>13.1f}"
-            f" {setup:>7.1f} {moved / 1e3:>8.1f} {floor:>10} {sweeps:>6.2f}"
+            f"{n:>4} {used:>10} {b:>5} {sim.contact_lanes:>5} {concurrent:>4} {rate:>10.0f} {1e6 / rate:>9.1f}"
+            f" {full:>13.1f} {setup:>7.1f} {moved / 1e3:>8.1f} {floor:>10} {sweeps:>6.2f}"
         )
         rows.append(
             {
@@ -90,6 +96,7 @@ def main() -> None:
                 "step_kernel": used,
                 "block_dim": block,
                 "contact_lanes": sim.contact_lanes,
+                "concurrent": bool(concurrent),
                 "steps_per_s": rate,
                 "us_per_step": 1e6 / rate,
                 "case_wall_s": full,

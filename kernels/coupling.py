@@ -386,7 +386,7 @@ def fold_exchange(
     source_u_pad: wp.array(dtype=float),
     source_v_pad: wp.array(dtype=float),
     source_w_pad: wp.array(dtype=float),
-    # Out (flat, zero on entry: face_porosity_from_cells clears them):
+    # Out (flat, zero on entry: Coupling.before_fluid_step clears them):
     face_source_u: wp.array(dtype=float),
     face_source_v: wp.array(dtype=float),
     face_source_w: wp.array(dtype=float),
@@ -534,24 +534,18 @@ def face_porosity_from_cells(
     eps_u_out: wp.array(dtype=float),
     eps_v_out: wp.array(dtype=float),
     eps_w_out: wp.array(dtype=float),
-    source_u_out: wp.array(dtype=float),
-    source_v_out: wp.array(dtype=float),
-    source_w_out: wp.array(dtype=float),
 ):
-    """The face porosities of all three components (:func:`face_porosity`), and the faces' momentum
-    sources cleared for :func:`fold_exchange`; launched over the (n_x + 1)(n_y + 1)(n_z + 1) nodes."""
+    """The face porosities of all three components (:func:`face_porosity`); launched over the
+    (n_x + 1)(n_y + 1)(n_z + 1) nodes."""
     nx, ny, nz = grid.shape[0], grid.shape[1], grid.shape[2]
     idx = unravel(wp.tid(), ny + 1, nz + 1)
     i, j, k = idx[0], idx[1], idx[2]
     if j < ny and k < nz:
         f = face_flat(grid, 0, idx)
         eps_u_out[f] = face_porosity(grid, cell_porosity, 0, idx)
-        source_u_out[f] = 0.0
     if i < nx and k < nz:
         f = face_flat(grid, 1, idx)
         eps_v_out[f] = face_porosity(grid, cell_porosity, 1, idx)
-        source_v_out[f] = 0.0
     if i < nx and j < ny:
         f = face_flat(grid, 2, idx)
         eps_w_out[f] = face_porosity(grid, cell_porosity, 2, idx)
-        source_w_out[f] = 0.0

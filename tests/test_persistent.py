@@ -11,7 +11,7 @@ import warp as wp
 
 import warpdem as wd
 from warpdem.errors import ConfigError
-from warpdem.persistent import PersistentSteps, UnsupportedStep, _twin
+from warpdem.persistent import PersistentSteps, UnsupportedStep, _parameter_access, _twin, record, schedule
 from warpdem.scenes import seed_shaking
 from warpdem.simulation import PERSISTENT_CPU_MIN_STEPS
 
@@ -39,6 +39,74 @@ def _count_down(flag: wp.array(dtype=int), counter: wp.array(dtype=int)):
 def _grid_index(g: wp.array(dtype=int, ndim=2)):
     i, j = wp.tid()
     g[i, j] = 100 * i + j
+
+
+@wp.func
+def _store_into(out: wp.array(dtype=float), i: int, value: float):
+    out[i] = value
+
+
+@wp.func
+def _peek(src: wp.array(dtype=float), i: int):
+    return src[i]
+
+
+@wp.kernel
+def _touching(
+    a: wp.array(dtype=float),
+    b: wp.array(dtype=float),
+    c: wp.array(dtype=float),
+    d: wp.array(dtype=float),
+    e: wp.array(dtype=float),
+    f: wp.array(dtype=float),
+    n: int,
+):
+    i = wp.tid()
+    x = a[i] + _peek(b, i) + float(c.shape[0] + n)
+    _store_into(d, i, x)
+    wp.atomic_add(e, 0, x)
+    g = f
+    g[i] = x
+
+
+def test_access_analysis_finds_every_kind_of_write():
+    """Read-only: an element read, a wp.func that reads, the shape; written: a wp.func that stores, an
+    atomic, and (conservatively) an alias whose use is not followed."""
+    access = _parameter_access(_touching.func)
+    assert access["a"] == (True, False) and access["b"] == (True, False) and access["c"] == (True, False)
+    assert access["d"][1] and access["e"][1] and access["f"][1]
+    assert access["n"] == (True, False)
+
+
+@wp.kernel
+def _through_address(address: wp.uint64, n: int):
+    a = wp.array(ptr=address, shape=(n,), dtype=int)
+    a[wp.tid()] = 7
+
+
+def test_schedule_groups_independent_operations_only():
+    """Two writers of separate arrays share a group; a reader of one of them waits for it; a group's
+    operations start at multiples of 32 indices and together fit the block."""
+    a, b, c = (wp.zeros(40, dtype=int) for _ in range(3))
+
+    def launch_steps(count, first):
+        wp.launch(_write_index, dim=40, inputs=[a, 1])
+        wp.launch(_write_index, dim=40, inputs=[b, 2])
+        wp.launch(_read_neighbour, dim=40, inputs=[a, c])
+        wp.launch(_write_index, dim=40, inputs=[a, 3])  # writes what the reader read: after it
+
+    ops = record(launch_steps, 1)[0]
+    groups = schedule(ops, 256)
+    assert [[ops.index(op) for op in g] for g in groups] == [[0, 1], [2], [3]]
+    assert [len(g) for g in schedule(ops, 104)] == [2, 1, 1]  # a's indices 0..39, b's 64..103
+    assert [len(g) for g in schedule(ops, 103)] == [1, 1, 1, 1]  # b does not fit beside a
+
+    def through_address(count, first):  # an address may reach any array: nothing moves past it
+        wp.launch(_write_index, dim=40, inputs=[a, 1])
+        wp.launch(_through_address, dim=40, inputs=[b.ptr, 40])
+        wp.launch(_write_index, dim=40, inputs=[c, 2])
+
+    assert [len(g) for g in schedule(record(through_address, 1)[0], 256)] == [1, 1, 1]
 
 
 def test_twin_replaces_the_thread_index():
@@ -129,7 +197,7 @@ def test_a_step_that_reads_back_to_the_host_is_refused():
         PersistentSteps(launch_steps, 1, "cpu", 1)
 
 
-def _seed_sims(tmp_path, monkeypatch, fluid_substeps, block_dim, contact_lanes=1):
+def _seed_sims(tmp_path, monkeypatch, fluid_substeps, block_dim, contact_lanes=1, persistent_options=None):
     monkeypatch.setenv("WARPDEM_CACHE", str(tmp_path / "cache"))
     p = seed_shaking.Params(particle_count=12, max_duration=0.02, settle_speed=1.0, fluid_substeps=fluid_substeps)
     data, _ = seed_shaking.settled_packing(p, tmp_path, "cpu", quiet=True)
@@ -140,6 +208,8 @@ def _seed_sims(tmp_path, monkeypatch, fluid_substeps, block_dim, contact_lanes=1
         )
         sim, _ = seed_shaking.shaking_simulation(q, data, "cpu")
         assert sim.step_kernel == kind
+        if kind == "persistent":
+            sim.persistent_options = persistent_options or {}
         sims.append(sim)
     return sims
 
@@ -163,15 +233,36 @@ def test_persistent_kernel_matches_the_captured_graph_bit_for_bit(tmp_path, monk
     _assert_same_state(graph, persistent)
 
 
-def test_persistent_kernel_with_a_block_of_lanes(tmp_path, monkeypatch):
+@pytest.mark.parametrize("concurrent", [False, True])
+def test_persistent_kernel_with_a_block_of_lanes(tmp_path, monkeypatch, concurrent):
     """256 lanes (CPU fibers, run in lane order): every launch of the slab fits the block, so lane i
     does index i and the result is again the graph's, bit for bit; a missing barrier would show.
-    Three threads per particle in the contact stage (the lanes' sums, then their merge), in both."""
+    Three threads per particle in the contact stage (the lanes' sums, then their merge), in both.
+    Concurrent: independent operations share the block's lanes (each from a multiple of 32)."""
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
-    graph, persistent = _seed_sims(tmp_path, monkeypatch, fluid_substeps=1, block_dim=256, contact_lanes=3)
+    graph, persistent = _seed_sims(
+        tmp_path, monkeypatch, 1, 256, contact_lanes=3, persistent_options={"concurrent": concurrent}
+    )
     assert graph.contact_lanes == persistent.contact_lanes == 3
     for sim in (graph, persistent):
         sim.step(60)
+    _assert_same_state(graph, persistent)
+    if concurrent:  # the slab's step has such groups (e.g. the solid volume beside the exchange scatter)
+        joint = persistent._graphs["persistent"].joint_groups
+        assert any("accumulate_solid_volume" in g and "scatter_exchange" in g for g in joint), joint
+
+
+@pytest.mark.parametrize("reverse", [False, True])
+def test_independent_operations_side_by_side_change_no_bit(tmp_path, monkeypatch, reverse):
+    """Concurrent operations (warpdem.persistent.schedule) on one lane, groups of any size: each group's
+    operations run one after another, in the recorded order and then in the reverse one.  The result is
+    the graph's bit for bit only if no two operations of a group depend on each other (a write of one
+    that the other reads or writes): a dependence the access analysis missed would show here."""
+    options = {"concurrent": True, "group_items": 10**6, "reverse_groups": reverse}
+    graph, persistent = _seed_sims(tmp_path, monkeypatch, 3, 1, persistent_options=options)
+    for sim in (graph, persistent):
+        sim.step(100)
+        sim.step(200)
     _assert_same_state(graph, persistent)
 
 

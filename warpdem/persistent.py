@@ -262,7 +262,240 @@ def _twin_modules(kernels, inline: bool | None = None) -> dict:
     return out
 
 
-# ---------------------------------------------------------------------------- 3. the kernel
+# ---------------------------------------------------------------------------- 3. what an operation touches
+#: builtins of ``wp`` whose first argument they write (an array's element or its address)
+_WRITING_BUILTINS = ("atomic_", "tile_store", "tile_atomic", "address", "array_store")
+#: Python names a kernel may call that read their arguments only
+_READING_NAMES = frozenset({"len", "range", "int", "float", "bool", "min", "max", "abs", "round"})
+
+
+def _callee_functions(node, glob):
+    """The Python functions a call's name may run (a wp.func and its overloads), "read" for a builtin
+    that only reads, ("write-first",) for one that writes its first argument, None when unknown."""
+    if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id == "wp":
+        return ("write-first",) if node.attr.startswith(_WRITING_BUILTINS) else "read"
+    if not isinstance(node, ast.Name):
+        return None
+    if node.id in _READING_NAMES and node.id not in glob:
+        return "read"
+    f = glob.get(node.id)
+    if isinstance(f, type) or isinstance(f, wp._src.codegen.Struct):
+        return "read"  # a vector, matrix or struct constructor
+    if isinstance(f, wp._src.context.Function):
+        if f.is_builtin():
+            return ("write-first",) if f.key.startswith(_WRITING_BUILTINS) else "read"
+        funcs = {f.func} | {o.func for o in getattr(f, "user_overloads", {}).values()}
+        return funcs if None not in funcs else None
+    return None
+
+
+def _root(node):
+    """The name at the root of ``a``, ``a.f``, ``a[i]``, ``a.f[i]``, ``a[i].f`` (None otherwise)."""
+    while isinstance(node, (ast.Attribute, ast.Subscript)):
+        node = node.value
+    return node.id if isinstance(node, ast.Name) else None
+
+
+_ACCESS_CACHE: dict = {}
+
+
+def _parameter_access(func) -> dict[str, tuple[bool, bool]]:
+    """{parameter: (read, written)} of a kernel's or wp.func's Python function, from its source:
+    written where it is the target (or part of one) of an assignment, the first argument of a
+    writing builtin (``wp.atomic_add``, ...), an argument that a called wp.func writes, or used in
+    any way this cannot follow (bound to another name, returned, passed to an unknown callee).
+    Conservative: what is not proven read-only counts as written."""
+    if func in _ACCESS_CACHE:
+        return _ACCESS_CACHE[func]
+    tree = ast.parse(textwrap.dedent(inspect.getsource(func)))
+    fn = tree.body[0]
+    params = [a.arg for a in fn.args.args]
+    access = {p: [False, False] for p in params}
+    _ACCESS_CACHE[func] = {p: (True, True) for p in params}  # recursion: assume the worst
+    glob = func.__globals__
+
+    def mark(name, read=False, write=False):
+        if name in access:
+            access[name][0] |= read
+            access[name][1] |= write
+
+    def visit(node, ctx: str):
+        """ctx: "load" (a value is read), "store" (written: an assignment target), "escape" (unknown)."""
+        if isinstance(node, ast.Name):
+            if ctx == "store":
+                mark(node.id, write=True)
+            elif ctx == "load":
+                mark(node.id, read=True)
+            else:
+                mark(node.id, read=True, write=True)
+            return
+        if isinstance(node, ast.Attribute):
+            if node.attr in ("shape", "ptr") and ctx == "load":
+                mark(_root(node.value), read=True)  # metadata of an array
+                return
+            visit(node.value, ctx)
+            return
+        if isinstance(node, ast.Subscript):
+            visit(node.value, ctx)
+            visit(node.slice, "load")
+            return
+        if isinstance(node, ast.Call):
+            callee = _callee_functions(node.func, glob)
+            if isinstance(node.func, ast.Attribute) and not (
+                isinstance(node.func.value, ast.Name) and node.func.value.id == "wp"
+            ):
+                visit(node.func.value, "escape")  # a method of a parameter: unknown
+            args = list(node.args) + [k.value for k in node.keywords]
+            if callee is None:
+                for a in args:
+                    visit(a, "escape")
+                return
+            if callee == "read":
+                for a in args:
+                    visit(a, "load")
+                return
+            if callee == ("write-first",):
+                for k, a in enumerate(args):
+                    visit(a, "store" if k == 0 else "load")
+                    if k == 0:
+                        visit(a, "load")
+                return
+            for f in callee:
+                inner = _parameter_access(f)
+                names = list(inner)
+                bound = list(zip(names, node.args, strict=False))
+                bound += [(k.arg, k.value) for k in node.keywords]
+                for pname, a in bound:
+                    r, w = inner.get(pname, (True, True))
+                    if w:
+                        visit(a, "store")
+                    if r or not w:
+                        visit(a, "load")
+            return
+        if isinstance(node, ast.Assign):
+            for t in node.targets:
+                for el in t.elts if isinstance(t, ast.Tuple) else [t]:
+                    if isinstance(el, ast.Name):
+                        pass  # binding a local name writes no parameter
+                    else:
+                        visit(el, "store")
+            value = node.value
+            if isinstance(value, ast.Name) or isinstance(value, ast.Attribute) and _root(value) in access:
+                visit(value, "escape")  # an alias of a parameter (or of its field): not followed
+            else:
+                visit(value, "load")
+            return
+        if isinstance(node, ast.AugAssign):
+            if not isinstance(node.target, ast.Name):
+                visit(node.target, "store")
+                visit(node.target, "load")
+            visit(node.value, "load")
+            return
+        if isinstance(node, ast.Return) and node.value is not None:
+            if isinstance(node.value, ast.Name) and node.value.id in access:
+                visit(node.value, "escape")
+            else:
+                visit(node.value, "load")
+            return
+        for child in ast.iter_child_nodes(node):
+            visit(child, "load")
+
+    for stmt in fn.body:
+        visit(stmt, "load")
+    result = {p: (bool(r), bool(w)) for p, (r, w) in access.items()}
+    _ACCESS_CACHE[func] = result
+    return result
+
+
+def _ranges(value, out: list) -> None:
+    """Byte ranges [start, end) of the arrays in an argument (an array, or a struct's array fields)."""
+    if isinstance(value, wp.array):
+        if value.ptr:
+            out.append((int(value.ptr), int(value.ptr) + int(value.size) * wp.types.type_size_in_bytes(value.dtype)))
+        return
+    cls = getattr(value, "_cls", None)
+    if cls is not None and hasattr(cls, "vars"):
+        for name in cls.vars:
+            _ranges(getattr(value, name), out)
+
+
+def touches(op) -> tuple[list, list]:
+    """(read, written) byte ranges of a recorded launch, zero_, fill_ or copy."""
+    reads: list = []
+    writes: list = []
+    if isinstance(op, _Launch):
+        if any(p.type is wp.uint64 for p in op.kernel.adj.args):  # an address: it may reach any array
+            return [(0, 2**64)], [(0, 2**64)]
+        access = _parameter_access(op.kernel.func)
+        for param, value in zip(op.kernel.adj.args, op.args, strict=True):
+            r, w = access.get(param.label, (True, True))
+            if r:
+                _ranges(value, reads)
+            if w:
+                _ranges(value, writes)
+    elif isinstance(op, (_Zero, _Fill)):
+        _ranges(op.array, writes)
+    elif isinstance(op, _Copy):
+        size = wp.types.type_size_in_bytes(op.src.dtype)
+        reads.append((op.src.ptr + op.src_offset * size, op.src.ptr + (op.src_offset + op.count) * size))
+        size = wp.types.type_size_in_bytes(op.dest.dtype)
+        writes.append((op.dest.ptr + op.dest_offset * size, op.dest.ptr + (op.dest_offset + op.count) * size))
+    else:
+        raise TypeError(op)
+    return reads, writes
+
+
+def _overlap(a: list, b: list) -> bool:
+    return any(s < e2 and s2 < e for s, e in a for s2, e2 in b)
+
+
+def items(op) -> int:
+    """Threads' worth of work of a launch, zero_, fill_ or copy (its index count)."""
+    if isinstance(op, _Launch):
+        return int(np.prod(op.dim))
+    if isinstance(op, (_Zero, _Fill)):
+        return int(op.array.size)
+    return int(op.count)
+
+
+#: a group's operations start at multiples of this index (CUDA's warp), so that no warp runs two of them
+GROUP_ALIGN = 32
+
+
+def _aligned(n: int) -> int:
+    return -(-n // GROUP_ALIGN) * GROUP_ALIGN
+
+
+def schedule(ops: list, max_items: int) -> list[list]:
+    """The straight run ``ops`` (launches, zero_, fill_, copies; no conditional) in groups that may run
+    at once, each group after a barrier: an operation joins the earliest group after every earlier
+    operation it depends on -- one that writes what it reads or writes, or reads what it writes
+    (:func:`touches`) -- whose index counts, with its own, fit ``max_items`` (the block's lanes, so
+    that no thread runs two items where it ran one; each operation from a multiple of
+    :data:`GROUP_ALIGN`).  Within a group the recorded order is kept.
+    Operations that touch nothing in common commute exactly, so any such order gives the same result."""
+    groups: list[list] = []
+    sizes: list[int] = []
+    placed: list[tuple[int, list, list]] = []  # (group, reads, writes)
+    for op in ops:
+        r, w = touches(op)
+        level = 0
+        for g, r2, w2 in placed:
+            if _overlap(w2, r) or _overlap(w2, w) or _overlap(r2, w):
+                level = max(level, g + 1)
+        n = items(op)
+        while level < len(groups) and _aligned(sizes[level]) + n > max_items:
+            level += 1
+        if level == len(groups):
+            groups.append([])
+            sizes.append(0)
+        groups[level].append(op)
+        sizes[level] = (_aligned(sizes[level]) if sizes[level] else 0) + n
+        placed.append((level, r, w))
+    return groups
+
+
+# ---------------------------------------------------------------------------- 4. the kernel
 def _scalar_name(t) -> str:
     for name in ("float16", "float32", "float64", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32"):
         if t is getattr(wp, name):
@@ -281,9 +514,15 @@ def _is_float(t) -> bool:
 class _Generator:
     """Writes the kernel source and fills the tables (P: uint64 pointers, I: int32, F: float64)."""
 
-    def __init__(self, twins: dict, profile: bool = False) -> None:
+    def __init__(
+        self, twins: dict, profile: bool = False, concurrent: bool = False, group_items: int = 1, reverse_groups=False
+    ) -> None:
         self.twins = twins
         self.profile = profile
+        self.concurrent = concurrent  # independent operations share a barrier (schedule)
+        self.group_items = group_items  # at most this many indices in a group of them
+        self.reverse_groups = reverse_groups  # tests: a group's operations in the other order
+        self.joint: set[str] = set()  # labels of the groups of more than one operation
         self.sites: list[str] = ["step start"]  # profiling: what ends at each clock site
         self.types: dict[str, str] = {}  # type expression -> alias
         self.imports: list[str] = []
@@ -405,8 +644,51 @@ class _StepWriter:
 
     # ---- operations
     def ops(self, depth: int, ops: list) -> None:
-        for op in ops:
-            getattr(self, "op_" + type(op).__name__.lstrip("_").lower())(depth, op)
+        """Conditionals and loops in place; each straight run between them in groups (:func:`schedule`
+        when the kernel runs independent operations at once, else one operation a group)."""
+        run: list = []
+        for op in ops + [None]:
+            if isinstance(op, (_Launch, _Zero, _Fill, _Copy)):
+                run.append(op)
+                continue
+            if run:
+                gen = self.gen
+                groups = schedule(run, gen.group_items) if gen.concurrent else [[o] for o in run]
+                for group in groups:
+                    self.group(depth, group[::-1] if gen.reverse_groups else group)
+                run = []
+            if op is not None:
+                getattr(self, "op_" + type(op).__name__.lstrip("_").lower())(depth, op)
+
+    def group(self, depth: int, group: list) -> None:
+        """Operations that touch nothing in common, one index space: the first's indices, then the
+        second's from the next multiple of :data:`GROUP_ALIGN` (a warp on CUDA runs one operation's
+        code only), ...; one barrier after all of them."""
+        parts = [getattr(self, "part_" + type(op).__name__.lstrip("_").lower())(depth, op) for op in group]
+        u = self.fresh()
+        if len(parts) == 1:
+            _label, count, body = parts[0]
+            self.emit(depth, f"for _x@@_{u} in range(_lane, {count}, _bd):")
+            body(depth + 1, f"_x@@_{u}")
+        else:
+            starts = ["0"]
+            for k, (_label, count, _body) in enumerate(parts[:-1]):
+                a = GROUP_ALIGN
+                self.emit(depth, f"_s@@_{u}_{k + 1} = (({starts[k]} + {count} + {a - 1}) // {a}) * {a}")
+                starts.append(f"_s@@_{u}_{k + 1}")
+            self.emit(depth, f"for _x@@_{u} in range(_lane, {starts[-1]} + {parts[-1][1]}, _bd):")
+            for k, (_label, count, body) in enumerate(parts):
+                if k == 0:
+                    self.emit(depth + 1, f"if _x@@_{u} < {count}:")
+                elif k < len(parts) - 1:
+                    self.emit(depth + 1, f"elif _x@@_{u} >= {starts[k]} and _x@@_{u} < {starts[k]} + {count}:")
+                else:
+                    self.emit(depth + 1, f"elif _x@@_{u} >= {starts[k]}:")
+                body(depth + 2, f"_x@@_{u}" if k == 0 else f"(_x@@_{u} - {starts[k]})")
+        label = " + ".join(label for label, _c, _b in parts)
+        if len(parts) > 1:
+            self.gen.joint.add(label)
+        self.barrier(depth, label)
 
     def barrier(self, depth: int, label: str) -> None:
         self.emit(depth, "block_sync()")
@@ -415,7 +697,9 @@ class _StepWriter:
             self.emit(depth + 1, f"_prof[_r * _nsite + @S{len(self.sites)}@] = block_clock()")
             self.sites.append(label)
 
-    def op_launch(self, depth: int, op: _Launch) -> None:
+    # Each part_*: (label, index count expression, body(depth, index expression) emitting one index's work);
+    # the tables' entries of the operation are taken (and its arrays' lines emitted) when it is called.
+    def part_launch(self, depth: int, op: _Launch):
         kernel = op.kernel
         if kernel not in self.gen.twins:
             raise UnsupportedStep(f"kernel {kernel.key} has no twin")
@@ -437,19 +721,23 @@ class _StepWriter:
         if ndim not in (1, len(dims)):
             raise UnsupportedStep(f"kernel {kernel.key} unpacks {ndim} indices from a {len(dims)}-d launch")
         self.emit(depth, f"_n@@_{u} = {' * '.join(dims)}")
-        self.emit(depth, f"for _x@@_{u} in range(_lane, _n@@_{u}, _bd):")
-        index = [f"_x@@_{u}"]
-        if ndim > 1:  # row-major unravel, the last index fastest (as wp.tid())
-            index = []
-            rest = f"_x@@_{u}"
-            for k in range(ndim - 1, 0, -1):
-                self.emit(depth + 1, f"_i@@_{u}_{k} = {rest} % {dims[k]}")
-                self.emit(depth + 1, f"_r@@_{u}_{k} = {rest} // {dims[k]}")
-                index.insert(0, f"_i@@_{u}_{k}")
-                rest = f"_r@@_{u}_{k}"
-            index.insert(0, rest)
-        self.emit(depth + 1, f"{self.gen.kernel_alias(kernel)}({', '.join(index + args)})")
-        self.barrier(depth, kernel.key)
+        alias = self.gen.kernel_alias(kernel)
+
+        def body(d: int, x: str) -> None:
+            index = [x]
+            if ndim > 1:  # row-major unravel, the last index fastest (as wp.tid())
+                index = []
+                self.emit(d, f"_r@@_{u}_0 = {x}")
+                rest = f"_r@@_{u}_0"
+                for k in range(ndim - 1, 0, -1):
+                    self.emit(d, f"_i@@_{u}_{k} = {rest} % {dims[k]}")
+                    self.emit(d, f"_r@@_{u}_{k} = {rest} // {dims[k]}")
+                    index.insert(0, f"_i@@_{u}_{k}")
+                    rest = f"_r@@_{u}_{k}"
+                index.insert(0, rest)
+            self.emit(d, f"{alias}({', '.join(index + args)})")
+
+        return kernel.key, f"_n@@_{u}", body
 
     def _flat(self, depth: int, array) -> str:
         return self.array(depth, array.flatten() if array.ndim > 1 else array, array.dtype, 1)
@@ -458,32 +746,26 @@ class _StepWriter:
         alias = self.gen.type_alias(dtype)
         return f"{alias}()" if getattr(dtype, "_wp_generic_type_str_", None) else f"{alias}(0)"
 
-    def op_zero(self, depth: int, op: _Zero) -> None:
+    def part_zero(self, depth: int, op: _Zero):
         self.emit(depth, "# zero_()")
-        a, u = self._flat(depth, op.array), self.fresh()
-        self.emit(depth, f"for _x@@_{u} in range(_lane, {self.i(op.array.size)}, _bd):")
-        self.emit(depth + 1, f"{a}[_x@@_{u}] = {self._zero_of(op.array.dtype)}")
-        self.barrier(depth, "zero_()")
+        a, zero = self._flat(depth, op.array), self._zero_of(op.array.dtype)
+        return "zero_()", self.i(op.array.size), lambda d, x: self.emit(d, f"{a}[{x}] = {zero}")
 
-    def op_fill(self, depth: int, op: _Fill) -> None:
+    def part_fill(self, depth: int, op: _Fill):
         self.emit(depth, "# fill_()")
         a, u = self._flat(depth, op.array), self.fresh()
         self.emit(depth, f"_v@@_{u} = {self.scalar(op.value, op.array.dtype)}")
-        self.emit(depth, f"for _x@@_{u} in range(_lane, {self.i(op.array.size)}, _bd):")
-        self.emit(depth + 1, f"{a}[_x@@_{u}] = _v@@_{u}")
-        self.barrier(depth, "fill_()")
+        return "fill_()", self.i(op.array.size), lambda d, x: self.emit(d, f"{a}[{x}] = _v@@_{u}")
 
-    def op_copy(self, depth: int, op: _Copy) -> None:
+    def part_copy(self, depth: int, op: _Copy):
         if op.dest.dtype is not op.src.dtype and op.dest.dtype != op.src.dtype:
             raise UnsupportedStep("wp.copy between arrays of different types")
         if op.dest_offset + op.count > op.dest.size or op.src_offset + op.count > op.src.size:
             raise UnsupportedStep("wp.copy out of the arrays' bounds")
         self.emit(depth, "# wp.copy")
-        d, s, u = self._flat(depth, op.dest), self._flat(depth, op.src), self.fresh()
+        dst, src = self._flat(depth, op.dest), self._flat(depth, op.src)
         do, so = self.i(op.dest_offset), self.i(op.src_offset)
-        self.emit(depth, f"for _x@@_{u} in range(_lane, {self.i(op.count)}, _bd):")
-        self.emit(depth + 1, f"{d}[{do} + _x@@_{u}] = {s}[{so} + _x@@_{u}]")
-        self.barrier(depth, "wp.copy")
+        return "wp.copy", self.i(op.count), lambda d, x: self.emit(d, f"{dst}[{do} + {x}] = {src}[{so} + {x}]")
 
     def _flag(self, depth: int, condition) -> tuple[str, str]:
         if condition.dtype is not wp.int32 or condition.size < 1:
@@ -541,6 +823,13 @@ class PersistentSteps:
     ``module_options`` (benchmarks): extra Warp module options of the generated kernel, such as
     ``{"fast_math": True}``; they apply to every inlined twin.  ``twin_inline`` (benchmarks): Warp's
     inline hint of the twins (False: each twin's code once, called from each of its launches).
+
+    ``concurrent``: operations of a straight run that touch no array in common (:func:`schedule`) run
+    side by side, lane x taking index x of their joint index space, with one barrier after them, as
+    long as their index counts together fit ``group_items`` (default: the block's lanes).  On one CPU
+    lane they run one after another in an order the dependences allow, bit for bit the graph's.
+    ``reverse_groups`` (tests): each such group in the other order, which changes a result only if two
+    of its operations do depend on each other.
     """
 
     def __init__(
@@ -552,6 +841,9 @@ class PersistentSteps:
         profile_steps: int = 0,
         module_options=None,
         twin_inline: bool | None = None,
+        concurrent: bool = False,
+        group_items: int | None = None,
+        reverse_groups: bool = False,
     ) -> None:
         self.device = wp.get_device(device)
         self.period = int(period)
@@ -559,7 +851,13 @@ class PersistentSteps:
         self.profile_steps = int(profile_steps)
         steps = record(launch_steps, self.period)
         profile = self.profile_steps > 0
-        gen = _Generator(_twin_modules(list(_kernels([op for s in steps for op in s], {})), twin_inline), profile)
+        gen = _Generator(
+            _twin_modules(list(_kernels([op for s in steps for op in s], {})), twin_inline),
+            profile,
+            concurrent,
+            self.block_dim if group_items is None else int(group_items),
+            reverse_groups,
+        )
         variants: dict[str, int] = {}
         header: list[int] = []
         bodies: list[str] = []
@@ -624,6 +922,8 @@ class PersistentSteps:
         self.structs = gen.structs
         self._keep = gen.keep
         self.sites = gen.sites
+        #: the groups of operations that run side by side (``concurrent``), labelled "a + b + ..."
+        self.joint_groups = sorted(gen.joint)
         self.prof = None
         if profile:
             self.prof = wp.zeros(self.profile_steps * len(self.sites), dtype=wp.int64, device=dev)

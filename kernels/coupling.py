@@ -380,13 +380,30 @@ def scatter_exchange(
 
 
 @wp.kernel
+def clear_face_sources(
+    # Out (flat): the faces' momentum sources, for fold_exchange
+    face_source_u: wp.array(dtype=float),
+    face_source_v: wp.array(dtype=float),
+    face_source_w: wp.array(dtype=float),
+):
+    """Zero the three components' face sources; launched over the largest component's face count."""
+    f = wp.tid()
+    if f < face_source_u.shape[0]:
+        face_source_u[f] = 0.0
+    if f < face_source_v.shape[0]:
+        face_source_v[f] = 0.0
+    if f < face_source_w.shape[0]:
+        face_source_w[f] = 0.0
+
+
+@wp.kernel
 def fold_exchange(
     maps: PadMaps,
     # In/out (flat views): the exchange pads, emptied
     source_u_pad: wp.array(dtype=float),
     source_v_pad: wp.array(dtype=float),
     source_w_pad: wp.array(dtype=float),
-    # Out (flat, zero on entry: Coupling.before_fluid_step clears them):
+    # Out (flat, zero on entry: clear_face_sources):
     face_source_u: wp.array(dtype=float),
     face_source_v: wp.array(dtype=float),
     face_source_w: wp.array(dtype=float),

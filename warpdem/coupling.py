@@ -26,6 +26,7 @@ from .kernels.coupling import (
     GATE_NONE,
     PadMaps,
     build_pad_maps,
+    clear_face_sources,
     face_porosity_from_cells,
     fold_exchange,
     pad_fields,
@@ -331,8 +332,8 @@ class Coupling:
         """Stage 5: porosity, gate and volume source at the new positions (the solid volume and
         contact-force sums of this step then become the "last" ones); the interval's momentum exchange."""
         f, m = self.fluid, self.model
-        for source in f.face_source:  # for the fold (apart from the porosity, which then need not precede it)
-            source.zero_()
+        sources = f._flat(f.face_source)  # cleared for the fold here, so that the fold need not wait for the porosity
+        wp.launch(clear_face_sources, dim=max(s.shape[0] for s in sources), outputs=sources, device=m.device)
         if self.fixed_particles_move:
             self._carried_volume(state)
         self._solid_volume(state)

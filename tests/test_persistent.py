@@ -67,15 +67,26 @@ def _touching(
     wp.atomic_add(e, 0, x)
     g = f
     g[i] = x
+    h = a if i > 0 else b
+    h[i] = x
+
+
+@wp.kernel
+def _reading(a: wp.array(dtype=float), b: wp.array(dtype=float), out: wp.array(dtype=float)):
+    i = wp.tid()
+    v = a[i] + _peek(b, i)
+    out[i] = v
 
 
 def test_access_analysis_finds_every_kind_of_write():
     """Read-only: an element read, a wp.func that reads, the shape; written: a wp.func that stores, an
-    atomic, and (conservatively) an alias whose use is not followed."""
+    atomic, and (conservatively) an alias whose use is not followed, also one chosen by a condition."""
     access = _parameter_access(_touching.func)
-    assert access["a"] == (True, False) and access["b"] == (True, False) and access["c"] == (True, False)
-    assert access["d"][1] and access["e"][1] and access["f"][1]
+    assert access["c"] == (True, False)
+    assert all(access[p][1] for p in "abdef")
     assert access["n"] == (True, False)
+    access = _parameter_access(_reading.func)  # an element read and a wp.func that reads: read only
+    assert access == {"a": (True, False), "b": (True, False), "out": (False, True)}
 
 
 @wp.kernel

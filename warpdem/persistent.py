@@ -321,6 +321,11 @@ def _parameter_access(func) -> dict[str, tuple[bool, bool]]:
 
     def visit(node, ctx: str):
         """ctx: "load" (a value is read), "store" (written: an assignment target), "escape" (unknown)."""
+        if ctx != "load" and not isinstance(node, (ast.Name, ast.Attribute, ast.Subscript)):
+            for n in ast.walk(node):  # e.g. ``a if c else b`` bound or passed on: every name in it, both ways
+                if isinstance(n, ast.Name):
+                    mark(n.id, read=True, write=True)
+            return
         if isinstance(node, ast.Name):
             if ctx == "store":
                 mark(node.id, write=True)
@@ -380,10 +385,12 @@ def _parameter_access(func) -> dict[str, tuple[bool, bool]]:
                     else:
                         visit(el, "store")
             value = node.value
-            if isinstance(value, ast.Name) or isinstance(value, ast.Attribute) and _root(value) in access:
-                visit(value, "escape")  # an alias of a parameter (or of its field): not followed
-            else:
+            if isinstance(value, (ast.Subscript, ast.Call, ast.BinOp, ast.UnaryOp, ast.Compare, ast.Constant)):
+                visit(value, "load")  # a value computed from the parameters
+            elif isinstance(value, ast.Attribute) and _root(value) not in access:
                 visit(value, "load")
+            else:
+                visit(value, "escape")  # a parameter bound to another name (perhaps through a, b or x if c else y)
             return
         if isinstance(node, ast.AugAssign):
             if not isinstance(node.target, ast.Name):
@@ -392,10 +399,11 @@ def _parameter_access(func) -> dict[str, tuple[bool, bool]]:
             visit(node.value, "load")
             return
         if isinstance(node, ast.Return) and node.value is not None:
-            if isinstance(node.value, ast.Name) and node.value.id in access:
-                visit(node.value, "escape")
+            value = node.value
+            if isinstance(value, (ast.Subscript, ast.Call, ast.BinOp, ast.UnaryOp, ast.Compare, ast.Constant)):
+                visit(value, "load")
             else:
-                visit(node.value, "load")
+                visit(value, "escape")  # an array returned is an alias the caller may write through
             return
         for child in ast.iter_child_nodes(node):
             visit(child, "load")

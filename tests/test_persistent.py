@@ -79,8 +79,9 @@ def _reading(a: wp.array(dtype=float), b: wp.array(dtype=float), out: wp.array(d
 
 
 def test_access_analysis_finds_every_kind_of_write():
-    """Read-only: an element read, a wp.func that reads, the shape; written: a wp.func that stores, an
-    atomic, and (conservatively) an alias whose use is not followed, also one chosen by a condition."""
+    """Read-only: the shape (c), an element read and a wp.func that reads (_reading); written: a wp.func
+    that stores, an atomic, and (conservatively) an alias whose use is not followed, also one chosen by a
+    condition (a and b, read-only but for that alias)."""
     access = _parameter_access(_touching.func)
     assert access["c"] == (True, False)
     assert all(access[p][1] for p in "abdef")

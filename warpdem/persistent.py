@@ -201,15 +201,20 @@ class _TidToParameters(ast.NodeTransformer):
         return self.generic_visit(node)
 
 
+def _function_def(func) -> ast.FunctionDef | None:
+    """The ``def`` of a kernel's or wp.func's Python function, parsed from its source."""
+    fn = ast.parse(textwrap.dedent(inspect.getsource(func))).body[0]
+    return fn if isinstance(fn, ast.FunctionDef) else None
+
+
 def _twin(kernel, inline: bool | None = None) -> tuple[str, str, set[str], int]:
     """(function name, source of the wp.func twin, global names it uses, index count) of ``kernel``;
     ``inline``: Warp's inline hint of the twin (None: the compiler decides)."""
     func = kernel.func
     if func.__closure__:
         raise UnsupportedStep(f"kernel {kernel.key} is built in a closure; its twin would lose the closure")
-    tree = ast.parse(textwrap.dedent(inspect.getsource(func)))
-    fn = tree.body[0]
-    if not isinstance(fn, ast.FunctionDef):
+    fn = _function_def(func)
+    if fn is None:
         raise UnsupportedStep(f"kernel {kernel.key}: unexpected source")
     tid = _TidToParameters()
     fn.body = [tid.visit(s) for s in fn.body]
@@ -270,10 +275,10 @@ _READING_NAMES = frozenset({"len", "range", "int", "float", "bool", "min", "max"
 
 
 def _callee_functions(node, glob):
-    """The Python functions a call's name may run (a wp.func and its overloads), "read" for a builtin
-    that only reads, ("write-first",) for one that writes its first argument, None when unknown."""
+    """The Python functions a call's name may run (a set: a wp.func and its overloads), "read" for a
+    builtin that only reads, "write-first" for one that writes its first argument, None when unknown."""
     if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id == "wp":
-        return ("write-first",) if node.attr.startswith(_WRITING_BUILTINS) else "read"
+        return "write-first" if node.attr.startswith(_WRITING_BUILTINS) else "read"
     if not isinstance(node, ast.Name):
         return None
     if node.id in _READING_NAMES and node.id not in glob:
@@ -283,7 +288,7 @@ def _callee_functions(node, glob):
         return "read"  # a vector, matrix or struct constructor
     if isinstance(f, wp._src.context.Function):
         if f.is_builtin():
-            return ("write-first",) if f.key.startswith(_WRITING_BUILTINS) else "read"
+            return "write-first" if f.key.startswith(_WRITING_BUILTINS) else "read"
         funcs = {f.func} | {o.func for o in getattr(f, "user_overloads", {}).values()}
         return funcs if None not in funcs else None
     return None
@@ -307,8 +312,9 @@ def _parameter_access(func) -> dict[str, tuple[bool, bool]]:
     Conservative: what is not proven read-only counts as written."""
     if func in _ACCESS_CACHE:
         return _ACCESS_CACHE[func]
-    tree = ast.parse(textwrap.dedent(inspect.getsource(func)))
-    fn = tree.body[0]
+    fn = _function_def(func)
+    if fn is None:
+        raise UnsupportedStep(f"{func.__qualname__}: unexpected source")
     params = [a.arg for a in fn.args.args]
     access = {p: [False, False] for p in params}
     _ACCESS_CACHE[func] = {p: (True, True) for p in params}  # recursion: assume the worst
@@ -359,11 +365,11 @@ def _parameter_access(func) -> dict[str, tuple[bool, bool]]:
                 for a in args:
                     visit(a, "load")
                 return
-            if callee == ("write-first",):
+            if callee == "write-first":
                 for k, a in enumerate(args):
-                    visit(a, "store" if k == 0 else "load")
                     if k == 0:
-                        visit(a, "load")
+                        visit(a, "store")
+                    visit(a, "load")
                 return
             for f in callee:
                 inner = _parameter_access(f)
@@ -498,7 +504,7 @@ def schedule(ops: list, max_items: int) -> list[list]:
             groups.append([])
             sizes.append(0)
         groups[level].append(op)
-        sizes[level] = (_aligned(sizes[level]) if sizes[level] else 0) + n
+        sizes[level] = _aligned(sizes[level]) + n
         placed.append((level, r, w))
     return groups
 

@@ -380,30 +380,13 @@ def scatter_exchange(
 
 
 @wp.kernel
-def clear_face_sources(
-    # Out (flat): the faces' momentum sources, for fold_exchange
-    face_source_u: wp.array(dtype=float),
-    face_source_v: wp.array(dtype=float),
-    face_source_w: wp.array(dtype=float),
-):
-    """Zero the three components' face sources; launched over the largest component's face count."""
-    f = wp.tid()
-    if f < face_source_u.shape[0]:
-        face_source_u[f] = 0.0
-    if f < face_source_v.shape[0]:
-        face_source_v[f] = 0.0
-    if f < face_source_w.shape[0]:
-        face_source_w[f] = 0.0
-
-
-@wp.kernel
 def fold_exchange(
     maps: PadMaps,
     # In/out (flat views): the exchange pads, emptied
     source_u_pad: wp.array(dtype=float),
     source_v_pad: wp.array(dtype=float),
     source_w_pad: wp.array(dtype=float),
-    # Out (flat, zero on entry: clear_face_sources):
+    # Out (flat, zero on entry: face_porosity_from_cells clears them):
     face_source_u: wp.array(dtype=float),
     face_source_v: wp.array(dtype=float),
     face_source_w: wp.array(dtype=float),
@@ -551,18 +534,24 @@ def face_porosity_from_cells(
     eps_u_out: wp.array(dtype=float),
     eps_v_out: wp.array(dtype=float),
     eps_w_out: wp.array(dtype=float),
+    source_u_out: wp.array(dtype=float),
+    source_v_out: wp.array(dtype=float),
+    source_w_out: wp.array(dtype=float),
 ):
-    """The face porosities of all three components (:func:`face_porosity`); launched over the
-    (n_x + 1)(n_y + 1)(n_z + 1) nodes."""
+    """The face porosities of all three components (:func:`face_porosity`), and the faces' momentum
+    sources cleared for :func:`fold_exchange`; launched over the (n_x + 1)(n_y + 1)(n_z + 1) nodes."""
     nx, ny, nz = grid.shape[0], grid.shape[1], grid.shape[2]
     idx = unravel(wp.tid(), ny + 1, nz + 1)
     i, j, k = idx[0], idx[1], idx[2]
     if j < ny and k < nz:
         f = face_flat(grid, 0, idx)
         eps_u_out[f] = face_porosity(grid, cell_porosity, 0, idx)
+        source_u_out[f] = 0.0
     if i < nx and k < nz:
         f = face_flat(grid, 1, idx)
         eps_v_out[f] = face_porosity(grid, cell_porosity, 1, idx)
+        source_v_out[f] = 0.0
     if i < nx and j < ny:
         f = face_flat(grid, 2, idx)
         eps_w_out[f] = face_porosity(grid, cell_porosity, 2, idx)
+        source_w_out[f] = 0.0

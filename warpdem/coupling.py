@@ -26,7 +26,6 @@ from .kernels.coupling import (
     GATE_NONE,
     PadMaps,
     build_pad_maps,
-    clear_face_sources,
     face_porosity_from_cells,
     fold_exchange,
     pad_fields,
@@ -243,7 +242,8 @@ class Coupling:
     def _porosity(self, carried) -> None:
         """Porosity of cells and faces, gate and volume source from ``cell_solid`` and ``carried`` (the
         last step's solids carried by the table: ``cell_carried``, or ``cell_solid`` while no table
-        moves); the solid volume and contact-force sums become the "last" ones."""
+        moves); the solid volume and contact-force sums become the "last" ones; the faces' momentum
+        sources are cleared."""
         f, dev = self.fluid, self.model.device
         mode = {"full": GATE_ALL, "gated": GATE_CONTACT, "none": GATE_NONE}[self.config.volume_source]
         wp.launch(
@@ -274,7 +274,7 @@ class Coupling:
             face_porosity_from_cells,
             dim=(nx + 1) * (ny + 1) * (nz + 1),
             inputs=[f.mac_grid, f._flat(f.cell_porosity)],
-            outputs=[*f._flat(f.face_porosity)],
+            outputs=[*f._flat(f.face_porosity), *f._flat(f.face_source)],
             device=dev,
         )
 
@@ -332,13 +332,11 @@ class Coupling:
         """Stage 5: porosity, gate and volume source at the new positions (the solid volume and
         contact-force sums of this step then become the "last" ones); the interval's momentum exchange."""
         f, m = self.fluid, self.model
-        sources = f._flat(f.face_source)  # cleared for the fold here, so that the fold need not wait for the porosity
-        wp.launch(clear_face_sources, dim=max(s.shape[0] for s in sources), outputs=sources, device=m.device)
         if self.fixed_particles_move:
             self._carried_volume(state)
         self._solid_volume(state)
         carried = self.cell_carried if self.fixed_particles_move else self.cell_solid
-        self._porosity(carried)
+        self._porosity(carried)  # (and the faces' momentum sources cleared)
         wp.launch(
             scatter_exchange,
             dim=m.particle_count,

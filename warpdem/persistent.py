@@ -272,6 +272,8 @@ def _twin_modules(kernels, inline: bool | None = None) -> dict:
 _WRITING_BUILTINS = ("atomic_", "tile_store", "tile_atomic", "address", "array_store")
 #: Python names a kernel may call that read their arguments only
 _READING_NAMES = frozenset({"len", "range", "int", "float", "bool", "min", "max", "abs", "round"})
+#: expressions whose value is computed from the parameters, never one of them (bound or returned: a read)
+_COMPUTED = (ast.Subscript, ast.Call, ast.BinOp, ast.UnaryOp, ast.Compare, ast.Constant)
 
 
 def _callee_functions(node, glob):
@@ -391,7 +393,7 @@ def _parameter_access(func) -> dict[str, tuple[bool, bool]]:
                     else:
                         visit(el, "store")
             value = node.value
-            if isinstance(value, (ast.Subscript, ast.Call, ast.BinOp, ast.UnaryOp, ast.Compare, ast.Constant)):
+            if isinstance(value, _COMPUTED):
                 visit(value, "load")  # a value computed from the parameters
             elif isinstance(value, ast.Attribute) and _root(value) not in access:
                 visit(value, "load")
@@ -406,7 +408,7 @@ def _parameter_access(func) -> dict[str, tuple[bool, bool]]:
             return
         if isinstance(node, ast.Return) and node.value is not None:
             value = node.value
-            if isinstance(value, (ast.Subscript, ast.Call, ast.BinOp, ast.UnaryOp, ast.Compare, ast.Constant)):
+            if isinstance(value, _COMPUTED):
                 visit(value, "load")
             else:
                 visit(value, "escape")  # an array returned is an alias the caller may write through

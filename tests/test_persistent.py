@@ -91,6 +91,25 @@ def test_access_analysis_finds_every_kind_of_write():
 
 
 @wp.kernel
+def _through_views(g: wp.array2d(dtype=float), h: wp.array2d(dtype=float), s: wp.array(dtype=float)):
+    i = wp.tid()
+    row = g[i]  # a row of a 2-D array: a view of g
+    row[0] = h[i, 0] + s[i]
+    tail = s[1:]  # a slice: a view of s
+    tail[0] = 2.0
+
+
+def test_access_analysis_follows_writes_through_views():
+    """``g[i]`` of a 2-D array and ``s[1:]`` are views: a store through them writes g and s (the
+    analysis took both for reads before); ``h[i, 0]``, every index given, stays an element read."""
+    access = _parameter_access(_through_views.func)
+    assert access == {"g": (True, True), "h": (True, False), "s": (True, True)}
+    g, h, s = wp.zeros((3, 2), dtype=float), wp.ones((3, 2), dtype=float), wp.zeros(3, dtype=float)
+    wp.launch(_through_views, dim=1, inputs=[g, h, s], device="cpu")
+    assert g.numpy()[0, 0] == 1.0 and s.numpy()[1] == 2.0  # Warp does write through them
+
+
+@wp.kernel
 def _through_address(address: wp.uint64, n: int):
     a = wp.array(ptr=address, shape=(n,), dtype=int)
     a[wp.tid()] = 7

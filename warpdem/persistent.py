@@ -272,7 +272,7 @@ def _twin_modules(kernels, inline: bool | None = None) -> dict:
 _WRITING_BUILTINS = ("atomic_", "tile_store", "tile_atomic", "address", "array_store")
 #: Python names a kernel may call that read their arguments only
 _READING_NAMES = frozenset({"len", "range", "int", "float", "bool", "min", "max", "abs", "round"})
-#: expressions whose value is computed from the parameters, never one of them (bound or returned: a read)
+#: expressions whose value is computed from the parameters (bound or returned: a read), views aside
 _COMPUTED = (ast.Subscript, ast.Call, ast.BinOp, ast.UnaryOp, ast.Compare, ast.Constant)
 
 
@@ -310,7 +310,8 @@ def _parameter_access(func) -> dict[str, tuple[bool, bool]]:
     """{parameter: (read, written)} of a kernel's or wp.func's Python function, from its source:
     written where it is the target (or part of one) of an assignment, the first argument of a
     writing builtin (``wp.atomic_add``, ...), an argument that a called wp.func writes, or used in
-    any way this cannot follow (bound to another name, returned, passed to an unknown callee).
+    any way this cannot follow (bound to another name, also as a view ``a[i]`` of fewer indices than
+    its dimensions, returned, passed to an unknown callee).
     Conservative: what is not proven read-only counts as written."""
     if func in _ACCESS_CACHE:
         return _ACCESS_CACHE[func]
@@ -326,6 +327,28 @@ def _parameter_access(func) -> dict[str, tuple[bool, bool]]:
         if name in access:
             access[name][0] |= read
             access[name][1] |= write
+
+    types = getattr(func, "__annotations__", {})
+
+    def ndim(node) -> int:
+        """Dimensions of the array a parameter (or a struct parameter's field) is; 0: no array or not known."""
+        if isinstance(node, ast.Name):
+            t = types.get(node.id)
+        elif isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name):
+            t = getattr(getattr(types.get(node.value.id), "vars", {}).get(node.attr), "type", None)
+        else:
+            return 0
+        return int(getattr(t, "ndim", 0) or 0)
+
+    def computed(value) -> bool:
+        """A value computed from the parameters, not an alias of one.  ``a[i]`` of an array of more
+        dimensions than indices, or with a slice, is a view of ``a``: an alias a write goes through."""
+        if not isinstance(value, _COMPUTED):
+            return False
+        if isinstance(value, ast.Subscript):
+            index = value.slice.elts if isinstance(value.slice, ast.Tuple) else [value.slice]
+            return not any(isinstance(k, ast.Slice) for k in index) and len(index) >= ndim(value.value)
+        return True
 
     def visit(node, ctx: str):
         """ctx: "load" (a value is read), "store" (written: an assignment target), "escape" (unknown)."""
@@ -393,7 +416,7 @@ def _parameter_access(func) -> dict[str, tuple[bool, bool]]:
                     else:
                         visit(el, "store")
             value = node.value
-            if isinstance(value, _COMPUTED):
+            if computed(value):
                 visit(value, "load")  # a value computed from the parameters
             elif isinstance(value, ast.Attribute) and _root(value) not in access:
                 visit(value, "load")
@@ -408,7 +431,7 @@ def _parameter_access(func) -> dict[str, tuple[bool, bool]]:
             return
         if isinstance(node, ast.Return) and node.value is not None:
             value = node.value
-            if isinstance(value, _COMPUTED):
+            if computed(value):
                 visit(value, "load")
             else:
                 visit(value, "escape")  # an array returned is an alias the caller may write through

@@ -49,6 +49,7 @@ from .fluid_bc import (
     unravel,
     wrap,
 )
+from .pore_pressure import contact_gate
 
 DRAG_ERGUN_WEN_YU = wp.constant(0)
 DRAG_DI_FELICE = wp.constant(1)
@@ -208,6 +209,7 @@ def pad_fields(
     v: wp.array(dtype=float),
     w: wp.array(dtype=float),
     cell_p: wp.array(dtype=float),
+    cell_p_ex: wp.array(dtype=float),
     cell_porosity: wp.array(dtype=float),
     # Out (flat views of the pads):
     u_pad: wp.array(dtype=float),
@@ -218,8 +220,9 @@ def pad_fields(
     gz_pad: wp.array(dtype=float),
     porosity_pad: wp.array(dtype=float),
 ):
-    """Face velocities, relative-pressure gradients and cell porosity with their ghost layer (one
-    launch over every pad entry; :class:`PadMaps`)."""
+    """Face velocities, gradients of the pressure the particles feel (the fluid's relative pressure plus
+    the paper's separate p_ex, zero in the other pore-pressure models) and cell porosity with their
+    ghost layer (one launch over every pad entry; :class:`PadMaps`)."""
     t = wp.tid()
     c, begin = pad_segment(maps, t)
     e = maps.index[t]
@@ -227,7 +230,7 @@ def pad_fields(
         porosity_pad[t - begin] = cell_porosity[e[0]]
         return
     wt = maps.weight[t]
-    grad = wt[2] * cell_p[e[1]] - wt[3] * cell_p[e[2]] + wt[4]
+    grad = wt[2] * (cell_p[e[1]] + cell_p_ex[e[1]]) - wt[3] * (cell_p[e[2]] + cell_p_ex[e[2]]) + wt[4]
     face_store(u_pad, v_pad, w_pad, c, t - begin, wt[0] * face_load(u, v, w, c, e[0]) + wt[1])
     face_store(gx_pad, gy_pad, gz_pad, c, t - begin, grad)
 
@@ -404,9 +407,9 @@ def fold_exchange(
             face_atomic_add(face_source_u, face_source_v, face_source_w, c, e[4], s)
 
 
-GATE_ALL = wp.constant(0)  # volume source in every cell ("full")
-GATE_CONTACT = wp.constant(1)  # only where the contact-force sum rose ("gated")
-GATE_NONE = wp.constant(2)  # no volume source ("none")
+SOURCE_FULL = wp.constant(0)  # volume source in every cell ("full")
+SOURCE_GATED = wp.constant(1)  # only where the contact-force sum rose ("gated")
+SOURCE_NONE = wp.constant(2)  # no volume source ("none")
 
 
 @wp.func
@@ -439,7 +442,7 @@ def porosity_from_solid(
     cell_volume: wp.float64,
     porosity_floor: float,
     fluid_dt_in: wp.array(dtype=float),
-    gate_mode: int,
+    source_mode: int,
     # State in:
     cell_solid: wp.array3d(dtype=wp.float64),
     cell_carried: wp.array3d(dtype=wp.float64),
@@ -454,14 +457,15 @@ def porosity_from_solid(
     cell_delta_porosity_out: wp.array3d(dtype=wp.float64),
     low_porosity_out: wp.array(dtype=int),
 ):
-    """eps = 1 - V_s / V_cell (float64, floored); the gate G (GATE_*: 1, or 1 where the sum of contact
-    normal forces in the cell rose since the last fluid step (SEED.md sec. 2), or 0); the volume
-    source of the continuity (none with GATE_NONE)
+    """eps = 1 - V_s / V_cell (float64, floored); the gate G = 1 where the sum of contact normal forces
+    in the cell rose since the last fluid step (kernels/pore_pressure.py, ``contact_gate``); the volume
+    source of the continuity (SOURCE_*: in every cell, G = 1 below; gated; or none)
 
         s = -[G (V_c - V_s^prev) + (V_s - V_c)] / (V_cell dt_f),
 
-    d(eps) = (V_s^prev - V_s) / V_cell kept in float64 for the pore-pressure stage; then this step's
-    solid volume and force sum become the "last" ones.
+    and the porosity change relative to the table d(eps) = (V_s^prev - V_c) / V_cell (the whole change
+    when no table moves) kept in float64 for the pore-pressure stage; then this step's solid volume and
+    force sum become the "last" ones.
 
     ``cell_carried`` V_c is the solid volume the last fluid step's solids would have if the shaking
     table had carried them, rigidly, to where it is now: the fixed particles at their last positions
@@ -487,7 +491,6 @@ def porosity_from_solid(
     solid = cell_solid[i, j, k]
     prev = cell_solid_prev[i, j, k]
     carried = cell_carried[i, j, k]
-    d_eps = (prev - solid) / cell_volume
     eps = wp.float64(1.0) - solid / cell_volume
     eps32 = float(eps)
     if eps32 < porosity_floor:
@@ -495,20 +498,19 @@ def porosity_from_solid(
         eps32 = porosity_floor
     cell_porosity_out[i, j, k] = eps32
     force = cell_force[i, j, k]
-    gate = int(1)
-    sourced = wp.float64(1.0)
-    if gate_mode == GATE_NONE:
-        gate = 0
-        sourced = wp.float64(0.0)
-    elif gate_mode == GATE_CONTACT:
-        if force <= cell_force_prev[i, j, k]:
-            gate = 0
+    gate = contact_gate(force, cell_force_prev[i, j, k])
     cell_gate_out[i, j, k] = gate
+    sourced = wp.float64(1.0)
+    weight = wp.float64(1.0)  # of the change relative to the table
+    if source_mode == SOURCE_NONE:
+        sourced = wp.float64(0.0)
+    elif source_mode == SOURCE_GATED:
+        weight = wp.float64(gate)
     d_relative = (prev - carried) / cell_volume
     d_carried = (carried - solid) / cell_volume
-    d_source = sourced * (wp.float64(gate) * d_relative + d_carried)
+    d_source = sourced * (weight * d_relative + d_carried)
     cell_source_out[i, j, k] = -float(d_source) / fluid_dt_in[0]
-    cell_delta_porosity_out[i, j, k] = d_eps
+    cell_delta_porosity_out[i, j, k] = d_relative
     cell_solid_prev[i, j, k] = solid
     cell_force_prev[i, j, k] = force
 

@@ -9,9 +9,20 @@ precision.install()  # before any kernel module is imported: the float64 build r
 from .errors import ConfigError, SimulationError  # noqa: E402
 from .materials import Material  # noqa: E402
 from .model import Model, SceneBuilder, State  # noqa: E402
+from .pore_pressure import PorePressureConfig  # noqa: E402
 from .simulation import Simulation, Sinusoid  # noqa: E402
 
 wp.config.log_level = wp.LOG_WARNING
 
-__all__ = ["ConfigError", "Material", "Model", "SceneBuilder", "Simulation", "SimulationError", "Sinusoid", "State"]
+__all__ = [
+    "ConfigError",
+    "Material",
+    "Model",
+    "PorePressureConfig",
+    "SceneBuilder",
+    "Simulation",
+    "SimulationError",
+    "Sinusoid",
+    "State",
+]
 __version__ = "0.1.0"

@@ -21,9 +21,9 @@ from .kernels.coupling import (
     DRAG_DI_FELICE,
     DRAG_ERGUN_WEN_YU,
     DRAG_NONE,
-    GATE_ALL,
-    GATE_CONTACT,
-    GATE_NONE,
+    SOURCE_FULL,
+    SOURCE_GATED,
+    SOURCE_NONE,
     PadMaps,
     build_pad_maps,
     face_porosity_from_cells,
@@ -95,8 +95,10 @@ class Coupling:
                                       sorts the rest: kernels.coupling.porosity_from_solid)
         table_shift, table_travel_prev  (1,) vec3d [m]: the table's displacement over the last fluid interval,
                                       and its travel at the last fluid step
-        cell_delta_porosity           float64 (nx, ny, nz) [-], eps change over the last fluid interval
-        cell_gate                     int (nx, ny, nz), 1 where the volume source is applied ("gated")
+        cell_delta_porosity           float64 (nx, ny, nz) [-], eps change over the last fluid interval relative
+                                      to the table (the whole change while no table moves the fixed particles)
+        cell_gate                     int (nx, ny, nz), the pore-pressure gate: 1 where the cell's contact-force
+                                      sum rose since the last fluid step (the "gated" volume source's cells)
         cell_force.sum, cell_force_prev  float64 (nx, ny, nz) [N], sum of the normal forces of the contacts
                                       whose contact point lies in the cell (each contact once, wall
                                       contacts included), at the last step of this / the previous interval
@@ -104,10 +106,11 @@ class Coupling:
         low_porosity                  (1,) int, cells found below the floor since the last check
     """
 
-    def __init__(self, config: CouplingConfig, fluid, model, state, gravity, interval_dt: float) -> None:
+    def __init__(self, config: CouplingConfig, fluid, model, state, gravity, interval_dt: float, pore_pressure) -> None:
         if not isinstance(config, CouplingConfig):
             raise ConfigError(f"coupling must be a warpdem.CouplingConfig, got {type(config).__name__}")
         self.config, self.fluid, self.model = config, fluid, model
+        self.pore_pressure = pore_pressure  # warpdem.pore_pressure.PorePressure
         dev = model.device
         grid = fluid.grid
         self.grid = grid
@@ -210,7 +213,14 @@ class Coupling:
         wp.launch(
             pad_fields,
             dim=self._pad_total,
-            inputs=[f.mac_grid, self.pad_maps, *flat(f.face_velocity), flat(f.cell_p), flat(f.cell_porosity)],
+            inputs=[
+                f.mac_grid,
+                self.pad_maps,
+                *flat(f.face_velocity),
+                flat(f.cell_p),
+                flat(self.pore_pressure.cell_p_ex),
+                flat(f.cell_porosity),
+            ],
             outputs=[*flat(self.velocity_pad), *flat(self.pressure_gradient_pad), flat(self.porosity_pad)],
             device=m.device,
         )
@@ -245,7 +255,7 @@ class Coupling:
         moves); the solid volume and contact-force sums become the "last" ones; the faces' momentum
         sources are cleared."""
         f, dev = self.fluid, self.model.device
-        mode = {"full": GATE_ALL, "gated": GATE_CONTACT, "none": GATE_NONE}[self.config.volume_source]
+        mode = {"full": SOURCE_FULL, "gated": SOURCE_GATED, "none": SOURCE_NONE}[self.config.volume_source]
         wp.launch(
             porosity_from_solid,
             dim=tuple(self.grid.shape),
@@ -337,6 +347,7 @@ class Coupling:
         self._solid_volume(state)
         carried = self.cell_carried if self.fixed_particles_move else self.cell_solid
         self._porosity(carried)  # (and the faces' momentum sources cleared)
+        self.pore_pressure.generate(self)  # the paper's p_ex = -K_w G d(eps) (its model only)
         wp.launch(
             scatter_exchange,
             dim=m.particle_count,
@@ -365,6 +376,7 @@ class Coupling:
             "coupling_cell_gate": self.cell_gate,
             "coupling_cell_force": self.cell_force.sum,
             "coupling_cell_force_prev": self.cell_force_prev,
+            **self.pore_pressure.state_arrays(),
         }
 
     # ------------------------------------------------------------------ host checks and output

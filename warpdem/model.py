@@ -93,10 +93,12 @@ class SceneBuilder:
         self._planes.append((p, tuple(n / length), self._material_index(material)))
         return len(self._planes) - 1
 
-    def set_fluid(self, grid, config=None, coupling=None) -> None:
+    def set_fluid(self, grid, config=None, coupling=None, pore_pressure=None) -> None:
         """Attach a fluid grid (:class:`warpdem.fluid.FluidGrid`, :class:`warpdem.fluid.FluidConfig`)
-        and, for scenes with particles, how they couple (:class:`warpdem.coupling.CouplingConfig`)."""
-        self.fluid = (grid, config, coupling)
+        and, for scenes with particles, how they couple (:class:`warpdem.coupling.CouplingConfig`) and
+        which excess-pore-pressure model they run (:class:`warpdem.pore_pressure.PorePressureConfig`;
+        None: the fluid's storage and the coupling's volume source as given)."""
+        self.fluid = (grid, config, coupling, pore_pressure)
 
     @property
     def particle_count(self) -> int:

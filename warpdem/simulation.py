@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass
@@ -219,22 +220,32 @@ class Simulation:
 
         self.fluid = None
         self.coupling = None
+        self.pore_pressure = None
         self.fluid_substeps = check_positive_int("fluid_substeps", fluid_substeps)
         if model.fluid is not None:
             from .coupling import Coupling, CouplingConfig
-            from .fluid import FluidSolver
+            from .fluid import FluidConfig, FluidSolver
+            from .pore_pressure import PorePressure
 
-            grid, config, coupling = model.fluid
+            grid, config, coupling, pore = model.fluid
+            PorePressure.check_settings(pore, config, coupling)
+            config, coupling = config or FluidConfig(), coupling or CouplingConfig()
+            if pore is not None:  # the model sets the continuity's storage and volume source
+                config = dataclasses.replace(config, inverse_bulk_modulus=pore.storage)
+                coupling = dataclasses.replace(coupling, volume_source=pore.volume_source)
             self.fluid = FluidSolver(grid, config, device=dev)
             self.fluid.set_dt(self.dt * self.fluid_substeps)
+            #: the excess pore pressure (warpdem/pore_pressure.py)
+            self.pore_pressure = PorePressure(pore, tuple(grid.shape), dev)
             if n:
                 self.coupling = Coupling(
-                    coupling or CouplingConfig(),
+                    coupling,
                     self.fluid,
                     model,
                     self.state_data,
                     self.gravity,
                     self.dt * self.fluid_substeps,
+                    self.pore_pressure,
                 )
         #: steps after which the pattern of launches repeats (contact-buffer parity, fluid interval)
         self._period = math.lcm(2, self.fluid_substeps)
@@ -714,6 +725,12 @@ class Simulation:
     @property
     def step_count(self) -> int:
         return self._steps
+
+    def excess_pressure(self) -> np.ndarray:
+        """(nx, ny, nz) excess pore water pressure p_ex [Pa] of the scene's pore-pressure model (host copy)."""
+        if self.fluid is None:
+            raise SimulationError("excess_pressure: the scene has no fluid grid")
+        return self.pore_pressure.excess_pressure(self.fluid)
 
     def state(self) -> SimpleNamespace:
         """Host copies (float64): x (position + compensated remainder), v, omega (N, 3) [m, m/s, rad/s];

@@ -1,7 +1,7 @@
 """Drift of p_ex in a packing at rest: the scenario of tests/test_pore_pressure.py's rest test on any
-device, printing the peak |p_ex| at both of its time steps instead of asserting it.
+device, printing the peak |p_ex| of each pore-pressure model at both of its time steps instead of asserting it.
 
-The test holds the peak over 1e4 gated steps below 5 % of sigma'_v0 (0.57 Pa) on the CPU; on CUDA
+The test holds the peak over 1e4 steps below 5 % of sigma'_v0 (0.57 Pa) on the CPU; on CUDA
 the float32 build is marked as a known failure (6.7-329 Pa measured 2026-12-13, before the solid
 volume took each centre with its compensated remainder; 234 / 487 Pa on an H100 on 2026-12-17, before
 the scenario waited for every bead to be at rest).  This prints what a device gives now:
@@ -19,6 +19,9 @@ from warpdem.scenes import seed_shaking
 device = sys.argv[1] if len(sys.argv) > 1 else "cuda:0"
 with tempfile.TemporaryDirectory() as tmp:
     rows = seed_shaking.rest_drift(device, Path(tmp))
-for dt, sigma, peak in rows:
+for model, dt, sigma, peak in rows:
     bound = 0.05 * sigma
-    print(f"REST device {device} dt {dt:g}: sigma'_v0 {sigma:.2f} Pa, peak |p_ex| {peak:.3g} Pa, bound {bound:.3g} Pa")
+    print(
+        f"REST device {device} {model} dt {dt:g}: sigma'_v0 {sigma:.2f} Pa, "
+        f"peak |p_ex| {peak:.3g} Pa, bound {bound:.3g} Pa"
+    )

@@ -196,6 +196,19 @@ def packing_key(p: Params) -> dict:
     return key
 
 
+def packing_porosity(p: Params, x: np.ndarray, radius: np.ndarray) -> float:
+    """Porosity [-] of a deposited packing: 1 - V_s / V of the container's inner box (``container_geometry``)
+    from its floor up to the highest free bead's centre, V_s the beads' volume below that height (each
+    sphere cut by the plane exactly: the spherical-cap fraction (2 + 3t - t^3) / 4, t = (z_top - z) / r
+    clamped to [-1, 1]).  For the slab the box's depth is the slab thickness."""
+    lo, hi = container_geometry(p)
+    top = float(np.max(x[:, 2]))
+    t = np.clip((top - x[:, 2]) / radius, -1.0, 1.0)
+    solid = float(np.sum(4.0 / 3.0 * np.pi * radius**3 * (2.0 + 3.0 * t - t**3) / 4.0))
+    volume = (hi[0] - lo[0]) * (hi[1] - lo[1]) * (top - lo[2])
+    return 1.0 - solid / volume
+
+
 def settled(sim, speed: float) -> bool:
     s = sim.state()
     free = sim.model.host.fixed == 0

@@ -4,7 +4,8 @@ A square column (flat walls, water with a free surface on top: p_ex = 0 there) i
 raining ``particle_count`` spheres onto its floor in water and letting them settle (the
 incompressible fluid, no pore-pressure generation) until no bead moves faster than
 ``settle_speed`` (at least ``settle_time``, at most ``max_settle_time``), then shaken horizontally
-in the table's frame with the excess-pore-pressure model on (storage K_w, contact-force gate).
+in the table's frame with an excess-pore-pressure model (``pore_pressure``, default "conservative":
+storage 1/K_w and the whole porosity change, warpdem/pore_pressure.py).
 Recorded at every frame: the excess pore pressure ratio r_u = p_ex / sigma'_v0 averaged over each
 horizontal layer of cells (sigma'_v0 from the settled deposit's buoyant weight), and the settlement of the
 deposit's surface (the mean height of its top particles).  r_u is reported for the layers inside
@@ -27,6 +28,7 @@ from warpdem.coupling import CouplingConfig
 from warpdem.errors import ConfigError, check_positive
 from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid
 from warpdem.geometry import loose_array
+from warpdem.pore_pressure import MODELS, PorePressureConfig
 from warpdem.runner import History, run_frames
 from warpdem.scene import atomic_save_npz, param, scene_main
 from warpdem.scenes import deposit
@@ -56,7 +58,9 @@ class Params:
     fluid_density: float = param(1000.0, "water density [kg/m^3]")
     fluid_viscosity: float = param(1.0e-6, "kinematic viscosity [m^2/s]")
     bulk_modulus: float = param(2.04e9, "bulk modulus of water K_w [Pa]")
-    gate: bool = param(True, "contact-force gate on (false: pure porosity rule)")
+    pore_pressure: str = param(
+        "conservative", "excess pore pressure model: conservative | paper | gated_storage (warpdem/pore_pressure.py)"
+    )
     amplitude: float = param(2.0, "table acceleration amplitude [m/s^2]")
     frequency: float = param(5.0, "shaking frequency [Hz]")
     duration: float = param(1.0, "shaking time [s]")
@@ -77,6 +81,8 @@ class Params:
         for name in ("fluid_viscosity", "bulk_modulus", "frequency", "duration", "frame_interval", "settle_time"):
             check_positive(name, getattr(self, name))
         check_positive("settle_speed", self.settle_speed, "m/s")
+        if self.pore_pressure not in MODELS:
+            raise ConfigError(f"pore_pressure = {self.pore_pressure!r} must be one of {MODELS}")
         if not self.max_settle_time >= self.settle_time:
             raise ConfigError(
                 f"max_settle_time = {self.max_settle_time} s must be >= settle_time = {self.settle_time} s"
@@ -87,7 +93,8 @@ class Params:
                 raise ConfigError(f"{name} = {getattr(self, name)} m must be a whole number of cell_size")
 
 
-def build(p: Params, device: str, bulk_modulus: float | None, gate: bool) -> wd.SceneBuilder:
+def build(p: Params, device: str, pore_pressure: str | None) -> wd.SceneBuilder:
+    """The column; ``pore_pressure`` None: the settling phase's incompressible fluid with the whole volume source."""
     rng = np.random.default_rng(p.seed)
     r_max = 0.5 * (p.diameter + p.diameter_spread)
     radii = 0.5 * rng.uniform(p.diameter - p.diameter_spread, p.diameter + p.diameter_spread, p.particle_count)
@@ -112,10 +119,10 @@ def build(p: Params, device: str, bulk_modulus: float | None, gate: bool) -> wd.
         viscosity=p.fluid_viscosity,
         velocity_scale=0.1,
         boundaries={"z+": FluidBoundary.outlet(0.0)},
-        inverse_bulk_modulus=0.0 if bulk_modulus is None else 1.0 / bulk_modulus,
         check_interval=2,
     )
-    b.set_fluid(grid, cfg, CouplingConfig(volume_source="gated" if gate else "full"))
+    pore = None if pore_pressure is None else PorePressureConfig(model=pore_pressure, bulk_modulus=p.bulk_modulus)
+    b.set_fluid(grid, cfg, CouplingConfig(), pore)
     return b
 
 
@@ -130,7 +137,7 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
     p.validate()
     # 1 deposition in water (incompressible, no pore-pressure generation)
     settle = wd.Simulation(
-        build(p, device, None, False).finalize(device=device),
+        build(p, device, None).finalize(device=device),
         dt=p.dt,
         gravity=(0, 0, -p.gravity),
         fluid_substeps=p.fluid_substeps,
@@ -149,7 +156,7 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
     packed = settle.particle_state()
     # 2 shaking with the excess pore pressure model
     sim = wd.Simulation(
-        build(p, device, p.bulk_modulus, p.gate).finalize(device=device),
+        build(p, device, p.pore_pressure).finalize(device=device),
         dt=p.dt,
         gravity=(0, 0, -p.gravity),
         fluid_substeps=p.fluid_substeps,
@@ -167,7 +174,7 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
     usd = UsdWriter(out / "column.usdc", frame_rate=1.0 / p.frame_interval, save_every=20)
 
     def on_frame(s, k):
-        p_layer = s.fluid.pressure().mean(axis=(0, 1))
+        p_layer = s.excess_pressure().mean(axis=(0, 1))
         with np.errstate(divide="ignore", invalid="ignore"):
             r_u = np.where(inside, p_layer / layer_sigma, np.nan)
         row = {"time": s.time, "settlement": h0 - surface_height(s.state().x, radii)}

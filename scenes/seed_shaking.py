@@ -40,9 +40,11 @@ import numpy as np
 import warp as wp
 
 import warpdem as wd
+from warpdem import paper_metrics as pm
 from warpdem.coupling import CouplingConfig
-from warpdem.errors import ConfigError, check_positive
+from warpdem.errors import ConfigError, check_nonnegative, check_positive
 from warpdem.kernels.porosity import compute_solid_volume
+from warpdem.pore_pressure import MODELS, PorePressureConfig
 from warpdem.precision import cache_root, np_real, real
 from warpdem.runner import FrameRecord, History, run_frames
 from warpdem.scene import atomic_save_npz, param, scene_main
@@ -65,10 +67,17 @@ class Params(deposit.Params):
     amplitude: float = param(2.0, "table acceleration amplitude [m/s^2] (200 gal)")
     frequency: float = param(5.0, "shaking frequency [Hz]")
     bulk_modulus: float = param(2.04e9, "bulk modulus of water K_w [Pa]")
-    gate: bool = param(True, "generate p_ex only where the contact-force sum rose (false: pure porosity rule)")
+    pore_pressure: str = param(
+        "paper", "excess pore pressure model: paper | conservative | gated_storage (warpdem/pore_pressure.py)"
+    )
+    preparation_friction: float = param(
+        0.5, "inter-particle friction while the packing is deposited [-] (shaking uses friction)"
+    )
     open_top: bool = param(False, "free water surface on top (p_ex = 0) instead of the paper's closed domain")
     shaking: str = param("frame", "'frame' (body force -a(t) in the table frame) or 'kinematic' (move the container)")
-    phase: float = param(0.0, "phase of the table acceleration a(t) = A sin(2 pi f t + phase) [rad] (0: the paper)")
+    phase: float = param(
+        np.pi, "phase of the table acceleration a(t) = A sin(2 pi f t + phase) [rad] (pi: displacement X sin 2 pi f t)"
+    )
     drag: str = param("ergun_wen_yu", "drag law: ergun_wen_yu | di_felice")
     pressure_gradient_force: bool = param(
         True, "push the particles by -V_p grad p of p_ex and the dynamic pressure (false: buoyancy alone, a diagnostic)"
@@ -87,6 +96,9 @@ class Params(deposit.Params):
         super().validate()
         for name in ("duration", "frequency", "bulk_modulus", "shake_frame_interval"):
             check_positive(name, getattr(self, name))
+        if self.pore_pressure not in MODELS:
+            raise ConfigError(f"pore_pressure = {self.pore_pressure!r} must be one of {MODELS}")
+        check_nonnegative("preparation_friction", self.preparation_friction)
         if self.shaking not in ("frame", "kinematic"):
             raise ConfigError(f"shaking = {self.shaking!r} must be 'frame' or 'kinematic'")
         if self.shaking == "kinematic":
@@ -123,9 +135,11 @@ class Params(deposit.Params):
             )
 
 
-def deposit_params(p: Params) -> deposit.Params:
+def deposit_params(p: Params, preparation: bool = False) -> deposit.Params:
+    """The deposition's parameters: the scene's, with the preparation friction for ``preparation``."""
     names = {f.name for f in dataclasses.fields(deposit.Params)}
-    return deposit.Params(**{k: v for k, v in dataclasses.asdict(p).items() if k in names})
+    dp = deposit.Params(**{k: v for k, v in dataclasses.asdict(p).items() if k in names})
+    return dataclasses.replace(dp, friction=p.preparation_friction) if preparation else dp
 
 
 def cache_dir() -> Path:
@@ -136,7 +150,7 @@ def settled_packing(p: Params, out: Path, device: str, quiet: bool) -> tuple[dic
     """The settled packing (npz contents): ``p.packing``, else the cache, else a new deposition."""
     if p.packing:
         return dict(np.load(p.packing)), p.packing
-    dp = deposit_params(p)
+    dp = deposit_params(p, preparation=True)
     key = json.dumps(deposit.packing_key(dp), sort_keys=True, default=list)
     path = cache_dir() / f"seed-{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz"
     if not path.exists():
@@ -169,10 +183,9 @@ def build(p: Params, positions, radii, device: str) -> wd.SceneBuilder:
     b = wd.SceneBuilder()
     deposit.add_container(b, dp)
     b.add_particles(positions, radii, deposit.particle_material(dp))
-    coupling = CouplingConfig(
-        drag=p.drag, volume_source="gated" if p.gate else "full", pressure_gradient_force=p.pressure_gradient_force
-    )
-    b.set_fluid(deposit.fluid_grid(dp), deposit.fluid_config(dp, p.open_top, p.bulk_modulus), coupling)
+    coupling = CouplingConfig(drag=p.drag, pressure_gradient_force=p.pressure_gradient_force)
+    pore = PorePressureConfig(model=p.pore_pressure, bulk_modulus=p.bulk_modulus)
+    b.set_fluid(deposit.fluid_grid(dp), deposit.fluid_config(dp, p.open_top), coupling, pore)
     return b
 
 
@@ -196,21 +209,23 @@ def effective_stress(sim, p: Params) -> np.ndarray:
 REST_SPEED = 1e-4
 
 
-def rest_drift(device: str, work: Path, dts=(2.5e-7, 1e-6), particles: int = 15) -> list[tuple[float, float, float]]:
-    """A packing at rest in still water, gated: the largest |p_ex| it gains (the check that rounding
-    generates no pore pressure).  ``particles`` beads of the seed case are deposited (in ``work``),
-    settled in water with the pure porosity rule and an incompressible fluid for 2e4 steps, and on in
-    windows of 5e3 steps until one in which no free bead is faster than :data:`REST_SPEED` (a deposit that
-    stopped while a bead was still rolling into its place is not at rest, and its real compaction would be
-    gated into pressure; at most 2e5 steps, else an error), then run 1e4 steps with the gate and K_w =
-    2.04e9 Pa at each time step of ``dts``.  Returns, per dt, (dt [s], the largest initial vertical effective stress
-    sigma'_v0 [Pa], peak |p_ex| [Pa])."""
+def rest_drift(
+    device: str, work: Path, dts=(2.5e-7, 1e-6), particles: int = 15, models=("gated_storage", "paper", "conservative")
+) -> list[tuple[str, float, float, float]]:
+    """A packing at rest in still water: the largest |p_ex| it gains under each pore-pressure model (the
+    check that rounding generates no pore pressure).  ``particles`` beads of the seed case are deposited
+    (in ``work``), settled in water with an incompressible fluid and the whole volume source for 2e4 steps,
+    and on in windows of 5e3 steps until one in which no free bead is faster than :data:`REST_SPEED` (a
+    deposit that stopped while a bead was still rolling into its place is not at rest, and its real
+    compaction would be gated into pressure; at most 2e5 steps, else an error), then run 1e4 steps with
+    each model of ``models`` and K_w = 2.04e9 Pa at each time step of ``dts``.  Returns, per model and dt,
+    (model, dt [s], the largest initial vertical effective stress sigma'_v0 [Pa], peak |p_ex| [Pa])."""
     dp = deposit.Params(particle_count=particles, settle_speed=2e-3, max_duration=0.6, frame_interval=0.005)
     deposit.run(dp, work, device, quiet=True)
     d = dict(np.load(work / "packing.npz"))
     state = {k[len("state_") :]: v for k, v in d.items() if k.startswith("state_")}
     # let it find its equilibrium in water (buoyancy) with the incompressible fluid first
-    wet = Params(particle_count=particles, gate=False, bulk_modulus=1e30)
+    wet = Params(particle_count=particles, pore_pressure="conservative", bulk_modulus=1e30)
     sim = wd.Simulation(build(wet, d["x"], d["radius"], device).finalize(device), dt=1e-6)
     sim.load_particle_state(state)
     sim.step(15_000)
@@ -228,17 +243,18 @@ def rest_drift(device: str, work: Path, dts=(2.5e-7, 1e-6), particles: int = 15)
                 f"rest_drift: after {steps} steps in water a bead is still faster than REST_SPEED = {REST_SPEED} m/s"
             )
     settled = sim.particle_state()
-    p = Params(particle_count=particles, gate=True)
     rows = []
-    for dt in dts:
-        sim = wd.Simulation(build(p, d["x"], d["radius"], device).finalize(device), dt=dt)
-        sim.load_particle_state(settled)
-        sigma = float(effective_stress(sim, p).max())
-        peak = 0.0
-        for _ in range(10):
-            sim.step(1000)
-            peak = max(peak, float(np.abs(sim.fluid.pressure()).max()))
-        rows.append((dt, sigma, peak))
+    for model in models:
+        p = Params(particle_count=particles, pore_pressure=model)
+        for dt in dts:
+            sim = wd.Simulation(build(p, d["x"], d["radius"], device).finalize(device), dt=dt)
+            sim.load_particle_state(settled)
+            sigma = float(effective_stress(sim, p).max())
+            peak = 0.0
+            for _ in range(10):
+                sim.step(1000)
+                peak = max(peak, float(np.abs(sim.excess_pressure()).max()))
+            rows.append((model, dt, sigma, peak))
     return rows
 
 
@@ -252,69 +268,58 @@ def table_acceleration(p: Params) -> wd.Sinusoid:
     return wd.Sinusoid(amplitude=p.amplitude, frequency=p.frequency, direction=(1.0, 0.0, 0.0), phase=p.phase)
 
 
-def count_outside(p: Params, t: float, x_free: np.ndarray, lo, hi) -> int:
-    """Free particles outside the container at time t: with kinematic shaking, outside the box where the
-    table has carried it by then (``Sinusoid.displacement``), else outside its fixed box."""
+def outside_beads(p: Params, t: float, x_free: np.ndarray, lo, hi) -> np.ndarray:
+    """Which free particles are outside the container at time t: with kinematic shaking, outside the box
+    where the table has carried it by then (``Sinusoid.displacement``), else outside its fixed box."""
     if p.shaking == "kinematic":
         x_free = x_free - table_acceleration(p).displacement(t)
-    return int(outside_container(x_free, lo, hi).sum())
+    return outside_container(x_free, lo, hi)
 
 
-def side_contrast(centers, cell_size, time, acceleration, p_ex, lo, hi, times=()) -> dict:
-    """Is p_ex higher on one side of the container in step with the shaking? (SEED.md sec. 6: the
-    paper's p_ex rises on the leading side at the largest displacements.)
+def container_flow_faces(grid, lo, hi) -> np.ndarray:
+    """(nx + 1, ny, nz) mask of the x-faces through which water crosses the container horizontally: the
+    faces strictly between its inner walls x = lo[0] and hi[0] whose centres lie within its y and z range."""
+    hx, hy, hz = grid.spacing
+    nx, ny, nz = grid.shape
+    fx = grid.origin[0] + np.arange(nx + 1) * hx
+    fy = grid.origin[1] + (np.arange(ny) + 0.5) * hy
+    fz = grid.origin[2] + (np.arange(nz) + 0.5) * hz
+    inside = [(fx > lo[0]) & (fx < hi[0]), (fy >= lo[1]) & (fy <= hi[1]), (fz >= lo[2]) & (fz <= hi[2])]
+    if not all(m.any() for m in inside):  # a container narrower than a cell: the faces nearest its centre
+        centre = 0.5 * (np.asarray(lo) + np.asarray(hi))
+        axes = (fx, fy, fz)
+        inside = [
+            m if m.any() else np.abs(ax - c) == np.abs(ax - c).min()
+            for m, ax, c in zip(inside, axes, centre, strict=True)
+        ]
+    return inside[0][:, None, None] & inside[1][None, :, None] & inside[2][None, None, :]
 
-    The -x side is the cells that hold the container's inner face x = lo[0], the +x side those that
-    hold x = hi[0] (the container where it stands at rest: kinematic shaking with phase = pi/2
-    carries it at most 2 A / omega^2 = 4 mm, within those cells for the paper's geometry), in both
-    cases those whose centre lies within the container's y and z range;
-    dp(t) = mean p_ex on the -x side - mean on the +x side [Pa].  Returned: the Pearson correlation
-    of dp with the table's acceleration a(t) (> 0: higher on the -x side while the table accelerates
-    toward +x, i.e. on the side whose wall pushes the soil; for a sinusoid the displacement about its
-    mean is -a / omega^2, so this is also the largest displacements' phase) and with its velocity
-    about its mean (from a by the trapezoid rule; > 0: higher on the -x side while the table moves
-    toward +x, so on the trailing side); the rms of dp and of p_ex on both sides; dp at ``times``.
-    The first 2 ms (p_ex still zero) are left out; a correlation with a constant series is None, and
-    a geometry whose two faces share a cell gives the cells and ``undefined`` (why) instead of the
-    figures.  ``centers`` (n, 3) [m], ``cell_size`` the cells' width along x [m], ``time`` (m,) [s],
-    ``acceleration`` (m,) [m/s^2] along x, ``p_ex`` (m, n) [Pa]."""
-    c = np.asarray(centers, dtype=float)
-    t = np.asarray(time, dtype=float)
-    a = np.asarray(acceleration, dtype=float)
-    p = np.asarray(p_ex, dtype=float)
-    lo, hi = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
-    tol, half = 1e-9, 0.5 * float(cell_size)
-    inside = np.all((c[:, 1:] >= lo[1:] - tol) & (c[:, 1:] <= hi[1:] + tol), axis=1)
-    minus = inside & (np.abs(c[:, 0] - lo[0]) <= half + tol)
-    plus = inside & (np.abs(c[:, 0] - hi[0]) <= half + tol)
-    cells = {
-        "cells_minus_x": [int(k) for k in np.flatnonzero(minus)],
-        "cells_plus_x": [int(k) for k in np.flatnonzero(plus)],
-    }
-    if not minus.any() or not plus.any() or (minus & plus).any():
-        # a geometry whose container's two faces share a cell has no sides to compare: say so (at the
-        # end of a run, not an error that would cost its summary)
-        return {**cells, "undefined": "the container's -x and +x faces do not lie in distinct cells"}
-    keep = t > 0.002
-    if not keep.any():
-        return {**cells, "undefined": "no sample after the first 2 ms (p_ex still zero) that are left out"}
-    dp = p[:, minus].mean(axis=1) - p[:, plus].mean(axis=1)
-    v = np.concatenate([[0.0], np.cumsum(0.5 * (a[1:] + a[:-1]) * np.diff(t))])
-    v = v - v[keep].mean()
 
-    def corr(x, y):
-        x, y = x - x.mean(), y - y.mean()
-        d = np.sqrt(np.sum(x * x) * np.sum(y * y))
-        return float(np.sum(x * y) / d) if d > 0 else None  # (JSON has no NaN)
-
-    return {
-        **cells,
-        "corr_with_acceleration": corr(dp[keep], a[keep]),
-        "corr_with_velocity": corr(dp[keep], v[keep]),
-        "rms_difference_Pa": float(np.sqrt(np.mean(dp[keep] ** 2))),
-        "rms_p_ex_sides_Pa": float(np.sqrt(np.mean(p[keep][:, minus | plus] ** 2))),
-        "difference_at_Pa": {f"{s:.3f}": float(np.interp(s, t, dp)) for s in times},
-    }
+def paper_claims(p: Params, out: Path) -> dict:
+    """The figures behind the paper's four observations (warpdem/paper_metrics.py), from a run's
+    ``history.csv``, ``cells.npz`` and ``snapshots.npz`` in ``out`` (so they can be taken again from the
+    files): P1 the container's -x minus +x p_ex against the table's motion, P2 the horizontal flow through
+    the container against that contrast, P3 the excursions of the largest |p_ex| (above a quarter of the
+    run's peak) and how much of the mean p_ex is left at the end, P4 which beads left the container."""
+    h = np.genfromtxt(out / "history.csv", delimiter=",", names=True)
+    cells, snap = np.load(out / "cells.npz"), np.load(out / "snapshots.npz")
+    time = np.atleast_1d(h["time"])
+    minus, plus = pm.side_cells(cells["centers"], float(snap["spacing"][0]), snap["container_lo"], snap["container_hi"])
+    p1 = pm.contrast_vs_table(
+        time, cells["p_ex"], minus, plus, p.amplitude, p.frequency, p.phase, times=p.figure_times, return_series=True
+    )
+    dp = p1.pop("dp", None)
+    flow = cells["flow"].reshape(-1)
+    p2 = pm.flow_vs_contrast(time, dp, flow) if dp is not None else {"undefined": p1.get("undefined")}
+    largest = np.atleast_1d(h["max_abs_p_ex"])
+    peak = float(largest.max())
+    p3 = pm.excursions(time, largest, threshold=0.25 * peak) if peak > 0 else {"count": 0}
+    mean = np.atleast_1d(h["mean_p_ex"])
+    k = int(np.argmax(np.abs(mean)))
+    p3["mean_final_over_peak"] = float(mean[-1] / mean[k]) if mean[k] != 0 else None
+    free = np.flatnonzero(snap["fixed"] == 0)
+    p4 = pm.ejections(time, cells["outside"].astype(bool), ids=free)
+    return {"P1_contrast": p1, "P2_flow": p2, "P3_excursions": p3, "P4_ejections": p4}
 
 
 def shaking_simulation(p: Params, data: dict, device: str):
@@ -343,16 +348,12 @@ def shaking_simulation(p: Params, data: dict, device: str):
 
 def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | None = None) -> dict:
     p.validate()
-    if p.shaking == "kinematic" and p.gate:
-        # measured 2026-12-16, CPU, 1 s, phase = pi/2, the packing this code deposits (benchmarks/RESULTS.md):
-        # closed +5.98 MPa at 1 s against +192 kPa in the frame mode; open top +16.9 kPa peak
+    if p.shaking == "kinematic" and p.pore_pressure == "gated_storage":
         log.warning(
-            "shaking = 'kinematic' with gate = true: the gate sorts the beads' motion relative to the container; "
-            "here the container has to push them through the tank's still water (their full inertia, added mass "
-            "and drag, where the frame mode's water moves with them), so they shift against it several times as "
-            "much and the gate keeps the compaction: in the closed box p_ex ratchets (the 1-s case: +6.0 MPa at "
-            "1 s, against +192 kPa in the frame mode; the open top drains it). Use shaking = 'frame' for the "
-            "paper's model"
+            "shaking = 'kinematic' with pore_pressure = 'gated_storage': pushed through the tank's still water, "
+            "the beads shift against the container several times as much as in the table frame, and the gated "
+            "mass balance keeps each compaction: in the closed box p_ex ratchets (+6.0 MPa at 1 s, "
+            "benchmarks/RESULTS.md). Use shaking = 'frame', or the 'paper' or 'conservative' model"
         )
     data, packing = settled_packing(p, out, device, quiet)
     sim, table = shaking_simulation(p, data, device)
@@ -369,7 +370,8 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
     columns += [f"p_ex_{k}" for k in range(ncell)]
     history = History(columns)
     # per-frame cell fields and the figures' snapshots, kept in the checkpoint (a resumed run continues them)
-    record = FrameRecord(["p_ex", "r_u", "porosity", "velocity", "contact_force"])
+    record = FrameRecord(["p_ex", "r_u", "porosity", "velocity", "contact_force", "outside", "flow"])
+    flow_faces = container_flow_faces(grid, lo, hi)
     figure_frames = {round(t / p.shake_frame_interval): t for t in p.figure_times}
     usd = UsdWriter(
         out / "shaking.usdc", frame_rate=1.0 / p.shake_frame_interval, save_every=20, append=resume is not None
@@ -380,27 +382,37 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
     def on_frame(s, k):
         st = s.state()
         v = st.v[free]
-        p_ex = fluid.pressure().reshape(-1)
+        p_ex = s.excess_pressure().reshape(-1)
         vel = fluid.cell_velocity().reshape(-1, 3)
         eps = fluid.porosity().reshape(-1)
         force = s.coupling.cell_force.sum.numpy().reshape(-1).copy()
-        out_count = count_outside(p, s.time, st.x[free], lo, hi)
+        outside = outside_beads(p, s.time, st.x[free], lo, hi)
+        u = fluid.face_velocities()[0] * fluid.face_porosity[0].numpy()
+        flow = float(u[flow_faces].mean())  # superficial velocity across the container [m/s]
         history.add(
             time=s.time,
             table_acceleration=float(table(s.time)[0]),
             mean_p_ex=p_ex.mean(),
             max_abs_p_ex=np.abs(p_ex).max(),
-            outside=out_count,
+            outside=int(outside.sum()),
             kinetic_energy=0.5 * np.sum(mass * np.sum(v * v, axis=1)),
             **{f"p_ex_{c}": p_ex[c] for c in range(ncell)},
         )
-        record.add(p_ex=p_ex, r_u=p_ex * r_u_scale, porosity=eps, velocity=vel, contact_force=force)
+        record.add(
+            p_ex=p_ex,
+            r_u=p_ex * r_u_scale,
+            porosity=eps,
+            velocity=vel,
+            contact_force=force,
+            outside=outside.astype(np.int8),
+            flow=np.array([flow]),
+        )
         usd.add_particle_frame(k, st.x, model.host.radius, st.v, st.x - x0, model.host.fixed)
         usd.add_fluid_frame(
             k,
             centers,
             vel,
-            fluid.total_pressure((0, 0, -p.gravity)).reshape(-1),
+            fluid.total_pressure((0, 0, -p.gravity)).reshape(-1) + s.pore_pressure.cell_p_ex.numpy().reshape(-1),
             p_ex,
             eps,
             cell_size=min(grid.spacing),
@@ -458,7 +470,7 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
         "steps": stats.steps,
         "steps_per_second": stats.steps_per_second,
         "shaking_wall_time_s": stats.wall_time,
-        "gate": p.gate,
+        "pore_pressure": p.pore_pressure,
         "open_top": p.open_top,
         "shaking": p.shaking,
         "phase": p.phase,
@@ -466,10 +478,19 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
         "step_kernel": sim.step_kernel,  # what step_kernel = "auto" chose
         "packing": packing,
         "hsmac": fluid.stats(),
-        "side_contrast": side_contrast(
-            centers, grid.spacing[0], h["time"], h["table_acceleration"], pcells, lo, hi, times=p.figure_times
-        ),
+        "packing_porosity": deposit.packing_porosity(deposit_params(p), data["x"], data["radius"]),
+        "paper": paper_claims(p, out),
     }
+
+
+def pattern_field(field: np.ndarray) -> tuple[np.ndarray, str]:
+    """(field, colour-bar label) for Fig. 1: the field itself, or, when its mean exceeds 10 times its
+    cell-to-cell range, the field less that mean, with the mean in the label."""
+    span = float(field.max() - field.min())
+    offset = float(field.mean())
+    if abs(offset) > 10.0 * span and offset != 0.0:
+        return field - offset, f"p_ex - ({offset:.6g}) [Pa]"
+    return field, "excess pore pressure p_ex [Pa]"
 
 
 def _slice(values: np.ndarray, shape) -> np.ndarray:
@@ -507,19 +528,21 @@ def plot(out: Path) -> list[Path]:
         x, disp = snap[f"x_{tag}"], snap[f"disp_{tag}"]
         near = np.abs(x[:, 1] - mid) < 2 * snap["radius"].max() if int(shape[1]) > 1 else np.ones(len(x), bool)
         fig, ax = plt.subplots(figsize=(5.2, 4.4), constrained_layout=True)
-        # colours span this snapshot's own range (a closed box's uniform drift would hide the pattern);
-        # each cell is labelled with its value
-        field = _slice(snap[f"p_ex_{tag}"], shape)
-        mesh = ax.pcolormesh(
-            xs, zs, field.T, cmap="coolwarm", vmin=field.min(), vmax=max(field.max(), field.min() + 1e-9)
-        )
-        fig.colorbar(mesh, ax=ax, label="excess pore pressure p_ex [Pa]")
+        # colours span this snapshot's own range, centred on zero when the field has both signs; a common
+        # offset large against the cell-to-cell pattern (a closed box's uniform level) is taken out and
+        # named, so a pattern of a few Pa shows on top of it; each cell is labelled with its value
+        field, label = pattern_field(_slice(snap[f"p_ex_{tag}"], shape))
+        bound = np.abs(field).max()
+        lo, hi = (-bound, bound) if field.min() < 0 < field.max() else (field.min(), field.max())
+        mesh = ax.pcolormesh(xs, zs, field.T, cmap="coolwarm", vmin=lo, vmax=max(hi, lo + 1e-9))
+        fig.colorbar(mesh, ax=ax, label=label)
+        digits = 0 if bound >= 100 else (1 if bound >= 1 else 3)
         for i in range(nx):
             for k in range(nz):
                 ax.text(
                     (xs[i] + xs[i + 1]) / 2,
                     (zs[k] + zs[k + 1]) / 2 + 3.5,
-                    f"{field[i, k]:.0f}",
+                    f"{field[i, k] + 0.0 if abs(field[i, k]) >= 0.5 * 10.0**-digits else 0.0:.{digits}f}",
                     ha="center",
                     va="center",
                     fontsize=6,

@@ -17,6 +17,7 @@ import warpdem as wd
 from warpdem import precision
 from warpdem.coupling import CouplingConfig
 from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid
+from warpdem.pore_pressure import PorePressureConfig
 
 RHO_F = 1000.0
 SIDES_FREE_SLIP = {f: FluidBoundary.free_slip() for f in ("x-", "x+", "y-", "y+")}
@@ -157,9 +158,9 @@ def test_packing_at_rest_keeps_zero_excess_pressure(device, tmp_path, request):
         # (atomic order); open, see the issue notes. The float64 build passes on the H200, and the
         # pore-pressure scenes take it on CUDA (their CUDA_PRECISION).
         request.applymarker(pytest.mark.xfail(strict=False, reason="p_ex drifts at rest on CUDA (6.7-487 Pa)"))
-    for dt, sigma, peak in seed_shaking.rest_drift(device, tmp_path):
+    for model, dt, sigma, peak in seed_shaking.rest_drift(device, tmp_path):
         assert 5.0 < sigma < 20.0
-        assert peak < 0.05 * sigma, (dt, peak)
+        assert peak < 0.05 * sigma, (model, dt, peak)
 
 
 @pytest.mark.parametrize("particles", [12, 16])
@@ -172,9 +173,11 @@ def test_other_packings_at_rest_keep_zero_excess_pressure(particles, tmp_path):
     slow: 4.5 / 2.0 Pa in float32); at rest, 0 / 0 Pa in both builds (2026-12-17)."""
     from warpdem.scenes import seed_shaking
 
-    for dt, sigma, peak in seed_shaking.rest_drift("cpu", tmp_path, particles=particles):
+    for model, dt, sigma, peak in seed_shaking.rest_drift(
+        "cpu", tmp_path, particles=particles, models=("gated_storage",)
+    ):
         assert 5.0 < sigma < 20.0
-        assert peak < 0.05 * sigma, (dt, peak)
+        assert peak < 0.05 * sigma, (model, dt, peak)
 
 
 def moving_wall_box(device, volume_source):
@@ -276,3 +279,146 @@ def test_a_packing_carried_by_the_table_displaces_water_whatever_the_gate(device
     np.testing.assert_allclose(s_gated, s_full, rtol=0.0, atol=1e-3 * scale)
     # the source is -d(eps)/dt = (dV_s/dt) / V_cell over the last fluid interval (10 steps of 1e-5 s)
     np.testing.assert_allclose(s_full, dv / (4e-3 * 3e-3 * 4e-3) / 1e-4, rtol=0.0, atol=1e-6 * scale)
+
+
+# ---------------------------------------------------------------------- the three models
+# (warpdem/pore_pressure.py; docs/model.md, "Excess pore pressure")
+K_W = 2.04e9
+BOX_H, BOX_Y = 4e-3, 3e-3  # cells of 4 x 3 x 4 mm: the spheres of these tests lie in one cell along y and z
+BOX_CELL = BOX_H * BOX_Y * BOX_H
+
+
+def cap_volume(depth: float, r: float) -> float:
+    """Volume of a spherical cap of height ``depth`` of a sphere of radius r, pi h^2 (3r - h) / 3 [m^3]."""
+    depth = min(max(depth, 0.0), 2.0 * r)
+    return math.pi * depth**2 * (3.0 * r - depth) / 3.0
+
+
+def piston_box(device, dt, model="paper", speed=1e-2):
+    """Two cells along x (face at x = 4 mm), sealed, in water.  A fixed sphere P (r = 1 mm, prescribed
+    velocity +speed along x) straddles the face and presses a free bead B against a flat wall at
+    x = 6.9 mm; B lies wholly in cell 1, so cell 1's solid changes only by P's cap crossing the face,
+    and every contact point (P-B at 4.9 mm, B-wall at 6.9 mm) lies in cell 1: its contact-force sum
+    rises every step while P advances; cell 0 holds no contact."""
+    grid = FluidGrid(shape=(2, 1, 1), spacing=(BOX_H, BOX_Y, BOX_H), origin=(0.0, 0.0, 0.0))
+    cfg = FluidConfig(
+        density=RHO_F, viscosity=1e-6, velocity_scale=0.1, boundaries=dict(SIDES_FREE_SLIP), tolerance_rel=1e-6
+    )
+    glass = wd.Material(1e9, 0.3, 2500.0, friction=0.3, damping_ratio=1.0)
+    b = wd.SceneBuilder()
+    b.add_particles([[3.9e-3, 1.5e-3, 2e-3]], 1e-3, glass, velocities=[[speed, 0.0, 0.0]], fixed=True)
+    b.add_particles([[5.9e-3, 1.5e-3, 2e-3]], 1e-3, glass)
+    b.add_plane(point=(6.9e-3, 0.0, 0.0), normal=(-1.0, 0.0, 0.0), material=glass)
+    b.set_fluid(grid, cfg, CouplingConfig(), PorePressureConfig(model=model, bulk_modulus=K_W))
+    return wd.Simulation(b.finalize(device=device), dt=dt, gravity=(0.0, 0.0, 0.0))
+
+
+def piston_cap_rate(sim) -> float:
+    """-K_w d(eps) of cell 1 over the last step from P's position: K_w (cap in cell 1 now - a step ago) / V."""
+    x = float(sim.state().x[0, 0])
+    r = float(sim.model.particle_radius.numpy()[0])
+    speed = float(sim.state().v[0, 0])
+    depth = x + r - BOX_H
+    return K_W * (cap_volume(depth, r) - cap_volume(depth - speed * sim.dt, r)) / BOX_CELL
+
+
+def test_paper_a_bead_pressed_into_a_wall_generates_k_w_times_its_compaction(device):
+    """paper: in the cell whose contact-force sum rises, p_ex = -K_w d(eps) over the last fluid step, d(eps)
+    the cap of P that crossed the face (exact: the sphere is cut by one face only; kernels/porosity.py),
+    within 1 % (float32 positions of a sphere moving 1e-8 m a step); in cell 0, which P's solid leaves
+    (d(eps) > 0) but which holds no contact, p_ex = 0 exactly.  The field lives one fluid interval
+    (the rule of docs/model.md): once P stops, the next step's p_ex is 0 in both cells."""
+    sim = piston_box(device, 1e-6)
+    sim.step(300)
+    assert sim.coupling.cell_gate.numpy()[1, 0, 0] == 1  # the premise: cell 1's skeleton is being loaded
+    p = sim.excess_pressure()
+    expected = piston_cap_rate(sim)
+    assert expected > 500.0
+    assert p[1, 0, 0] == pytest.approx(expected, rel=0.01)
+    assert p[0, 0, 0] == 0.0
+    v = sim.state_data.particle_v.numpy()
+    v[0] = 0.0
+    sim.state_data.particle_v.assign(v)
+    sim.step(1)
+    np.testing.assert_array_equal(sim.excess_pressure(), 0.0)
+
+
+def test_paper_excess_pressure_halves_with_the_time_step(device):
+    """paper: p_ex = -K_w G d(eps) over one fluid interval, so at the same piston position and speed it
+    scales with dt: dt / 2 gives half of it, within 1 % (the cap rate changes by 1e-5 over a step)."""
+    coarse = piston_box(device, 1e-6)
+    coarse.step(300)
+    fine = piston_box(device, 5e-7)
+    fine.step(600)
+    ratio = fine.excess_pressure()[1, 0, 0] / coarse.excess_pressure()[1, 0, 0]
+    assert ratio == pytest.approx(0.5, rel=0.01)
+
+
+def test_paper_a_bead_crossing_a_face_without_contacts_generates_none(device):
+    """paper: a lone bead coasting across the face between two cells (no gravity, drag or contact) changes both
+    cells' porosity, but no contact-force sum rises, so p_ex stays 0 exactly; the fluid still carries the
+    water it displaces (its own pressure is not 0)."""
+    grid = FluidGrid(shape=(2, 1, 1), spacing=(BOX_H, BOX_Y, BOX_H), origin=(0.0, 0.0, 0.0))
+    cfg = FluidConfig(density=RHO_F, viscosity=1e-6, velocity_scale=0.1, boundaries=dict(SIDES_FREE_SLIP))
+    b = wd.SceneBuilder()
+    b.add_particles([[3.2e-3, 1.5e-3, 2e-3]], 0.8e-3, wd.Material(1e9, 0.3, 2500.0), velocities=[[0.2, 0.0, 0.0]])
+    coast = CouplingConfig(drag="none", added_mass_coefficient=0.0)
+    b.set_fluid(grid, cfg, coast, PorePressureConfig(model="paper", bulk_modulus=K_W))
+    sim = wd.Simulation(b.finalize(device=device), dt=1e-6, gravity=(0.0, 0.0, 0.0))
+    peak, moved = 0.0, 0.0
+    for _ in range(8):
+        sim.step(1000)
+        peak = max(peak, float(np.abs(sim.excess_pressure()).max()))
+        moved = max(moved, float(np.abs(sim.coupling.cell_delta_porosity.numpy()).max()))
+    assert sim.state().x[0, 0] > 4.5e-3  # its centre crossed the face at 4 mm
+    assert moved > 1e-6  # and changed the porosity of both cells (K_w times it: ~16 kPa a step)
+    assert peak == 0.0
+    assert np.abs(sim.fluid.pressure()).max() > 0.0
+
+
+def shuffle_box(device, model):
+    """A sealed box of 2 x 1 x 1 cells holding six beads that fly about, collide with each other and with
+    flat walls on the box's faces, and cross the middle face (no gravity, no drag)."""
+    grid = FluidGrid(shape=(2, 1, 1), spacing=(BOX_H, BOX_Y, BOX_H), origin=(0.0, 0.0, 0.0))
+    cfg = FluidConfig(
+        density=RHO_F, viscosity=1e-6, velocity_scale=0.1, boundaries=dict(SIDES_FREE_SLIP), tolerance_rel=1e-7
+    )
+    rng = np.random.default_rng(5)
+    x = np.array([[1, 1.5, 1], [3, 1.5, 3], [5, 1.5, 1], [7, 1.5, 3], [1, 1.5, 3], [5, 1.5, 3]]) * 1e-3
+    v = rng.uniform(-1.0, 1.0, (6, 3)) * [1.0, 0.0, 1.0]
+    glass = wd.Material(1e8, 0.3, 2500.0, friction=0.3, damping_ratio=0.1)
+    b = wd.SceneBuilder()
+    b.add_particles(x, 0.7e-3, glass, velocities=v)
+    walls = (((0, 0, 0), (1, 0, 0)), ((8e-3, 0, 0), (-1, 0, 0)), ((0, 0, 0), (0, 0, 1)), ((0, 0, 4e-3), (0, 0, -1)))
+    for point, normal in walls:
+        b.add_plane(point, normal, glass)
+    for point, normal in (((0, 0, 0), (0, 1, 0)), ((0, BOX_Y, 0), (0, -1, 0))):
+        b.add_plane(point, normal, wd.Material(1e8, 0.3, 2500.0, friction=0.0))
+    coupling = CouplingConfig(drag="none", pressure_force=False, added_mass_coefficient=0.0)
+    b.set_fluid(grid, cfg, coupling, PorePressureConfig(model=model, bulk_modulus=K_W))
+    return wd.Simulation(b.finalize(device=device), dt=1e-6, gravity=(0.0, 0.0, 0.0))
+
+
+def test_a_sealed_shuffle_keeps_the_conservative_mean_and_ratchets_the_gated_one(device):
+    """The conservation law of storage 1/K_w in a sealed box: sum_c (1/K_w) dp_c V = -sum_c s_c dt V,
+    whatever the flow (the fluxes cancel).  Beads that shuffle about conserve their solid volume, so
+    sum_c d(eps_c) = 0 every step: conservative, whose source is the whole -d(eps)/dt, keeps the mean
+    p_ex at 0 (within 1 % of the gated run's ratchet, bound of the HSMAC tolerance); gated_storage, whose
+    source is -G d(eps)/dt, must gain mean p_ex = -(K_w / N_cells) sum over its steps of sum_c G d(eps)
+    (within 2 %): the ratchet that keeps the compaction of the cells whose contact forces happen to rise."""
+    means = {}
+    for model in ("conservative", "gated_storage"):
+        sim = shuffle_box(device, model)
+        expected, moved = 0.0, 0.0
+        for _ in range(3000):
+            sim.step(1)
+            c = sim.coupling
+            d_eps = c.cell_delta_porosity.numpy()
+            expected -= K_W / 2.0 * float(np.sum(c.cell_gate.numpy() * d_eps))
+            moved = max(moved, float(np.abs(d_eps).max()))
+        assert moved > 0.0
+        means[model] = (float(sim.excess_pressure().mean()), expected)
+    ratchet, law = means["gated_storage"]
+    assert abs(law) > 100.0  # the scenario does gate some compaction
+    assert ratchet == pytest.approx(law, rel=0.02)
+    assert abs(means["conservative"][0]) < 0.01 * abs(law)

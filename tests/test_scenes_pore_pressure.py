@@ -24,7 +24,9 @@ def test_seed_shaking_smoke(tmp_path, monkeypatch, module):
     assert summary["steps"] == 4000 and summary["particles"] == 12
     assert summary["step_kernel"] == "graph"  # auto on the CPU
     assert summary["hsmac"]["not_converged"] == 0 and summary["hsmac"]["nonfinite"] == 0
-    assert summary["side_contrast"]["cells_minus_x"] and summary["side_contrast"]["cells_plus_x"]
+    claims = summary["paper"]
+    assert claims["P1_contrast"]["cells_minus_x"] and claims["P1_contrast"]["cells_plus_x"]
+    assert claims["P4_ejections"]["count_ever"] == summary["max_outside"] == 0
     for name in (
         "history.csv",
         "cells.npz",
@@ -72,47 +74,6 @@ def test_a_resumed_shaking_run_keeps_the_frames_before_its_checkpoint(tmp_path, 
             assert np.array_equal(a[key], b[key], equal_nan=a[key].dtype.kind == "f"), (file, key)
     assert np.load(runs["part"] / "cells.npz")["p_ex"].shape[0] == 5  # frames 0..4
     assert (runs["full"] / "history.csv").read_text() == (runs["part"] / "history.csv").read_text()
-
-
-def test_the_side_contrast_finds_a_pressure_difference_in_step_with_the_table():
-    """seed_shaking.side_contrast on made-up histories of the slab's 5 x 1 x 5 cells of 10 mm (cell
-    (i, 0, k) is row 5 i + k) and the 20-mm container at x = 15..35 mm, z = 2..22 mm: its -x face lies
-    in the cells of column i = 1, its +x face in i = 3, rows k = 0, 1 (centres inside z).  Over the
-    paper's 1 s of a = A sin(2 pi 5 t), a difference dp = p_-x - p_+x of c sin(omega t) correlates
-    with a by exactly 1 and with the table's velocity about its mean, -(A / omega) cos(omega t), by 0
-    over whole periods; dp = -c cos(omega t) the other way round.  Tolerance 1e-3 on the correlations
-    (the trapezoid rule's velocity on 1-ms samples and the 2-ms start left out, which breaks whole
-    periods, give ~1e-4)."""
-    h = 0.01
-    centers = np.array([[(i + 0.5) * h, 0.00115, (k + 0.5) * h] for i in range(5) for k in range(5)])
-    lo, hi = (0.015, 0.0, 0.002), (0.035, 0.0023, 0.022)
-    t = np.arange(1001) * 1e-3
-    omega = 2 * np.pi * 5.0
-    a = 2.0 * np.sin(omega * t)
-    rng = np.random.default_rng(7)
-    for signal, key, other in (
-        (np.sin(omega * t), "corr_with_acceleration", "corr_with_velocity"),
-        (-np.cos(omega * t), "corr_with_velocity", "corr_with_acceleration"),
-    ):
-        p = rng.normal(0.0, 1e-3, (t.size, 25)) + 100.0  # a common level cancels
-        p[:, [5, 6]] += 30.0 * signal[:, None]
-        r = seed_shaking.side_contrast(centers, h, t, a, p, lo, hi, times=(0.05,))
-        assert r["cells_minus_x"] == [5, 6] and r["cells_plus_x"] == [15, 16]
-        assert abs(r[key] - 1.0) < 1e-3 and abs(r[other]) < 1e-3, r
-        # rms of c sin: c / sqrt(2) over whole periods; the 998 samples kept are 2 ms short of 5 periods
-        assert r["rms_difference_Pa"] == pytest.approx(30.0 / np.sqrt(2.0), rel=3e-3)
-        assert r["difference_at_Pa"]["0.050"] == pytest.approx(30.0 * signal[50], abs=1e-2)
-    # a difference that does not follow the table correlates with neither (1000 samples: |r| ~ 0.03)
-    p = rng.normal(0.0, 1.0, (t.size, 25))
-    r = seed_shaking.side_contrast(centers, h, t, a, p, lo, hi)
-    assert abs(r["corr_with_acceleration"]) < 0.15 and abs(r["corr_with_velocity"]) < 0.15
-    # a container narrower than a cell has no two sides to compare, and says so instead of failing the run
-    r = seed_shaking.side_contrast(centers, h, t, a, p, (0.012, 0.0, 0.002), (0.018, 0.0023, 0.022))
-    assert r["cells_minus_x"] == r["cells_plus_x"] == [5, 6] and "undefined" in r
-    assert "corr_with_acceleration" not in r
-    # a run no longer than the 2 ms left out has no samples to correlate (and no NaN in its summary)
-    r = seed_shaking.side_contrast(centers, h, t[:3], a[:3], p[:3], lo, hi)
-    assert "undefined" in r and "corr_with_acceleration" not in r
 
 
 def small_column(**overrides) -> liquefaction_column.Params:
@@ -170,7 +131,7 @@ def test_kinematic_shaking_keeps_the_container_in_the_tank(tmp_path, monkeypatch
     table frame the phase enters the body acceleration -a(0)."""
     monkeypatch.setenv("WARPDEM_CACHE", str(tmp_path / "cache"))
     with pytest.raises(wd.ConfigError, match=r"phase = 0 rad.*side wall \(13\.0 mm away\) at t = 0\.230 s"):
-        seed_shaking.Params(shaking="kinematic").validate()
+        seed_shaking.Params(shaking="kinematic", phase=0.0).validate()
     seed_shaking.Params(shaking="kinematic", duration=0.2).validate()  # 12.7 mm of drift: still inside
     # the displacement formula against a double integral of a(t) (trapezoids, 2e5 intervals)
     t = np.linspace(0.0, 1.0, 200_001)
@@ -215,4 +176,4 @@ def test_kinematic_shaking_counts_particles_against_the_moving_container(tmp_pat
     lo, hi = deposit.container_geometry(seed_shaking.deposit_params(p))
     assert wd.Sinusoid(2.0, 5.0, phase=np.pi / 2).displacement(sim.time)[0] == pytest.approx(4.05e-3, rel=1e-3)
     assert seed_shaking.outside_container(x, lo, hi).sum() >= 1
-    assert seed_shaking.count_outside(p, sim.time, x, lo, hi) == 0
+    assert not seed_shaking.outside_beads(p, sim.time, x, lo, hi).any()

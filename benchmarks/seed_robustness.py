@@ -50,7 +50,7 @@ def run(args) -> None:
         base = module.Params(seed=seed, duration=args.duration)
         scratch = args.out / f"deposit_seed{seed}"
         scratch.mkdir(parents=True, exist_ok=True)
-        _, packing = module.settled_packing(base, scratch, args.device, quiet=True)
+        _, packing = seed_shaking.settled_packing(base, scratch, args.device, quiet=True)
         for model in args.models:
             for dt in args.dts:
                 folder = args.out / f"{model}_seed{seed}_dt{dt:g}"

@@ -7,22 +7,25 @@ Kikumoto, Takahara & Yamagami (SEED.md sec. 5 and 6): 49 particles, d = 2.0 +- 0
 walls (SEED.md, Our reading 1); ``seed_shaking_3d`` is the full 3-D version.
 
 Steps: (1) the loose packing is made by raining the particles into the container in water and
-letting them settle (scenes/deposit.py with ``water = true``), cached by its parameters and
-reused, so every shaking run starts from the same packing; (2) shaking in the table's frame
-(default: body force -a(t) on particles and fluid) or by moving the container's particles
-kinematically (``shaking = "kinematic"``: the container moves inside the fixed tank; a table that
-starts from rest with a(t) = A sin(2 pi f t) drifts at A / (2 pi f) on average, into the tank's
-wall at 0.23 s, so that mode needs ``phase`` = pi/2: ``Sinusoid.displacement``), with the
-excess pore pressure model on (``gate`` true: generation only where the contact-force sum rises)
-or off (the pure porosity rule), in the paper's closed domain or with an open top (``open_top``:
-p_ex = 0 on the top face).
+letting them settle (scenes/deposit.py with ``water = true``) with the inter-particle friction
+``preparation_friction`` (0.5: looser, and more alike from seed to seed, than at the shaking's 0.25),
+cached by its parameters and reused, so every shaking run starts from the same packing; (2) shaking in
+the table's frame (default: body force -a(t) on particles and fluid) or by moving the container's
+particles kinematically (``shaking = "kinematic"``: the container moves inside the fixed tank; a table
+that starts from rest with a(t) = A sin(2 pi f t + phase) drifts at (A / 2 pi f) cos(phase) on average,
+into the tank's wall within the run unless ``phase`` = pi/2: ``Sinusoid.displacement``), under one of
+the excess pore pressure models (``pore_pressure``: "paper", the default, "conservative" or
+"gated_storage"; docs/model.md), in the paper's closed domain or with an open top (``open_top``:
+p_ex = 0 on the top face).  ``phase`` = pi (the default) is the table displacement X sin 2 pi f t
+(docs/model.md, "The sign of the shaking").
 
 Outputs in OUT: ``shaking.usdc`` (particles, and fluid cells with velocity, pressure, p_ex,
 porosity); ``history.csv`` (p_ex of every cell, mean p_ex, particles outside the container,
 kinetic energy); ``cells.npz`` (per frame and cell: p_ex, r_u, porosity, fluid velocity,
 contact-force sum); ``snapshots.npz`` and ``fig1_t*.png`` / ``fig2_t*.png`` (the paper's Fig. 1:
 p_ex per cell with particle displacements; Fig. 2: fluid velocity) at the figure times;
-``history.png``; ``summary.json``.
+``history.png``; ``summary.json`` (with ``paper``: the figures behind the paper's four observations,
+:func:`paper_claims`).
 """
 
 from __future__ import annotations

@@ -347,7 +347,6 @@ class Coupling:
         self._solid_volume(state)
         carried = self.cell_carried if self.fixed_particles_move else self.cell_solid
         self._porosity(carried)  # (and the faces' momentum sources cleared)
-        self.pore_pressure.generate(self)  # the paper's p_ex = -K_w G d(eps) (its model only)
         wp.launch(
             scatter_exchange,
             dim=m.particle_count,

@@ -338,7 +338,8 @@ class Simulation:
             integrate(m, s, self.neighbors, self.clock, self.gravity, coupling)  # 3 fluid forces + 4 integrate
         if self.fluid is not None and (step + 1) % self.fluid_substeps == 0:
             if coupling is not None:
-                coupling.before_fluid_step(s)  # 5 porosity, volume source, momentum exchange
+                coupling.before_fluid_step(s)  # 5 porosity, gate, volume source, momentum exchange
+                self.pore_pressure.generate(coupling)  # 5 excess pore pressure (the paper's -K_w G d(eps))
             self.fluid.step(self.clock)  # 6-7 fluid predictor and HSMAC, over N dt
             if coupling is not None:
                 coupling.after_fluid_step(s)  # the fluid state the particles see in the next interval

@@ -43,6 +43,8 @@ def main() -> None:
         "--concurrent", type=int, nargs="+", default=[0], choices=(0, 1),
         help="persistent kernel: independent operations side by side (1) or one after another (0)",
     )  # fmt: skip
+    ap.add_argument("--pore-pressure", nargs="+", default=["paper"], help="pore-pressure models (paper, ...)")
+    ap.add_argument("--preparation-friction", type=float, default=None, help="mu of the deposition (scene's)")
     ap.add_argument("--bandwidth", type=float, default=0.0, help="device copy bandwidth [GB/s] for the floor")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
@@ -52,19 +54,23 @@ def main() -> None:
     rows = []
     print(f"device: {args.device} ({wp.get_device(args.device).name}), case {args.case}, {precision.PRECISION}")
     print(
-        f"{'N':>4} {'kernel':>10} {'block':>5} {'lanes':>5} {'conc':>4} {'steps/s':>10} {'us/step':>9}"
+        f"{'model':>13} {'N':>4} {'kernel':>10} {'block':>5} {'lanes':>5} {'conc':>4} {'steps/s':>10} {'us/step':>9}"
         f" {'1-s case [s]':>13} {'set-up':>7} {'kB/step':>8} {'% of floor':>10} {'sweeps':>6}"
     )
     variants = [
-        (n, k, b, lanes, c)
+        (model, n, k, b, lanes, c)
+        for model in args.pore_pressure
         for n in args.substeps
         for k in args.step_kernel
         for b in (args.block_dim if k != "graph" else [256])
         for lanes in args.contact_lanes
         for c in (args.concurrent if k != "graph" else [0])
     ]
-    for n, kind, block, lanes, concurrent in variants:
-        p = module.Params(fluid_substeps=n, step_kernel=kind, block_dim=block, contact_lanes=lanes)
+    for model, n, kind, block, lanes, concurrent in variants:
+        extra = {} if args.preparation_friction is None else {"preparation_friction": args.preparation_friction}
+        p = module.Params(
+            fluid_substeps=n, step_kernel=kind, block_dim=block, contact_lanes=lanes, pore_pressure=model, **extra
+        )
         with tempfile.TemporaryDirectory() as tmp:
             data, _ = seed_shaking.settled_packing(p, Path(tmp), args.device, quiet=True)
         t0 = time.perf_counter()
@@ -87,11 +93,12 @@ def main() -> None:
         moved = coupled_bytes_per_step(sim, sweeps)
         floor = f"{100 * moved / (args.bandwidth * 1e9) * rate:.3f}" if args.bandwidth > 0 else "-"
         print(
-            f"{n:>4} {used:>10} {b:>5} {sim.contact_lanes:>5} {concurrent:>4} {rate:>10.0f} {1e6 / rate:>9.1f}"
-            f" {full:>13.1f} {setup:>7.1f} {moved / 1e3:>8.1f} {floor:>10} {sweeps:>6.2f}"
+            f"{model:>13} {n:>4} {used:>10} {b:>5} {sim.contact_lanes:>5} {concurrent:>4} {rate:>10.0f}"
+            f" {1e6 / rate:>9.1f} {full:>13.1f} {setup:>7.1f} {moved / 1e3:>8.1f} {floor:>10} {sweeps:>6.2f}"
         )
         rows.append(
             {
+                "pore_pressure": model,
                 "fluid_substeps": n,
                 "step_kernel": used,
                 "block_dim": block,

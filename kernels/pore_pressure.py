@@ -9,7 +9,8 @@ on these two pieces (``warpdem.pore_pressure``):
 * ``paper``: p_ex is a field of its own, ``p_ex = -K_w G d(eps)`` with d(eps) the porosity change
   over the last fluid interval (:func:`generate_excess_pressure`).  The fluid is incompressible and
   carries the whole -d(eps)/dt in its continuity; the particles feel -V_p grad(p + p_ex).  The
-  field lives one fluid interval: the next projection turns it into flow (docs/model.md says why).
+  field lives one fluid interval, each fluid step replacing it (a pressure added to an incompressible
+  solver is taken back by its next projection: docs/model.md says why).
 * ``conservative``: no field of its own; storage 1/K_w and the ungated -d(eps)/dt in the
   continuity (kernels/hsmac.py), p_ex is the fluid's relative pressure.
 * ``gated_storage``: the same storage with the gated source (the gate in a mass balance).

@@ -45,7 +45,7 @@ import warp as wp
 import warpdem as wd
 from warpdem import paper_metrics as pm
 from warpdem.coupling import CouplingConfig
-from warpdem.errors import ConfigError, check_nonnegative, check_positive
+from warpdem.errors import ConfigError, check_finite, check_nonnegative, check_positive
 from warpdem.kernels.porosity import compute_solid_volume
 from warpdem.pore_pressure import MODELS, PorePressureConfig
 from warpdem.precision import cache_root, np_real, real
@@ -102,6 +102,8 @@ class Params(deposit.Params):
         if self.pore_pressure not in MODELS:
             raise ConfigError(f"pore_pressure = {self.pore_pressure!r} must be one of {MODELS}")
         check_nonnegative("preparation_friction", self.preparation_friction)
+        check_nonnegative("amplitude", self.amplitude, "m/s^2")
+        check_finite("phase", self.phase)
         if self.shaking not in ("frame", "kinematic"):
             raise ConfigError(f"shaking = {self.shaking!r} must be 'frame' or 'kinematic'")
         if self.shaking == "kinematic":

@@ -13,6 +13,7 @@
 """
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -433,3 +434,55 @@ def test_a_sealed_shuffle_keeps_the_conservative_mean_and_ratchets_the_gated_one
     assert abs(law) > 100.0  # the scenario does gate some compaction
     assert ratchet == pytest.approx(law, rel=0.02)
     assert abs(means["conservative"][0]) < 0.01 * abs(law)
+
+
+@pytest.mark.parametrize(
+    ("make", "needle"),
+    [
+        (lambda: PorePressureConfig(model="papers"), "PorePressureConfig.model = 'papers' must be one of"),
+        (
+            lambda: PorePressureConfig(bulk_modulus=0.0),
+            "PorePressureConfig.bulk_modulus = 0.0 must be a finite number > 0",
+        ),
+        (lambda: PorePressureConfig(bulk_modulus=float("nan")), "PorePressureConfig.bulk_modulus = nan"),
+        (lambda: PorePressureConfig(bulk_modulus=True), "PorePressureConfig.bulk_modulus = True"),
+        (
+            lambda: piston_box_with(FluidConfig(inverse_bulk_modulus=1e-9), CouplingConfig()),
+            "inverse_bulk_modulus = 1e-09 beside",
+        ),
+        (
+            lambda: piston_box_with(FluidConfig(), CouplingConfig(volume_source="gated")),
+            "volume_source = 'gated' beside",
+        ),
+    ],
+)
+def test_bad_pore_pressure_settings_are_named(make, needle):
+    """A model name, a bulk modulus that is not a finite positive number, or a storage or volume source set
+    by hand beside a model that sets them: a ConfigError naming the parameter and what is allowed."""
+    with pytest.raises(wd.ConfigError, match=re.escape(needle)):
+        make()
+
+
+def piston_box_with(fluid_config, coupling_config):
+    grid = FluidGrid(shape=(2, 1, 1), spacing=(BOX_H, BOX_Y, BOX_H))
+    b = wd.SceneBuilder()
+    b.add_particles([[2e-3, 1.5e-3, 2e-3]], 1e-3, wd.Material(1e9, 0.3, 2500.0))
+    b.set_fluid(grid, fluid_config, coupling_config, PorePressureConfig(model="paper"))
+    return wd.Simulation(b.finalize(device="cpu"), dt=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("setting", "needle"),
+    [
+        ({"pore_pressure": "gate"}, "pore_pressure = 'gate' must be one of"),
+        ({"preparation_friction": -0.1}, "preparation_friction = -0.1 must be >= 0"),
+        ({"amplitude": float("nan")}, "amplitude = nan is not a finite number"),
+        ({"phase": float("inf")}, "phase = inf is not a finite number"),
+    ],
+)
+def test_bad_shaking_parameters_are_named(setting, needle):
+    """seed_shaking's pore-pressure, preparation and table parameters are checked before anything runs."""
+    from warpdem.scenes import seed_shaking
+
+    with pytest.raises(wd.ConfigError, match=re.escape(needle)):
+        seed_shaking.Params(**setting).validate()

@@ -320,8 +320,9 @@ def paper_claims(p: Params, out: Path) -> dict:
     peak = float(largest.max())
     p3 = pm.excursions(time, largest, threshold=0.25 * peak) if peak > 0 else {"count": 0}
     if p3.get("peaks") is not None:  # generation and dissipation repeat: the table periods with an excursion
-        p3["periods_with_excursions"] = len({int(e["peak_s"] * p.frequency) for e in p3["peaks"]})
-        p3["periods"] = int(np.ceil(float(time[-1]) * p.frequency - 1e-9)) if len(time) else 0
+        periods = max(1, int(np.ceil(float(time[-1]) * p.frequency - 1e-9)))  # (a peak at the end: the last)
+        p3["periods"] = periods
+        p3["periods_with_excursions"] = len({min(int(e["peak_s"] * p.frequency), periods - 1) for e in p3["peaks"]})
     mean = np.atleast_1d(h["mean_p_ex"])
     k = int(np.argmax(np.abs(mean)))
     p3["mean_final_over_peak"] = float(mean[-1] / mean[k]) if mean[k] != 0 else None

@@ -99,7 +99,8 @@ def main() -> None:
     timeit("3-4 fluid forces + integrate", lambda k: integrate(m, s, sim.neighbors, sim.clock, sim.gravity, c))
     timeit("5 porosity, gate, exchange", lambda k: c.before_fluid_step(s))
     timeit("  solid volume", lambda k: c._solid_volume(s))
-    timeit("  porosity, gate, face porosity", lambda k: c._porosity())
+    timeit("  porosity, gate, face porosity", lambda k: c._porosity(c.cell_solid))
+    timeit("5 excess pore pressure (paper)", lambda k: sim.pore_pressure.generate(c))
     timeit("6 predictor", lambda k: predict(f, f.face_porosity_prev))
     timeit("7 HSMAC", lambda k: hsmac_solve(f, commit_porosity=True))
     timeit("fluid sample (pads + kernel)", lambda k: c.sample(s))
@@ -109,7 +110,8 @@ def main() -> None:
         lambda k: wp.launch(
             pad_fields,
             dim=c._pad_total,
-            inputs=[f.mac_grid, c.pad_maps, *flat(f.face_velocity), flat(f.cell_p), flat(f.cell_porosity)],
+            inputs=[f.mac_grid, c.pad_maps, *flat(f.face_velocity), flat(f.cell_p)]
+            + [flat(sim.pore_pressure.cell_p_ex), flat(f.cell_porosity)],
             outputs=[*flat(c.velocity_pad), *flat(c.pressure_gradient_pad), flat(c.porosity_pad)],
             device=dev,
         ),

@@ -340,3 +340,40 @@ def test_pearson():
     assert pm.pearson(x, 3 * x + 1) == pytest.approx(1.0, abs=1e-12)
     assert pm.pearson(x, -x) == pytest.approx(-1.0, abs=1e-12)
     assert pm.pearson(x, np.full(10, 0.1)) is None
+
+
+def test_contrast_on_the_slab_grid_with_the_former_side_contrast_figures():
+    """The checks the scene's former ``side_contrast`` had, on made-up histories of the slab's 5 x 1 x 5
+    cells of 10 mm (cell (i, 0, k) is row 5 i + k) and the 20-mm container at x = 15..35 mm, z = 2..22 mm:
+    over 1 s of a = A sin(2 pi 5 t), a difference dp = c sin(omega t) correlates with a by 1 and with the
+    table's velocity about its mean, -(A / omega) cos(omega t), by 0; dp = -c cos(omega t) the other way
+    round (1e-3: the 2-ms start left out breaks whole periods, ~1e-4); its rms is c / sqrt(2) (3e-3); a
+    common level cancels; noise correlates with neither (1000 samples: |r| ~ 0.03, bound 0.15); a
+    container narrower than a cell, or a run no longer than the 2 ms left out, has no figures."""
+    h = 0.01
+    centers = np.array([[(i + 0.5) * h, 0.00115, (k + 0.5) * h] for i in range(5) for k in range(5)])
+    lo, hi = (0.015, 0.0, 0.002), (0.035, 0.0023, 0.022)
+    t = np.arange(1001) * 1e-3
+    omega = 2 * np.pi * 5.0
+    rng = np.random.default_rng(7)
+    minus, plus = pm.side_cells(centers, h, lo, hi)
+    for signal, key, other in (
+        (np.sin(omega * t), "corr_with_acceleration", "corr_with_velocity"),
+        (-np.cos(omega * t), "corr_with_velocity", "corr_with_acceleration"),
+    ):
+        p = rng.normal(0.0, 1e-3, (t.size, 25)) + 100.0
+        p[:, [5, 6]] += 30.0 * signal[:, None]
+        r = pm.contrast_vs_table(t, p, minus, plus, 2.0, 5.0, 0.0, times=(0.05,))
+        assert r["cells_minus_x"] == [5, 6] and r["cells_plus_x"] == [15, 16]
+        assert abs(r[key] - 1.0) < 1e-3 and abs(r[other]) < 1e-3, r
+        assert r["rms_difference_Pa"] == pytest.approx(30.0 / np.sqrt(2.0), rel=3e-3)
+        assert r["difference_at_Pa"]["0.050"] == pytest.approx(30.0 * signal[50], abs=1e-2)
+    p = rng.normal(0.0, 1.0, (t.size, 25))
+    r = pm.contrast_vs_table(t, p, minus, plus, 2.0, 5.0, 0.0)
+    assert abs(r["corr_with_acceleration"]) < 0.15 and abs(r["corr_with_velocity"]) < 0.15
+    narrow = pm.side_cells(centers, h, (0.012, 0.0, 0.002), (0.018, 0.0023, 0.022))
+    r = pm.contrast_vs_table(t, p, *narrow, 2.0, 5.0, 0.0)
+    assert r["cells_minus_x"] == r["cells_plus_x"] == [5, 6] and "undefined" in r
+    assert "corr_with_acceleration" not in r
+    r = pm.contrast_vs_table(t[:3], p[:3], minus, plus, 2.0, 5.0, 0.0)
+    assert "undefined" in r and "corr_with_acceleration" not in r

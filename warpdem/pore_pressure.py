@@ -7,7 +7,8 @@ says what each is for); a scene chooses one with :class:`PorePressureConfig`:
                    whole porosity change -d(eps)/dt (the water a bead displaces goes somewhere);
                    p_ex is a field of its own, generated each fluid step as -K_w G d(eps) where
                    the cell's contact-force sum rose (G = 1), felt by the particles as
-                   -V_p grad(p + p_ex), and turned into flow by the next projection: it lives one
+                   -V_p grad(p + p_ex) until the next fluid step replaces it (a pressure added to
+                   the incompressible solve would be taken back by its projection): it lives one
                    fluid interval, so it scales like K_w N dt d(eps)/dt.
 ``conservative``   the physical model: storage 1/K_w and the whole -d(eps)/dt in the continuity,
                    no gate; p_ex is the fluid's pressure relative to the frame-hydrostatic one.
@@ -78,16 +79,21 @@ class PorePressure:
     """
 
     def __init__(self, config: PorePressureConfig | None, shape: tuple[int, int, int], device) -> None:
-        if config is not None and not isinstance(config, PorePressureConfig):
-            raise ConfigError(f"pore_pressure must be a warpdem.PorePressureConfig, got {type(config).__name__}")
+        self._check_type(config)
         self.config = config
         self.device = device
         self.separate = config is not None and config.model == "paper"
         self.cell_p_ex = wp.zeros(shape, dtype=real, device=device)
 
     @staticmethod
+    def _check_type(config) -> None:
+        if config is not None and not isinstance(config, PorePressureConfig):
+            raise ConfigError(f"pore_pressure must be a warpdem.PorePressureConfig, got {type(config).__name__}")
+
+    @staticmethod
     def check_settings(config: PorePressureConfig | None, fluid_config, coupling_config) -> None:
         """Refuse a fluid storage or volume source set by hand beside a model that sets them."""
+        PorePressure._check_type(config)
         if config is None:
             return
         if fluid_config is not None and fluid_config.inverse_bulk_modulus != 0.0:

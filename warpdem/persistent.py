@@ -848,15 +848,98 @@ def _kernels(ops: list, out: dict) -> dict:
     return out
 
 
+class _WorldPlan:
+    """One world's period of steps, written out: the kernel's step bodies (the same text for every world
+    of one step structure) and the world's own tables and struct arguments."""
+
+    def __init__(self, steps: list[list], gen: _Generator, period: int) -> None:
+        variants: dict[str, int] = {}
+        header: list[int] = []
+        bodies: list[str] = []
+        for ops in steps:
+            w = _StepWriter(gen)
+            w.ops(3, ops)
+            code = "\n".join(w.lines)
+            if code not in variants:  # local names get the variant's number: one flat scope in Warp
+                variants[code] = len(variants)
+                body = code.replace("@@", str(variants[code]))
+                for k in range(len(w.sites)):  # clock sites numbered across the variants
+                    body = body.replace(f"@S{k}@", str(len(gen.sites) + k))
+                gen.sites += w.sites
+                bodies.append(f"        if _v == {variants[code]}:\n" + body)
+            header += [variants[code], len(gen.P), len(gen.I) + 4 * period, len(gen.F)]
+            gen.P += w.P
+            gen.I += w.I
+            gen.F += w.F
+        self.gen = gen
+        self.operations = sum(len(s) for s in steps)
+        self.variants = len(variants)
+        self.bodies = bodies
+        self.P, self.I, self.F = gen.P or [0], header + gen.I, gen.F or [0.0]
+        #: what makes two worlds share the kernel: the step bodies and every name they use
+        self.structure = (
+            tuple(bodies),
+            tuple(gen.imports),
+            tuple(gen.types.items()),
+            tuple(gen.struct_types),
+            len(self.P),
+            len(self.I),
+            len(self.F),
+        )
+
+
+def _plan_worlds(worlds, period, profile, twin_inline, concurrent, group_items, reverse_groups=False) -> list:
+    """A :class:`_WorldPlan` per world (``launch_steps`` callables), their kernels' twins made once."""
+    recorded = [record(f, period) for f in worlds]
+    kernels: dict = {}
+    for steps in recorded:
+        _kernels([op for s in steps for op in s], kernels)
+    twins = _twin_modules(list(kernels), twin_inline)
+    return [
+        _WorldPlan(steps, _Generator(twins, profile, concurrent, group_items, reverse_groups), period)
+        for steps in recorded
+    ]
+
+
+def batched_steps(worlds, period: int, device, block_dim: int, **options) -> list[tuple[list[int], PersistentSteps]]:
+    """The worlds (``launch_steps`` callables) as one :class:`PersistentSteps` per step structure:
+    [(indices of its worlds, in order), kernel], the structures in the order of their first world."""
+    plans = _plan_worlds(
+        worlds,
+        int(period),
+        False,
+        options.get("twin_inline"),
+        options.get("concurrent", False),
+        int(options.get("group_items") or block_dim),
+        options.get("reverse_groups", False),
+    )
+    groups: dict = {}
+    for w, plan in enumerate(plans):
+        groups.setdefault(plan.structure, []).append(w)
+    return [
+        (
+            members,
+            PersistentSteps(
+                [worlds[w] for w in members], period, device, block_dim, **options, _plans=[plans[w] for w in members]
+            ),
+        )
+        for members in groups.values()
+    ]
+
+
 class PersistentSteps:
-    """One period of a simulation's steps as one generated kernel, run by one block.
+    """One period of a simulation's steps as one generated kernel, run by one block -- or of several
+    simulations' steps (worlds), one block per world, in one launch.
 
     ``launch_steps(count, first)`` launches steps ``first .. first + count - 1`` (the period's
-    pattern of launches repeats every ``period`` steps).  :meth:`launch` runs any number of steps
-    from any phase in one kernel launch.
+    pattern of launches repeats every ``period`` steps); a list of such callables makes a batch of
+    worlds, which must share their step structure (the same operations in the same order, on arrays
+    of their own; sizes, pointers and scalar values may differ: they sit in each world's tables).
+    :meth:`launch` runs any number of steps from any phase in one kernel launch, world w in block w.
+    The worlds' blocks share nothing: world w's results are those of its launch alone, bit for bit.
 
-    ``profile_steps`` > 0 builds a profiling twin (benchmarks only): after every barrier, lane 0
-    writes the SM's cycle counter into a table of ``profile_steps`` rows, one per step of a launch
+    ``profile_steps`` > 0 builds a profiling twin (benchmarks only, one world): after every barrier,
+    lane 0 writes the SM's cycle counter into a table of ``profile_steps`` rows, one per step of a launch
     (so a launch may then run at most that many steps); :meth:`profile` turns it into cycles per
     operation.  The stamps are stores only, so they lengthen no chain of dependent loads.
     ``module_options`` (benchmarks): extra Warp module options of the generated kernel, such as
@@ -883,43 +966,33 @@ class PersistentSteps:
         concurrent: bool = False,
         group_items: int | None = None,
         reverse_groups: bool = False,
+        _plans: list | None = None,
     ) -> None:
         self.device = wp.get_device(device)
         self.period = int(period)
         self.block_dim = int(block_dim)
         self.profile_steps = int(profile_steps)
-        steps = record(launch_steps, self.period)
+        worlds = list(launch_steps) if isinstance(launch_steps, list | tuple) else [launch_steps]
+        if not worlds:
+            raise ValueError("PersistentSteps needs at least one world")
         profile = self.profile_steps > 0
-        gen = _Generator(
-            _twin_modules(list(_kernels([op for s in steps for op in s], {})), twin_inline),
-            profile,
-            concurrent,
-            self.block_dim if group_items is None else int(group_items),
-            reverse_groups,
-        )
-        variants: dict[str, int] = {}
-        header: list[int] = []
-        bodies: list[str] = []
-        for ops in steps:
-            w = _StepWriter(gen)
-            w.ops(3, ops)
-            code = "\n".join(w.lines)
-            if code not in variants:  # local names get the variant's number: one flat scope in Warp
-                variants[code] = len(variants)
-                body = code.replace("@@", str(variants[code]))
-                for k in range(len(w.sites)):  # clock sites numbered across the variants
-                    body = body.replace(f"@S{k}@", str(len(gen.sites) + k))
-                gen.sites += w.sites
-                bodies.append(f"        if _v == {variants[code]}:\n" + body)
-            header += [variants[code], len(gen.P), len(gen.I) + 4 * self.period, len(gen.F)]
-            gen.P += w.P
-            gen.I += w.I
-            gen.F += w.F
-        structs = "".join(f", _st{k}: {t}" for k, t in enumerate(gen.struct_types))
+        if profile and len(worlds) > 1:
+            raise ValueError("a profiling build runs one world")
+        options = (twin_inline, concurrent, self.block_dim if group_items is None else int(group_items))
+        plans = _plans if _plans is not None else _plan_worlds(worlds, self.period, profile, *options, reverse_groups)
+        first = plans[0]
+        for w, plan in enumerate(plans[1:], 1):
+            if plan.structure != first.structure:
+                raise UnsupportedStep(
+                    f"world {w} does not share world 0's step structure (operations, their order or their "
+                    "kinds of argument differ): batch it with worlds of its own structure"
+                )
+        gen = first.gen
+        structs = "".join(f", _S{k}: wp.array(dtype={t})" for k, t in enumerate(gen.struct_types))
         if profile:
             structs += ", _prof: wp.array(dtype=wp.int64), _nsite: int"
         text = (
-            "# Generated by warpdem.persistent: a period of steps as one kernel for one thread block.\n"
+            "# Generated by warpdem.persistent: a period of steps as one kernel, one thread block per world.\n"
             "# Do not edit; it is written from the recorded launches of Simulation._launch_steps.\n"
             "import warp as wp\n"
             + f"from warpdem.kernels.block import {'block_clock, ' if profile else ''}block_sync\n"
@@ -930,36 +1003,48 @@ class PersistentSteps:
             # the rest) instead of taking up to 255, which CUDA then refuses to launch above 256 threads
             + f"\n\n@wp.kernel(launch_bounds=({self.block_dim}, 1))\n"
             "def persistent_steps(_P: wp.array(dtype=wp.uint64), _I: wp.array(dtype=wp.int32), "
-            f"_F: wp.array(dtype=wp.float64){structs}, _first: int, _count: int, _period: int):\n"
+            f"_F: wp.array(dtype=wp.float64){structs}, _first: int, _count: int, _period: int, "
+            "_nP: int, _nI: int, _nF: int):\n"
             "    _block, _lane = wp.tid()\n"
             "    _bd = wp.block_dim()\n"
-            "    for _r in range(_count):\n"
+            # world _block's tables start at _block times their lengths; its struct arguments at _block
+            "    _oP = _block * _nP\n"
+            "    _oI = _block * _nI\n"
+            "    _oF = _block * _nF\n"
+            + "".join(f"    _st{k} = _S{k}[_block]\n" for k in range(len(gen.struct_types)))
+            + "    for _r in range(_count):\n"
             "        _s = (_first + _r) % _period\n"
-            "        _v = _I[4 * _s]\n"
-            "        _bp = _I[4 * _s + 1]\n"
-            "        _bi = _I[4 * _s + 2]\n"
-            "        _bf = _I[4 * _s + 3]\n"
+            "        _v = _I[_oI + 4 * _s]\n"
+            "        _bp = _oP + _I[_oI + 4 * _s + 1]\n"
+            "        _bi = _oI + _I[_oI + 4 * _s + 2]\n"
+            "        _bf = _oF + _I[_oI + 4 * _s + 3]\n"
             + ("        if _lane == 0:\n            _prof[_r * _nsite] = block_clock()\n" if profile else "")
-            + "\n".join(bodies)
+            + "\n".join(first.bodies)
             + "\n"
         )
-        self.source_variants = len(variants)
+        self.worlds = len(plans)
+        self.source_variants = first.variants
         log.info(
-            "persistent step kernel: %d operations in %d code variant(s) for a period of %d steps, block %d "
-            "(compiled on its first launch, then cached)",
-            sum(len(s) for s in steps),
-            len(variants),
+            "persistent step kernel: %d operations in %d code variant(s) for a period of %d steps, block %d, "
+            "%d world(s) (compiled on its first launch, then cached)",
+            first.operations,
+            first.variants,
             self.period,
             self.block_dim,
+            self.worlds,
         )
         self.module = _import("_warpdem_persistent", text)
         self.kernel = self.module.persistent_steps
         dev = self.device
-        self.P = wp.array(np.array(gen.P or [0], np.uint64), dtype=wp.uint64, device=dev)
-        self.I = wp.array(np.array(header + gen.I, np.int32), dtype=wp.int32, device=dev)
-        self.F = wp.array(np.array(gen.F or [0.0], np.float64), dtype=wp.float64, device=dev)
-        self.structs = gen.structs
-        self._keep = gen.keep
+        self.lengths = [len(first.P), len(first.I), len(first.F)]
+        self.P = wp.array(np.concatenate([np.array(p.P, np.uint64) for p in plans]), dtype=wp.uint64, device=dev)
+        self.I = wp.array(np.concatenate([np.array(p.I, np.int32) for p in plans]), dtype=wp.int32, device=dev)
+        self.F = wp.array(np.concatenate([np.array(p.F, np.float64) for p in plans]), dtype=wp.float64, device=dev)
+        self.structs = [
+            wp.array([p.gen.structs[k] for p in plans], dtype=gen.structs[k]._cls, device=dev)
+            for k in range(len(gen.struct_types))
+        ]
+        self._keep = [p.gen.keep for p in plans]
         self.sites = gen.sites
         #: the groups of operations that run side by side (``concurrent``), labelled "a + b + ..."
         self.joint_groups = sorted(gen.joint)
@@ -977,8 +1062,17 @@ class PersistentSteps:
         try:
             wp.launch_tiled(
                 self.kernel,
-                dim=[1],
-                inputs=[self.P, self.I, self.F, *self.structs, int(first) % self.period, int(count), self.period],
+                dim=[self.worlds],
+                inputs=[
+                    self.P,
+                    self.I,
+                    self.F,
+                    *self.structs,
+                    int(first) % self.period,
+                    int(count),
+                    self.period,
+                    *self.lengths,
+                ],
                 block_dim=self.block_dim,
                 device=self.device,
             )

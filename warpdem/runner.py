@@ -14,6 +14,7 @@ import math
 import os
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable
 from contextlib import contextmanager
@@ -37,9 +38,18 @@ class Interrupted(Exception):  # noqa: N818 - it is a control-flow signal, not a
         self.signum = signum
 
 
+#: the flags of :func:`shared_signals` while it is active: what world threads' catch_signals() return
+_shared_received: list[int] | None = None
+
+
 @contextmanager
 def catch_signals():
-    """Turn SIGINT/SIGTERM into a flag checked between frames (restored afterwards)."""
+    """Turn SIGINT/SIGTERM into a flag checked between frames (restored afterwards).  In a thread of
+    :func:`warpdem.ensemble.run_worlds` (signals reach the main thread only) the flag is the one the
+    main thread's :func:`shared_signals` sets, so every world stops at its next frame."""
+    if threading.current_thread() is not threading.main_thread() and _shared_received is not None:
+        yield _shared_received
+        return
     received: list[int] = []
 
     def handler(signum, _frame):
@@ -59,6 +69,18 @@ def catch_signals():
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+
+
+@contextmanager
+def shared_signals():
+    """:func:`catch_signals` in the main thread, its flag shared with the threads that run worlds."""
+    global _shared_received
+    with catch_signals() as received:
+        _shared_received = received
+        try:
+            yield received
+        finally:
+            _shared_received = None
 
 
 @dataclass

@@ -276,6 +276,12 @@ class Simulation:
         self._steps = 0
         self._last_snapshot = None
         self._graphs: dict = {}  # (chunk, phase) -> captured graph; "persistent" -> PersistentSteps
+        #: counts the changes of the device arrays a recorded launch points to (a batch's kernels are rebuilt)
+        self.layout_version = 0
+        #: the warpdem.ensemble batch this simulation's step() calls go to (None: it steps alone)
+        from .ensemble import current_batch
+
+        self.batch = current_batch()
         if isinstance(reorder_interval, bool) or not isinstance(reorder_interval, (int, np.integer)):
             raise ConfigError(f"reorder_interval = {reorder_interval!r} must be an integer >= 0 (steps; 0: never)")
         if reorder_interval < 0:
@@ -390,24 +396,44 @@ class Simulation:
 
         The host synchronises once, at the end, to check the device's overflow flags; if a
         neighbour or contact buffer overflowed, the buffers grow and the whole call is repeated
-        from the state it started from, so no contact is ever lost.
+        from the state it started from, so no contact is ever lost.  A simulation built inside
+        :func:`warpdem.ensemble.run_worlds` hands the call to its batch, which advances every world
+        waiting there in one launch, with the same repetition world by world.
         """
         steps = int(steps)
         if steps < 0:
             raise ConfigError(f"steps = {steps} must be >= 0")
         if steps == 0:
             return
-        if self.reorder_interval and self._steps - self._last_reorder >= self.reorder_interval:
-            self.reorder()
-        snapshot = self._last_snapshot = self._snapshot()
+        if self.batch is not None:
+            self.batch.request(self, steps)
+            return
+        self._begin_call()
         for _attempt in range(8):
             self._run(steps)
-            need = self.overflow.numpy().copy()
-            if not need.any():
+            if not self._repeat_after_overflow():
                 return
-            self._restore(snapshot)
-            self._grow(*need.tolist())
-        raise SimulationError("neighbour, contact or cell buffers kept overflowing after 8 enlargements")
+        raise self._overflow_error()
+
+    def _begin_call(self) -> None:
+        """What a :meth:`step` call does before its steps: the due reordering, the snapshot to repeat from."""
+        if self.reorder_interval and self._steps - self._last_reorder >= self.reorder_interval:
+            self.reorder()
+        self._last_snapshot = self._snapshot()
+
+    def _repeat_after_overflow(self) -> bool:
+        """After a call's steps: False if no buffer overflowed; else back to the call's snapshot with the
+        buffers enlarged, True (the call's steps are to be run again)."""
+        need = self.overflow.numpy().copy()
+        if not need.any():
+            return False
+        self._restore(self._last_snapshot)
+        self._grow(*need.tolist())
+        return True
+
+    @staticmethod
+    def _overflow_error() -> SimulationError:
+        return SimulationError("neighbour, contact or cell buffers kept overflowing after 8 enlargements")
 
     # ------------------------------------------------------------------ memory order
     def reorder(self) -> None:
@@ -539,6 +565,7 @@ class Simulation:
                 buf.xi.assign(x.reshape(-1, 3))
         self.overflow.zero_()
         self._graphs.clear()
+        self.layout_version += 1
 
     def _named_arrays(self) -> dict[str, wp.array]:
         """Every device array that makes up the state of the run (what a checkpoint holds)."""
@@ -691,6 +718,7 @@ class Simulation:
             dst.assign(src)
         self._steps = int(data["meta_steps"])
         self._graphs.clear()
+        self.layout_version += 1
         return {k[len("extra_") :]: v for k, v in data.items() if k.startswith("extra_")}
 
     # ------------------------------------------------------------------ controls and read-back

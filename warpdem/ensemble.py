@@ -1,0 +1,259 @@
+"""Ensembles: many independent worlds (packings, parameter variants) advanced together.
+
+A world is an ordinary :class:`~warpdem.simulation.Simulation`; worlds share no array, so nothing of
+one (contacts, fluid, coupling) can reach another.  What they share is the launch: worlds whose steps
+have the same structure -- the same operations in the same order, with sizes, pointers and values of
+their own -- run as one launch of the persistent step kernel (:mod:`warpdem.persistent`), world w in
+thread block w.  On CUDA the blocks run side by side; on the CPU one launch runs them one after
+another.  A world's kernel code is the one it runs alone, so its result is the same bit for bit.
+
+Two ways in:
+
+* :class:`Batch` -- the Python API: ``Batch(sims).step(n)`` advances every simulation by ``n`` steps.
+* :func:`run_worlds` -- any code written for one simulation (a scene's ``run``) runs once per world,
+  each in a thread of its own.  Only one thread runs at a time, in world order; a thread's
+  ``Simulation.step`` call waits until every unfinished world is waiting in one, and the batch then
+  advances all of them in one launch per step structure.  Everything else a world does (building,
+  deposition, output frames, files) stays what the one-world code does.
+
+Worlds in one launch must use the persistent step kernel; a world whose ``step_kernel = "auto"``
+chose captured graphs takes the persistent kernel in a batch of several worlds (on the CPU the two
+are the same bit for bit, ``warpdem/persistent.py``).  A world with ``step_kernel = "graph"`` is
+advanced by itself, in the same call.
+
+Several GPUs: :func:`split_worlds` deals the worlds out to devices (one batch per device, round
+robin); a scene run with ``--replicas`` uses every device of the ``--device`` list it is given.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable, Sequence
+
+from .errors import ConfigError, SimulationError
+
+log = logging.getLogger("warpdem")
+
+_local = threading.local()
+
+
+def current_batch():
+    """The batch the calling thread's new simulations belong to (:func:`run_worlds`), else None."""
+    return getattr(_local, "batch", None)
+
+
+class Batch:
+    """Advances simulations together: one launch of the persistent step kernel for the worlds of each
+    step structure (and phase of their step pattern); the overflow check, buffer growth and repetition
+    of :meth:`Simulation.step` world by world.
+
+    sims  the worlds (Simulations built from models of their own; on several devices, each device's
+          worlds are launched before any is waited for)
+    """
+
+    def __init__(self, sims: Sequence = ()) -> None:
+        self.sims = list(sims)
+        self._plans: dict = {}  # (world ids, layout versions, period, block_dim) -> [PersistentSteps]
+        self._waiting: dict = {}  # lockstep: simulation -> steps it asked for
+        self._lockstep = None
+        for s in self.sims:
+            s.batch = None  # stepped through step() of this object, not through its own requests
+
+    def step(self, steps: int = 1) -> None:
+        """Advance every simulation of the batch by ``steps`` steps."""
+        steps = int(steps)
+        if steps < 0:
+            raise ConfigError(f"steps = {steps} must be >= 0")
+        if steps:
+            self.advance(self.sims, steps)
+
+    # ------------------------------------------------------------------ one call for many worlds
+    def advance(self, sims: list, steps: int) -> None:
+        """Run ``steps`` steps of each of ``sims``, as :meth:`Simulation.step` does for one: snapshot,
+        steps, overflow check; the worlds whose buffers overflowed go back to their snapshot with
+        larger buffers and run the call again (the others are done)."""
+        for s in sims:
+            s._begin_call()
+        pending = list(sims)
+        for _attempt in range(8):
+            self._run(pending, steps)
+            pending = [s for s in pending if s._repeat_after_overflow()]
+            if not pending:
+                return
+        raise pending[0]._overflow_error()
+
+    def _run(self, sims: list, steps: int) -> None:
+        alone = [s for s in sims if not self._batchable(s, len(sims))]
+        for s in alone:
+            s._run(steps)
+        groups: dict = {}
+        for s in sims:
+            if s not in alone:
+                options = repr(sorted(s.persistent_options.items()))
+                key = (str(s.device), s._period, s.block_dim, s._steps % s._period, options)
+                groups.setdefault(key, []).append(s)
+        for group in groups.values():
+            if len(group) == 1:
+                group[0]._run(steps)
+                continue
+            plans = self._plans_for(group)
+            done = 0
+            chunk_size = min(s.graph_steps for s in group)
+            while done < steps:
+                chunk = min(steps - done, chunk_size)
+                phase = group[0]._steps % group[0]._period
+                for _worlds, plan in plans:
+                    plan.launch(phase, chunk)
+                for s in group:
+                    s._steps += chunk
+                done += chunk
+
+    @staticmethod
+    def _batchable(sim, count: int) -> bool:
+        if count < 2 or sim.model.particle_count == 0 and sim.fluid is None:
+            return False
+        if sim.step_kernel == "graph" and sim._requested_step_kernel == "auto":
+            sim.step_kernel = "persistent"  # in a batch of several worlds, "auto" takes the batched kernel
+        return sim.step_kernel == "persistent"
+
+    def _plans_for(self, group: list) -> list:
+        """[(worlds, PersistentSteps)]: one kernel launch per step structure among ``group``."""
+        from .persistent import UnsupportedStep, batched_steps
+
+        key = tuple((id(s), s.layout_version) for s in group)
+        plans = self._plans.get(key)
+        if plans is None:
+            first = group[0]
+            try:
+                parts = batched_steps(
+                    [s._launch_steps for s in group],
+                    first._period,
+                    first.device,
+                    first.block_dim,
+                    **first.persistent_options,
+                )
+            except UnsupportedStep as exc:
+                raise SimulationError(f"these worlds cannot be batched: {exc}") from None
+            plans = [([group[k] for k in members], plan) for members, plan in parts]
+            if len(parts) > 1:
+                log.info("%d worlds in %d launches (one per step structure)", len(group), len(parts))
+            if len(self._plans) > 64:
+                self._plans.clear()
+            self._plans[key] = plans
+        return plans
+
+    # ------------------------------------------------------------------ lockstep (run_worlds)
+    def request(self, sim, steps: int) -> None:
+        """``sim.step(steps)`` from a world's thread: wait until the batch has advanced it."""
+        if self._lockstep is None:
+            raise SimulationError("Simulation.step of a batched world outside run_worlds")
+        self._lockstep.wait_for_step(sim, steps)
+
+
+class _Lockstep:
+    """The turns of :func:`run_worlds`: one world thread runs at a time; the main thread advances the
+    waiting worlds together once every unfinished world waits in a step call."""
+
+    def __init__(self, batch: Batch, count: int) -> None:
+        self.batch = batch
+        self.cond = threading.Condition()
+        self.turn: int | None = None  # the world whose thread may run
+        self.state = ["ready"] * count  # ready | waiting | done
+        self.requests: dict[int, tuple] = {}  # world -> (sim, steps)
+        self.failure: list = [None] * count  # an exception from advance() for that world
+
+    def world(self) -> int:
+        return _local.world
+
+    def wait_for_step(self, sim, steps: int) -> None:
+        w = self.world()
+        with self.cond:
+            self.requests[w] = (sim, steps)
+            self.state[w] = "waiting"
+            self.turn = None
+            self.cond.notify_all()
+            self.cond.wait_for(lambda: self.turn == w)
+        if self.failure[w] is not None:
+            exc, self.failure[w] = self.failure[w], None
+            raise exc
+
+    def finish(self, w: int) -> None:
+        with self.cond:
+            self.state[w] = "done"
+            self.turn = None
+            self.cond.notify_all()
+
+    def give_turn(self, w: int) -> None:
+        """Let world ``w`` run until it waits in a step call or finishes."""
+        with self.cond:
+            self.state[w] = "ready"
+            self.turn = w
+            self.cond.notify_all()
+            self.cond.wait_for(lambda: self.turn is None)
+
+
+def run_worlds(tasks: Sequence[Callable[[], object]], progress: Callable[[int, int], None] | None = None) -> list:
+    """Run ``tasks`` (one per world; each builds and runs its own simulations) in lockstep, their
+    steps batched (module docstring).  Returns, per world, what its task returned or the exception it
+    raised (an exception ends that world only; :class:`KeyboardInterrupt` and
+    :class:`warpdem.runner.Interrupted` end every world at its next output frame, each having written
+    its checkpoint).  ``progress(finished, total)`` is called as worlds finish."""
+    from .runner import shared_signals
+
+    batch = Batch()
+    lock = _Lockstep(batch, len(tasks))
+    batch._lockstep = lock
+    results: list = [None] * len(tasks)
+
+    def body(w: int, task) -> None:
+        _local.batch, _local.world = batch, w
+        with lock.cond:
+            lock.cond.wait_for(lambda: lock.turn == w)
+        try:
+            results[w] = task()
+        except BaseException as exc:  # reported per world to the caller
+            results[w] = exc
+        finally:
+            lock.finish(w)
+
+    threads = [threading.Thread(target=body, args=(w, t), daemon=True, name=f"world-{w}") for w, t in enumerate(tasks)]
+    with shared_signals():
+        for t in threads:
+            t.start()
+        finished = 0
+        while True:
+            for w in range(len(tasks)):  # every ready world runs until it waits or finishes, in world order
+                if lock.state[w] == "ready":
+                    lock.give_turn(w)
+            done = sum(s == "done" for s in lock.state)
+            if done != finished and progress is not None:
+                progress(done, len(tasks))
+            finished = done
+            waiting = [w for w, s in enumerate(lock.state) if s == "waiting"]
+            if not waiting:
+                break
+            by_steps: dict[int, list[int]] = {}
+            for w in waiting:
+                by_steps.setdefault(lock.requests[w][1], []).append(w)
+            for steps, worlds in by_steps.items():
+                try:
+                    batch.advance([lock.requests[w][0] for w in worlds], steps)
+                except Exception as exc:  # e.g. buffers that kept overflowing: those worlds fail
+                    for w in worlds:
+                        lock.failure[w] = exc
+            for w in waiting:
+                lock.state[w] = "ready"
+    for t in threads:
+        t.join()
+    return results
+
+
+def split_worlds(count: int, devices: Sequence[str]) -> list[str]:
+    """The device of each of ``count`` worlds: ``devices`` dealt out round robin (one batch per device)."""
+    if not devices:
+        raise ConfigError("split_worlds needs at least one device")
+    return [devices[w % len(devices)] for w in range(count)]
+
+
+__all__ = ["Batch", "current_batch", "run_worlds", "split_worlds"]

@@ -85,6 +85,7 @@ class Params:
             raise ConfigError(f"slab_gap = {self.slab_gap} must be > 1 (thickness / largest diameter)")
         if self.domain_width < self.container_width + 2.0 * self.wall_diameter:
             raise ConfigError(f"domain_width = {self.domain_width} m must hold the container and its walls")
+        particle_material(self)  # young, poisson, friction, damping_ratio: refused by name before any run
 
     @property
     def radius_max(self) -> float:

@@ -61,6 +61,16 @@ DESCRIPTION = "the paper's case: 49 particles, 20 mm container, water, 200 gal a
 #: measurement (6.7-487 Pa against a bound of 0.57, benchmarks/rest_drift.py), the float64 build passed
 CUDA_PRECISION = "float64"
 log = logging.getLogger("warpdem")
+#: what an ensemble (warpdem run --replicas) draws per world: summary keys, and history.csv's columns
+ENSEMBLE_METRICS = (
+    "peak_p_ex_Pa",
+    "paper.P1_contrast.corr_with_displacement",
+    "paper.P2_flow.corr_flow_dp",
+    "paper.P3_excursions.median_decay_s",
+    "paper.P4_ejections.count_ever",
+    "packing_porosity",
+)
+ENSEMBLE_HISTORY = ("history.csv", ("max_abs_p_ex", "mean_p_ex"))
 
 
 @dataclass(frozen=True)
@@ -151,13 +161,27 @@ def cache_dir() -> Path:
     return cache_root() / "packings"
 
 
+def prepare_key(p: Params) -> str:
+    """The settled packing a run starts from: ``p.packing``, else its cache file (one per deposition's
+    parameters and code)."""
+    if p.packing:
+        return p.packing
+    dp = deposit_params(p, preparation=True)
+    key = json.dumps(deposit.packing_key(dp), sort_keys=True, default=list)
+    return str(cache_dir() / f"seed-{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz")
+
+
+def prepare(p: Params, out: Path, device: str, quiet: bool) -> str:
+    """Make the settled packing of ``p`` if it is not cached (an ensemble's first stage); its path."""
+    return settled_packing(p, out, device, quiet)[1]
+
+
 def settled_packing(p: Params, out: Path, device: str, quiet: bool) -> tuple[dict, str]:
     """The settled packing (npz contents): ``p.packing``, else the cache, else a new deposition."""
     if p.packing:
         return dict(np.load(p.packing)), p.packing
     dp = deposit_params(p, preparation=True)
-    key = json.dumps(deposit.packing_key(dp), sort_keys=True, default=list)
-    path = cache_dir() / f"seed-{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz"
+    path = Path(prepare_key(p))
     if not path.exists():
         log.info("no cached packing for these parameters: depositing in water (%s)", path)
         folder = out / "deposit"
@@ -355,7 +379,11 @@ def shaking_simulation(p: Params, data: dict, device: str):
     return sim, table
 
 
-def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | None = None) -> dict:
+def run(
+    p: Params, out: Path, device: str, quiet: bool = False, resume: Path | None = None, figures: bool = True
+) -> dict:
+    """The shaking run in ``out``; ``figures`` = False (the worlds of an ensemble not kept) writes no USD
+    and no figures, the numbers (histories, cells, snapshots, summary) all the same."""
     p.validate()
     if p.shaking == "kinematic" and p.pore_pressure == "gated_storage":
         log.warning(
@@ -382,9 +410,11 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
     record = FrameRecord(["p_ex", "r_u", "porosity", "velocity", "contact_force", "outside", "flow"])
     flow_faces = container_flow_faces(grid, lo, hi)
     figure_frames = {round(t / p.shake_frame_interval): t for t in p.figure_times}
-    usd = UsdWriter(
-        out / "shaking.usdc", frame_rate=1.0 / p.shake_frame_interval, save_every=20, append=resume is not None
-    )
+    usd = None
+    if figures:
+        usd = UsdWriter(
+            out / "shaking.usdc", frame_rate=1.0 / p.shake_frame_interval, save_every=20, append=resume is not None
+        )
     with np.errstate(divide="ignore", invalid="ignore"):
         r_u_scale = np.where(sigma_v0 > 0, 1.0 / sigma_v0, np.nan)
 
@@ -416,16 +446,10 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
             outside=outside.astype(np.int8),
             flow=np.array([flow]),
         )
-        usd.add_particle_frame(k, st.x, model.host.radius, st.v, st.x - x0, model.host.fixed)
-        usd.add_fluid_frame(
-            k,
-            centers,
-            vel,
-            fluid.total_pressure((0, 0, -p.gravity)).reshape(-1) + s.pore_pressure.cell_p_ex.numpy().reshape(-1),
-            p_ex,
-            eps,
-            cell_size=min(grid.spacing),
-        )
+        if usd is not None:
+            usd.add_particle_frame(k, st.x, model.host.radius, st.v, st.x - x0, model.host.fixed)
+            total = fluid.total_pressure((0, 0, -p.gravity)).reshape(-1) + s.pore_pressure.cell_p_ex.numpy().reshape(-1)
+            usd.add_fluid_frame(k, centers, vel, total, p_ex, eps, cell_size=min(grid.spacing))
         if k in figure_frames:
             tag = f"{figure_frames[k]:.3f}"
             for name, val in (("x", st.x), ("disp", st.x - x0), ("p_ex", p_ex), ("velocity", vel)):
@@ -444,7 +468,8 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
             resume=resume,
         )
     finally:
-        usd.close()
+        if usd is not None:
+            usd.close()
         history.write_csv(out / "history.csv")
         atomic_save_npz(
             out / "cells.npz",
@@ -464,7 +489,8 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
             shape=np.asarray(grid.shape),
             **record.snapshots,
         )
-    plot(out)
+    if figures:
+        plot(out)
     h = np.genfromtxt(out / "history.csv", delimiter=",", names=True)
     pcells = np.stack([h[f"p_ex_{c}"] for c in range(ncell)], axis=1)
     peak = np.unravel_index(int(np.argmax(np.abs(pcells))), pcells.shape)

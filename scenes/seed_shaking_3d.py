@@ -11,7 +11,14 @@ from dataclasses import dataclass
 
 from warpdem.scene import param, scene_main
 from warpdem.scenes import seed_shaking
-from warpdem.scenes.seed_shaking import plot, run  # noqa: F401 - the scene's entry points
+from warpdem.scenes.seed_shaking import (  # noqa: F401 - the scene's entry points
+    ENSEMBLE_HISTORY,
+    ENSEMBLE_METRICS,
+    plot,
+    prepare,
+    prepare_key,
+    run,
+)
 
 DESCRIPTION = "the paper's case in full 3-D: 343 particles in a 20 mm cube container, 5 x 5 x 5 cells"
 CUDA_PRECISION = "float64"  # on CUDA, as the slab (scenes/seed_shaking.py)

@@ -3,14 +3,13 @@ checkpoints, and SIGINT followed by --resume giving the state of an uninterrupte
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import interrupt_when_written
 
 import warpdem as wd
 from warpdem.runner import run_frames
@@ -112,12 +111,7 @@ def test_sigint_then_resume_equals_uninterrupted(tmp_path):
         [*CLI, "run", "deposit", *settings, "--out", str(part)], stderr=subprocess.PIPE, text=True, env=env
     )
     ckpt = part / "checkpoint.npz"
-    deadline = time.time() + 300
-    while not ckpt.exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.05)
-    assert proc.poll() is None, "the run ended before it could be interrupted"
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=300)
+    err = interrupt_when_written(proc, ckpt)
     assert proc.returncode == 130, err
     assert "resume" in err
     t_stop = float(np.load(ckpt)["state_clock_time"][0])

@@ -8,6 +8,7 @@ reads what other lanes wrote in the first.
 import numpy as np
 import pytest
 import warp as wp
+from conftest import assert_same_state
 
 import warpdem as wd
 from warpdem.errors import ConfigError
@@ -245,12 +246,6 @@ def _seed_sims(tmp_path, monkeypatch, fluid_substeps, block_dim, contact_lanes=1
     return sims
 
 
-def _assert_same_state(a, b):
-    ha, hb = a._host_copy(), b._host_copy()
-    differ = [k for k in ha if not np.array_equal(ha[k], hb[k])]
-    assert not differ, f"arrays that differ: {differ}"
-
-
 def test_persistent_kernel_matches_the_captured_graph_bit_for_bit(tmp_path, monkeypatch):
     """The seed slab (12 free particles, fluid every 3 steps: two step structures, period 6) over
     300 steps from a phase that is not 0, with the first neighbour build inside the kernel."""
@@ -261,7 +256,7 @@ def test_persistent_kernel_matches_the_captured_graph_bit_for_bit(tmp_path, monk
     assert persistent._graphs["persistent"].source_variants == 2
     stats = persistent.fluid.solver_stats.numpy()
     assert stats[1] > 0  # HSMAC swept inside the kernel
-    _assert_same_state(graph, persistent)
+    assert_same_state(graph, persistent)
 
 
 @pytest.mark.parametrize("concurrent", [False, True])
@@ -277,7 +272,7 @@ def test_persistent_kernel_with_a_block_of_lanes(tmp_path, monkeypatch, concurre
     assert graph.contact_lanes == persistent.contact_lanes == 3
     for sim in (graph, persistent):
         sim.step(60)
-    _assert_same_state(graph, persistent)
+    assert_same_state(graph, persistent)
     if concurrent:  # the slab's step has such groups (e.g. the solid volume beside the exchange scatter)
         joint = persistent._graphs["persistent"].joint_groups
         assert any("accumulate_solid_volume" in g and "scatter_exchange" in g for g in joint), joint
@@ -294,7 +289,7 @@ def test_independent_operations_side_by_side_change_no_bit(tmp_path, monkeypatch
     for sim in (graph, persistent):
         sim.step(100)
         sim.step(200)
-    _assert_same_state(graph, persistent)
+    assert_same_state(graph, persistent)
 
 
 def test_step_kernel_choices_are_checked():

@@ -1,7 +1,8 @@
 """The ``warpdem`` command: run, list and inspect scenes.
 
 warpdem run SCENE [--device D] [--precision float32|float64] [--out DIR] [--set k=v ...] [--config F.toml]
-            [--force] [--quiet]
+            [--force] [--quiet] [--duration T] [--resume CHECKPOINT]
+            [--replicas M] [--sweep key=v1,v2,...]... [--keep i,j,...]   (an ensemble: warpdem/replicas.py)
 warpdem list
 warpdem info DIR
 """
@@ -61,6 +62,10 @@ def _cmd_list(_args) -> int:
 def _cmd_run(args) -> int:
     name = args.scene
     resume = None
+    if args.resume and _ensemble_file(args.resume) is not None:
+        return _cmd_run_ensemble(args, _ensemble_file(args.resume))
+    if args.replicas is not None or args.sweep or args.keep is not None:
+        return _cmd_run_ensemble(args, None)
     if args.resume:
         resume = Path(args.resume)
         cfg = resume.parent / "config.toml"
@@ -77,14 +82,67 @@ def _cmd_run(args) -> int:
     select_precision(scene_precision(module, args.device, run_precision(args)), command_line=args.command_line)
     overrides = {}
     if args.duration is not None:
-        fields = {f.name for f in dataclasses.fields(module.Params)}
-        key = "duration" if "duration" in fields else "max_duration"
-        if key not in fields:
-            raise ConfigError(f"scene {name} has no duration parameter")
-        overrides[key] = args.duration
+        overrides[_duration_key(module, name)] = args.duration
     summary = run_scene(module, name, args, overrides, resume=resume)
     print(json.dumps(summary, indent=2, default=str))
     return 0
+
+
+def _ensemble_file(path: str) -> Path | None:
+    """``--resume`` of an ensemble: its ensemble.toml, or the folder holding one (else None)."""
+    from .replicas import ENSEMBLE_FILE
+
+    p = Path(path)
+    if p.is_dir() and (p / ENSEMBLE_FILE).exists():
+        return p / ENSEMBLE_FILE
+    return p if p.name == ENSEMBLE_FILE else None
+
+
+def _cmd_run_ensemble(args, resume: Path | None) -> int:
+    """``--replicas M --sweep key=v1,v2 --keep i,j`` (warpdem/replicas.py); ``--resume OUT/ensemble.toml``."""
+    from .replicas import run_ensemble
+    from .scene import prepare_out, scene_params
+
+    name = args.scene
+    if resume is not None:
+        if not resume.exists():
+            raise ConfigError(f"--resume {resume}: no such file")
+        if args.replicas is not None or args.sweep or args.keep is not None:
+            raise ConfigError("--resume of an ensemble takes its replicas, sweeps and --keep from its ensemble.toml")
+        args.config = str(resume)
+        name = name or load_toml_scene(args.config)
+        args.device = args.device or load_toml_value(args.config, "device")
+        replicas = int(load_toml_value(args.config, "replicas"))
+        sweeps = list(load_toml_value(args.config, "sweep") or [])
+        keep = load_toml_value(args.config, "keep")
+    else:
+        replicas, sweeps, keep = (1 if args.replicas is None else args.replicas), list(args.sweep), args.keep
+    if name is None:
+        raise ConfigError("warpdem run --replicas needs a SCENE")
+    module, name = load_scene(name)
+    devices = [d.strip() for d in (args.device or "").split(",") if d.strip()] or [None]
+    select_precision(scene_precision(module, devices[0], run_precision(args)), command_line=args.command_line)
+    overrides = {}
+    if args.duration is not None:
+        overrides[_duration_key(module, name)] = args.duration
+    params = scene_params(module, args, overrides)
+    out = resume.parent if resume is not None else prepare_out(args.out or Path("runs") / name, args.force)
+    from .scene import resolve_device
+
+    devices = [resolve_device(d) for d in devices]
+    summary = run_ensemble(
+        module, name, params, out, devices, replicas, sweeps, keep, quiet=args.quiet, resume=resume is not None
+    )
+    print(json.dumps({k: v for k, v in summary.items() if k != "combinations"}, indent=2, default=str))
+    return 0
+
+
+def _duration_key(module, name: str) -> str:
+    fields = {f.name for f in dataclasses.fields(module.Params)}
+    key = "duration" if "duration" in fields else "max_duration"
+    if key not in fields:
+        raise ConfigError(f"scene {name} has no duration parameter")
+    return key
 
 
 def run_precision(args) -> str | None:
@@ -157,7 +215,25 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="run a scene")
     run.add_argument("scene", nargs="?", help="scene name (see `warpdem list`) or path to a scene script")
     run.add_argument("--duration", type=float, default=None, help="simulated time [s]")
-    run.add_argument("--resume", default=None, metavar="CHECKPOINT", help="continue a run from its checkpoint.npz")
+    run.add_argument(
+        "--resume",
+        default=None,
+        metavar="CHECKPOINT",
+        help="continue a run from its checkpoint.npz (an ensemble: from its ensemble.toml)",
+    )
+    run.add_argument(
+        "--replicas", type=int, default=None, metavar="M", help="an ensemble: M worlds (seeds seed..seed+M-1) per sweep"
+    )
+    run.add_argument(
+        "--sweep",
+        action="append",
+        default=[],
+        metavar="KEY=V1,V2,...",
+        help="an ensemble over these values of a scene parameter (repeatable: every combination)",
+    )
+    run.add_argument(
+        "--keep", default=None, metavar="I,J,...", help="ensemble worlds that write USD and figures (default: 0)"
+    )
     add_common_arguments(run)
     run.set_defaults(func=_cmd_run)
     lst = sub.add_parser("list", help="list the scenes")

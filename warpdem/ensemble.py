@@ -151,6 +151,23 @@ class Batch:
         self._lockstep.wait_for_step(sim, steps)
 
 
+class _OncePerMessage(logging.Filter):
+    """While worlds run: a message logged from a world thread shows once, not once per world."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seen: set[str] = set()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if not threading.current_thread().name.startswith("world-"):
+            return True
+        text = record.getMessage()
+        if text in self.seen:
+            return False
+        self.seen.add(text)
+        return True
+
+
 class _Lockstep:
     """The turns of :func:`run_worlds`: one world thread runs at a time; the main thread advances the
     waiting worlds together once every unfinished world waits in a step call."""
@@ -193,14 +210,13 @@ class _Lockstep:
             self.cond.wait_for(lambda: self.turn is None)
 
 
-def run_worlds(tasks: Sequence[Callable[[], object]], progress: Callable[[int, int], None] | None = None) -> list:
+def run_worlds(tasks: Sequence[Callable[[], object]], progress: Callable[[int, int, int], None] | None = None) -> list:
     """Run ``tasks`` (one per world; each builds and runs its own simulations) in lockstep, their
     steps batched (module docstring).  Returns, per world, what its task returned or the exception it
     raised (an exception ends that world only; :class:`KeyboardInterrupt` and
     :class:`warpdem.runner.Interrupted` end every world at its next output frame, each having written
-    its checkpoint).  ``progress(finished, total)`` is called as worlds finish."""
-    from .runner import shared_signals
-
+    its checkpoint).  ``progress(finished worlds, worlds, world-steps so far)`` is called after every
+    batched call."""
     batch = Batch()
     lock = _Lockstep(batch, len(tasks))
     batch._lockstep = lock
@@ -218,18 +234,29 @@ def run_worlds(tasks: Sequence[Callable[[], object]], progress: Callable[[int, i
             lock.finish(w)
 
     threads = [threading.Thread(target=body, args=(w, t), daemon=True, name=f"world-{w}") for w, t in enumerate(tasks)]
+    once = _OncePerMessage()
+    log.addFilter(once)
+    try:
+        _lockstep_loop(tasks, threads, lock, batch, progress)
+    finally:
+        log.removeFilter(once)
+    return results
+
+
+def _lockstep_loop(tasks, threads, lock: _Lockstep, batch: Batch, progress) -> None:
+    """The main thread's part of :func:`run_worlds`."""
+    from .runner import shared_signals
+
     with shared_signals():
         for t in threads:
             t.start()
-        finished = 0
+        world_steps = 0
         while True:
             for w in range(len(tasks)):  # every ready world runs until it waits or finishes, in world order
                 if lock.state[w] == "ready":
                     lock.give_turn(w)
-            done = sum(s == "done" for s in lock.state)
-            if done != finished and progress is not None:
-                progress(done, len(tasks))
-            finished = done
+            if progress is not None:
+                progress(sum(s == "done" for s in lock.state), len(tasks), world_steps)
             waiting = [w for w, s in enumerate(lock.state) if s == "waiting"]
             if not waiting:
                 break
@@ -237,6 +264,7 @@ def run_worlds(tasks: Sequence[Callable[[], object]], progress: Callable[[int, i
             for w in waiting:
                 by_steps.setdefault(lock.requests[w][1], []).append(w)
             for steps, worlds in by_steps.items():
+                world_steps += steps * len(worlds)
                 try:
                     batch.advance([lock.requests[w][0] for w in worlds], steps)
                 except Exception as exc:  # e.g. buffers that kept overflowing: those worlds fail
@@ -246,7 +274,6 @@ def run_worlds(tasks: Sequence[Callable[[], object]], progress: Callable[[int, i
                 lock.state[w] = "ready"
     for t in threads:
         t.join()
-    return results
 
 
 def split_worlds(count: int, devices: Sequence[str]) -> list[str]:

@@ -276,6 +276,14 @@ def select_precision(requested: str | None, command_line: bool) -> None:
     os.execv(sys.executable, sys.orig_argv)
 
 
+def scene_params(module, args: argparse.Namespace, flag_overrides: dict[str, Any] | None = None):
+    """The scene's parameters: defaults < --config < flags < --set."""
+    params = module.Params()
+    if args.config:
+        params = apply_overrides(params, load_toml(args.config))
+    return apply_overrides(params, dict(flag_overrides or {}, **parse_set(args.set)))
+
+
 def run_scene(
     module, name: str, args: argparse.Namespace, flag_overrides: dict[str, Any] | None = None, resume=None
 ) -> dict:
@@ -284,10 +292,7 @@ def run_scene(
     With ``resume`` (a checkpoint in a previous run's folder) the run continues in that folder with the
     parameters of its ``config.toml``.
     """
-    params = module.Params()
-    if args.config:
-        params = apply_overrides(params, load_toml(args.config))
-    params = apply_overrides(params, dict(flag_overrides or {}, **parse_set(args.set)))
+    params = scene_params(module, args, flag_overrides)
     device = resolve_device(args.device)
     if resume is not None:
         out = Path(resume).parent

@@ -1,0 +1,434 @@
+"""``warpdem run SCENE --replicas M [--sweep key=v1,v2,...]...``: a scene once per world, batched.
+
+Worlds.  For every combination of the swept values (the Cartesian product, in the order the
+``--sweep`` flags are given, the last fastest) there are M replicas; replica r has the scene's
+``seed`` parameter + r (its own deposition, for the seed scenes).  World w = combination c, replica r
+with w = c M + r.  Any scene parameter may be swept, and varies per world.  Worlds whose steps have
+the same structure run in one launch of the persistent step kernel (amplitude, frequency,
+bulk_modulus, friction, dt, the packing...); parameters that change the structure (``pore_pressure``,
+``fluid_substeps``, ``drag``, ``open_top``, ``shaking``) make one launch per structure.
+
+Each world runs the scene's own ``run`` (:func:`warpdem.ensemble.run_worlds`) in
+``OUT/worlds/wNNNNN`` (its ``config.toml`` repeats it alone), with USD and figures for the worlds of
+``--keep`` only (scenes whose ``run`` takes ``figures``).  A scene with a ``prepare(params, out,
+device, quiet)`` step (the seed scenes: their deposition) has it run first, once per distinct
+``prepare_key(params)``, batched the same way.
+
+Outputs in OUT: ``replicas.csv`` (one row per world: its seed, swept values, status and every number
+of its summary, nested keys joined by dots), ``summary.json`` (per combination: count, mean, standard
+deviation, 10/50/90 % quantiles, min and max of each number), ``histograms.png`` (the scene's
+``ENSEMBLE_METRICS``), ``history_band.png`` (the median and 10-90 % band of the scene's
+``ENSEMBLE_HISTORY`` columns per combination), ``sweep_<key>.png`` (each metric against the swept
+value, median and 10-90 % range), ``ensemble.toml`` (``warpdem run --resume OUT/ensemble.toml``
+continues an interrupted ensemble: finished worlds are kept, the others resume from their checkpoints).
+"""
+
+from __future__ import annotations
+
+import csv
+import inspect
+import itertools
+import json
+import logging
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import precision
+from .errors import ConfigError
+from .runner import Interrupted
+from .scene import _coerce, apply_overrides, atomic_write_text, params_to_toml, resolve_device, write_json
+
+log = logging.getLogger("warpdem")
+
+#: the file that describes an ensemble run (and resumes it)
+ENSEMBLE_FILE = "ensemble.toml"
+#: quantiles of summary.json
+QUANTILES = (0.1, 0.5, 0.9)
+
+
+def parse_sweeps(items: list[str], params) -> list[tuple[str, list]]:
+    """``["key=v1,v2", ...]`` -> [(key, [typed values])]; every problem named."""
+    import dataclasses
+    import difflib
+
+    fields = {f.name: f for f in dataclasses.fields(params)}
+    out: list[tuple[str, list]] = []
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"--sweep {item!r} must have the form key=v1,v2,...")
+        key, text = (s.strip() for s in item.split("=", 1))
+        name = key.replace("-", "_")
+        if name not in fields:
+            close = difflib.get_close_matches(name, list(fields), n=1)
+            hint = f"; did you mean '{close[0]}'?" if close else ""
+            raise ConfigError(f"--sweep: unknown parameter '{key}' for this scene{hint}")
+        if any(name == k for k, _ in out):
+            raise ConfigError(f"--sweep {name} is given twice: list all its values in one flag")
+        example = getattr(params, name)
+        if isinstance(example, tuple):
+            raise ConfigError(f"--sweep {name}: a parameter of several numbers cannot be swept")
+        values = [v.strip() for v in text.split(",")]
+        if not text or any(v == "" for v in values):
+            raise ConfigError(f"--sweep {item!r}: every value must be non-empty (key=v1,v2,...)")
+        typed = [_coerce(name, v, example) for v in values]
+        if len(set(map(repr, typed))) != len(typed):
+            raise ConfigError(f"--sweep {item!r}: a value is repeated")
+        out.append((name, typed))
+    return out
+
+
+def world_params(params, replicas: int, sweeps: list[tuple[str, list]]) -> list[tuple[object, dict, int]]:
+    """[(params, swept values, replica)] per world (module docstring), each validated."""
+    if isinstance(replicas, bool) or not isinstance(replicas, int) or replicas < 1:
+        raise ConfigError(f"--replicas {replicas!r} must be an integer >= 1")
+    has_seed = hasattr(params, "seed")
+    if replicas > 1 and not has_seed:
+        raise ConfigError(f"--replicas {replicas}: this scene has no 'seed' parameter, so its replicas would be equal")
+    if replicas > 1 and any(k == "seed" for k, _ in sweeps):
+        raise ConfigError("--sweep seed with --replicas > 1: the replicas already take seeds seed, seed + 1, ...")
+    keys = [k for k, _ in sweeps]
+    worlds = []
+    for combo in itertools.product(*[v for _, v in sweeps]):
+        swept = dict(zip(keys, combo, strict=True))
+        for r in range(replicas):
+            changes = dict(swept)
+            if has_seed and "seed" not in swept:
+                changes["seed"] = params.seed + r
+            worlds.append((apply_overrides(params, changes), swept, r))
+    return worlds
+
+
+def parse_keep(text: str | None, count: int) -> set[int]:
+    """``--keep i,j,...`` (default "0"): the worlds that write USD and figures."""
+    text = "0" if text is None else text
+    try:
+        keep = {int(v) for v in text.split(",") if v.strip()}
+    except ValueError:
+        raise ConfigError(f"--keep {text!r} must be world numbers separated by commas (e.g. 0,5)") from None
+    bad = sorted(k for k in keep if not 0 <= k < count)
+    if bad:
+        raise ConfigError(f"--keep {bad[0]}: worlds are numbered 0..{count - 1}")
+    return keep
+
+
+def flatten(summary: dict, prefix: str = "") -> dict[str, float]:
+    """The numbers of a (nested) summary: {dotted key: value}; booleans as 0/1, lists and text left out."""
+    out: dict[str, float] = {}
+    for k, v in summary.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flatten(v, key + "."))
+        elif isinstance(v, bool):
+            out[key] = float(v)
+        elif isinstance(v, int | float) and not isinstance(v, bool):
+            out[key] = float(v)
+    return out
+
+
+def statistics(values: list[float]) -> dict:
+    """count, mean, std (n - 1), quantiles, min, max of the finite values (None where there are none)."""
+    a = np.asarray([v for v in values if v is not None and math.isfinite(v)], np.float64)
+    if a.size == 0:
+        return {"count": 0}
+    out = {"count": int(a.size), "mean": float(a.mean()), "std": float(a.std(ddof=1)) if a.size > 1 else 0.0}
+    for q in QUANTILES:
+        out[f"q{round(100 * q):02d}"] = float(np.quantile(a, q))
+    out.update(min=float(a.min()), max=float(a.max()))
+    return out
+
+
+def run_ensemble(
+    module,
+    name: str,
+    params,
+    out: Path,
+    devices: list[str],
+    replicas: int,
+    sweep_items: list[str],
+    keep_text: str | None,
+    quiet: bool = False,
+    resume: bool = False,
+) -> dict:
+    """Run the ensemble (module docstring) and write its files; returns summary.json's contents."""
+    from .ensemble import run_worlds, split_worlds
+
+    sweeps = parse_sweeps(sweep_items, params)
+    worlds = world_params(params, replicas, sweeps)
+    keep = parse_keep(keep_text, len(worlds))
+    devices = [resolve_device(d) for d in devices]
+    placed = split_worlds(len(worlds), devices)
+    atomic_write_text(
+        out / ENSEMBLE_FILE,
+        params_to_toml(
+            name,
+            params,
+            {
+                "device": ",".join(devices),
+                "precision": precision.PRECISION,
+                "replicas": replicas,
+                "sweep": list(sweep_items),
+                "keep": ",".join(str(k) for k in sorted(keep)),
+            },
+        ),
+    )
+    log.info(
+        "%d worlds (%d combination(s) x %d replicas) on %s",
+        len(worlds),
+        len(worlds) // replicas,
+        replicas,
+        ", ".join(devices),
+    )
+    start = time.perf_counter()
+    reporter = _Progress(quiet)
+    if hasattr(module, "prepare"):  # e.g. the depositions, once per distinct packing, batched
+        distinct: dict = {}
+        for (p, _swept, _r), dev in zip(worlds, placed, strict=True):
+            distinct.setdefault((module.prepare_key(p), dev), p)
+        tasks = [
+            _bind(module.prepare, p, out / "prepare" / f"p{k:05d}", dev, True)
+            for k, ((_key, dev), p) in enumerate(distinct.items())
+        ]
+        log.info("preparing %d distinct packing(s)", len(tasks))
+        results = run_worlds(tasks, progress=reporter("prepared"))
+        _raise_first(results, "preparation")
+    figures = "figures" in inspect.signature(module.run).parameters
+    tasks = [
+        _world_task(module, name, p, out / "worlds" / f"w{w:05d}", dev, figures and w in keep, resume)
+        for w, ((p, _swept, _r), dev) in enumerate(zip(worlds, placed, strict=True))
+    ]
+    results = run_worlds(tasks, progress=reporter("finished"))
+    reporter.close()
+    wall = time.perf_counter() - start
+    interrupted = [r for r in results if isinstance(r, Interrupted | KeyboardInterrupt)]
+    summary = _write_outputs(module, out, worlds, sweeps, results, wall)
+    for w, r in enumerate(results):
+        if isinstance(r, ConfigError):  # a parameter of that world (the others ran; replicas.csv says which)
+            swept = ", ".join(f"{k} = {v}" for k, v in worlds[w][1].items())
+            raise ConfigError(f"world {w} ({swept or 'replica ' + str(worlds[w][2])}): {r}")
+    if interrupted:
+        log.warning("ensemble stopped; resume with: warpdem run --resume %s", out / ENSEMBLE_FILE)
+        raise interrupted[0] if isinstance(interrupted[0], Interrupted) else Interrupted(2)
+    return summary
+
+
+class _Progress:
+    """Progress of the worlds (a line every 2 s at most)."""
+
+    def __init__(self, quiet: bool) -> None:
+        self.quiet, self.last, self.start = quiet, 0.0, time.perf_counter()
+
+    def __call__(self, what: str):
+        def report(done: int, total: int, world_steps: int) -> None:
+            now = time.perf_counter()
+            if self.quiet or (now - self.last < 2.0 and done < total):
+                return
+            self.last = now
+            rate = world_steps / max(now - self.start, 1e-9)
+            log.info("worlds %s: %d / %d, %.3g world-steps/s", what, done, total, rate)
+
+        return report
+
+    def close(self) -> None:
+        pass
+
+
+def _bind(fn, *args):
+    return lambda: fn(*args)
+
+
+def _raise_first(results: list, stage: str) -> None:
+    for r in results:
+        if isinstance(r, Interrupted | KeyboardInterrupt):
+            raise r if isinstance(r, Interrupted) else Interrupted(2)
+    for r in results:
+        if isinstance(r, ConfigError):
+            raise r
+        if isinstance(r, BaseException):
+            raise type(r)(f"{stage} failed: {r}") from r
+
+
+def _world_task(module, name: str, p, folder: Path, device: str, figures: bool, resume: bool):
+    def task() -> dict:
+        done = folder / "summary.json"
+        if resume and done.exists():
+            return json.loads(done.read_text())
+        kwargs = {}
+        ckpt = folder / "checkpoint.npz"
+        if resume and ckpt.exists():
+            kwargs["resume"] = ckpt
+        if "figures" in inspect.signature(module.run).parameters:
+            kwargs["figures"] = figures
+        folder.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(
+            folder / "config.toml", params_to_toml(name, p, {"device": device, "precision": precision.PRECISION})
+        )
+        start = time.perf_counter()
+        summary = module.run(p, folder, device=device, quiet=True, **kwargs)
+        summary.setdefault("wall_time_s", time.perf_counter() - start)
+        summary.setdefault("scene", name)
+        summary.setdefault("device", device)
+        summary.setdefault("precision", precision.PRECISION)
+        write_json(done, summary)
+        return summary
+
+    return task
+
+
+def _write_outputs(module, out: Path, worlds, sweeps, results, wall: float) -> dict:
+    keys = [k for k, _ in sweeps]
+    rows = []
+    for w, ((p, swept, r), res) in enumerate(zip(worlds, results, strict=True)):
+        row = {"world": w, "replica": r, "seed": getattr(p, "seed", "")}
+        row.update({k: swept[k] for k in keys})
+        if isinstance(res, dict):
+            row["status"] = "ok"
+            row.update(flatten(res))
+        else:
+            row["status"] = f"{type(res).__name__}: {res}".replace("\n", " ")
+        rows.append(row)
+    fixed = ["world", "replica", "seed", *keys, "status"]
+    numbers = sorted({c for row in rows for c in row if c not in fixed})
+    with open(out / "replicas.csv.tmp", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fixed + numbers, restval="")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: (f"{v:.9g}" if isinstance(v, float) else v) for k, v in row.items()})
+    (out / "replicas.csv.tmp").replace(out / "replicas.csv")
+    combos = []
+    for combo in itertools.product(*[v for _, v in sweeps]):
+        swept = dict(zip(keys, combo, strict=True))
+        members = [row for row in rows if all(row[k] == v for k, v in swept.items())]
+        ok = [row for row in members if row["status"] == "ok"]
+        combos.append(
+            {
+                "sweep": swept,
+                "worlds": len(members),
+                "failed": len(members) - len(ok),
+                "statistics": {c: statistics([row.get(c) for row in ok]) for c in numbers},
+            }
+        )
+    steps = sum(row.get("steps", 0) or 0 for row in rows if row["status"] == "ok")
+    summary = {
+        "worlds": len(rows),
+        "replicas": 1 + max(row["replica"] for row in rows),
+        "sweeps": {k: v for k, v in sweeps},
+        "failed": sum(row["status"] != "ok" for row in rows),
+        "wall_time_s": wall,
+        "world_steps": steps,
+        "world_steps_per_second": steps / wall if wall > 0 else None,
+        "combinations": combos,
+    }
+    write_json(out / "summary.json", summary)
+    try:
+        plot(out, module, rows, sweeps)
+    except Exception as exc:  # the numbers are written; a figure that cannot be drawn is reported
+        log.warning("ensemble figures not drawn: %s", exc)
+    return summary
+
+
+def _metrics(module, rows) -> list[str]:
+    names = list(getattr(module, "ENSEMBLE_METRICS", ()))
+    have = {c for row in rows for c in row}
+    return [m for m in names if m in have]
+
+
+def plot(out: Path, module, rows: list[dict], sweeps) -> list[Path]:
+    """histograms.png, history_band.png and sweep_<key>.png (module docstring)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = [k for k, _ in sweeps]
+    ok = [row for row in rows if row["status"] == "ok"]
+    combos = [dict(zip(keys, c, strict=True)) for c in itertools.product(*[v for _, v in sweeps])]
+
+    def label(swept: dict) -> str:
+        return ", ".join(f"{k} = {v}" for k, v in swept.items()) or "all worlds"
+
+    def members(swept: dict) -> list[dict]:
+        return [row for row in ok if all(row[k] == v for k, v in swept.items())]
+
+    paths = []
+    metrics = _metrics(module, ok)
+
+    def panels():
+        cols = min(3, len(metrics))
+        rows = -(-len(metrics) // cols)
+        fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.0 * rows), constrained_layout=True, squeeze=False)
+        for ax in axes.flat[len(metrics) :]:
+            ax.set_visible(False)
+        return fig, axes.flat[: len(metrics)]
+
+    def short(m: str) -> str:  # a dotted summary key on two lines
+        head, _, tail = m.rpartition(".")
+        return f"{head}\n{tail}" if head else m
+
+    if metrics:
+        fig, axes = panels()
+        for ax, m in zip(axes, metrics, strict=True):
+            for c, swept in enumerate(combos):
+                vals = [row[m] for row in members(swept) if row.get(m) is not None and math.isfinite(row[m])]
+                if vals:
+                    ax.hist(vals, bins=min(30, max(5, len(vals) // 3)), alpha=0.5, color=f"C{c}", label=label(swept))
+            ax.set(xlabel=short(m), ylabel="worlds")
+        axes[0].legend(fontsize=6)
+        fig.savefig(out / "histograms.png", dpi=120)
+        plt.close(fig)
+        paths.append(out / "histograms.png")
+    spec = getattr(module, "ENSEMBLE_HISTORY", None)
+    if spec is not None:
+        filename, columns = spec
+        fig, axes = plt.subplots(len(columns), 1, figsize=(7, 2.6 * len(columns)), sharex=True, squeeze=False)
+        drawn = False
+        for c, swept in enumerate(combos):
+            series = []
+            for row in members(swept):
+                path = out / "worlds" / f"w{row['world']:05d}" / filename
+                if path.exists():
+                    series.append(np.genfromtxt(path, delimiter=",", names=True))
+            if not series:
+                continue
+            n = min(len(s) for s in series)
+            t = np.atleast_1d(series[0]["time"])[:n]
+            for ax, col in zip(axes[:, 0], columns, strict=True):
+                v = np.stack([np.atleast_1d(s[col])[:n] for s in series])
+                lo, med, hi = np.quantile(v, QUANTILES, axis=0)
+                ax.fill_between(t, lo, hi, color=f"C{c}", alpha=0.25, lw=0)
+                ax.plot(t, med, color=f"C{c}", lw=0.8, label=f"{label(swept)} ({len(series)} worlds)")
+                ax.set(ylabel=col)
+                drawn = True
+        if drawn:
+            axes[0, 0].set_title("median and 10-90 % band over the worlds")
+            axes[0, 0].legend(fontsize=6)
+            axes[-1, 0].set(xlabel="time [s]")
+            fig.savefig(out / "history_band.png", dpi=120)
+            paths.append(out / "history_band.png")
+        plt.close(fig)
+    for key, values in sweeps:
+        if not metrics or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in values):
+            continue  # a sweep over names: the histograms show it
+        fig, axes = panels()
+        for ax, m in zip(axes, metrics, strict=True):
+            xs, med, lo, hi = [], [], [], []
+            for v in values:
+                vals = [row[m] for row in ok if row[key] == v and row.get(m) is not None and math.isfinite(row[m])]
+                if vals:
+                    q = np.quantile(vals, QUANTILES)
+                    xs.append(v)
+                    lo.append(q[1] - q[0])
+                    med.append(q[1])
+                    hi.append(q[2] - q[1])
+            ax.errorbar(xs, med, yerr=[lo, hi], fmt="o-", capsize=3)
+            ax.set(xlabel=key, ylabel=short(m))
+        fig.suptitle("median, bars: 10-90 %")
+        fig.savefig(out / f"sweep_{key}.png", dpi=120)
+        plt.close(fig)
+        paths.append(out / f"sweep_{key}.png")
+    return paths
+
+
+__all__ = ["ENSEMBLE_FILE", "flatten", "parse_keep", "parse_sweeps", "run_ensemble", "statistics", "world_params"]

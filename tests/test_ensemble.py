@@ -278,3 +278,25 @@ def test_seed_scene_ensemble_writes_its_figures_for_the_kept_worlds(tmp_path, mo
     # the same seed with either amplitude starts from the same packing
     x0 = [np.load(out / "worlds" / f"w{w:05d}" / "snapshots.npz")["radius"] for w in range(4)]
     assert np.array_equal(x0[0], x0[2]) and not np.array_equal(x0[0], x0[1])
+
+
+def test_a_batch_of_builders_free_falls_each_world():
+    """Batch.from_builders: worlds of different sizes and heights in one launch; each bead falls freely
+    (no contact) by the leapfrog's exact discrete fall g dt^2 n (n + 1) / 2 (velocity first, then
+    position) within float32 round-off, whatever the other worlds hold."""
+    import warpdem as wd
+
+    mat = wd.Material(young=1e7, poisson=0.3, density=2500.0)
+    builders = []
+    for w in range(3):
+        b = wd.SceneBuilder()
+        b.add_particles([[0.1 * k, 0.0, 1.0 + w] for k in range(w + 1)], 0.01, material=mat)
+        builders.append(b)
+    batch = wd.Batch.from_builders(builders, "cpu", dt=1e-4, step_kernel="persistent", block_dim=1)
+    batch.step(1000)
+    dt, n = 1e-4, 1000
+    for w, sim in enumerate(batch.sims):
+        z = sim.state().x[:, 2]
+        np.testing.assert_allclose(z, 1.0 + w - 9.81 * dt**2 * n * (n + 1) / 2, atol=2e-6 * (1 + w))
+        assert sim.step_count == 1000
+    assert next(iter(batch._plans.values()))[0][1].worlds == 3

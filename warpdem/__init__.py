@@ -6,6 +6,7 @@ from . import precision
 
 precision.install()  # before any kernel module is imported: the float64 build rewrites them
 
+from .ensemble import Batch  # noqa: E402
 from .errors import ConfigError, SimulationError  # noqa: E402
 from .materials import Material  # noqa: E402
 from .model import Model, SceneBuilder, State  # noqa: E402
@@ -15,6 +16,7 @@ from .simulation import Simulation, Sinusoid  # noqa: E402
 wp.config.log_level = wp.LOG_WARNING
 
 __all__ = [
+    "Batch",
     "ConfigError",
     "Material",
     "Model",

@@ -60,6 +60,14 @@ class Batch:
         for s in self.sims:
             s.batch = None  # stepped through step() of this object, not through its own requests
 
+    @classmethod
+    def from_builders(cls, builders: Sequence, device=None, **simulation_kwargs) -> Batch:
+        """A batch of one world per :class:`~warpdem.model.SceneBuilder` (each finalized on ``device``),
+        every Simulation made with ``simulation_kwargs`` (``dt``, ``gravity``, ...)."""
+        from .simulation import Simulation
+
+        return cls([Simulation(b.finalize(device), **simulation_kwargs) for b in builders])
+
     def step(self, steps: int = 1) -> None:
         """Advance every simulation of the batch by ``steps`` steps."""
         steps = int(steps)

@@ -745,7 +745,7 @@ class _StepWriter:
         params = kernel.adj.args
         if len(params) != len(op.args):
             raise UnsupportedStep(f"kernel {kernel.key}: {len(op.args)} arguments for {len(params)} parameters")
-        self.emit(depth, f"# {kernel.key}, dim {op.dim}")
+        self.emit(depth, f"# {kernel.key}")  # (its size is in the tables: worlds of other sizes share the code)
         args = []
         for param, value in zip(params, op.args, strict=True):
             if isinstance(param.type, wp.array):

@@ -4,9 +4,9 @@ Worlds.  For every combination of the swept values (the Cartesian product, in th
 ``--sweep`` flags are given, the last fastest) there are M replicas; replica r has the scene's
 ``seed`` parameter + r (its own deposition, for the seed scenes).  World w = combination c, replica r
 with w = c M + r.  Any scene parameter may be swept, and varies per world.  Worlds whose steps have
-the same structure run in one launch of the persistent step kernel (amplitude, frequency,
-bulk_modulus, friction, dt, the packing...); parameters that change the structure (``pore_pressure``,
-``fluid_substeps``, ``drag``, ``open_top``, ``shaking``) make one launch per structure.
+the same structure run in one launch of the persistent step kernel (for the seed scenes: amplitude,
+frequency, phase, bulk_modulus, friction, dt, drag, open_top, the packing...); parameters that change
+the structure (``pore_pressure``, ``fluid_substeps``, ``shaking``) make one launch per structure.
 
 Each world runs the scene's own ``run`` (:func:`warpdem.ensemble.run_worlds`) in
 ``OUT/worlds/wNNNNN`` (its ``config.toml`` repeats it alone), with USD and figures for the worlds of

@@ -1,0 +1,181 @@
+"""Ensemble throughput: world-steps per second against the number of worlds M (warpdem/ensemble.py).
+
+For each M of ``--worlds`` the seed case's shaking (``--case slab``: 49 beads + the container's fixed
+ones, 25 cells; ``3d``: 343 beads, 125 cells) is built M times from ``--packings`` distinct settled
+packings (seeds 1..K, dealt out in turn: what a world costs does not depend on which packing it holds;
+deposited once and cached by scenes/seed_shaking.py) with the amplitudes spread over 1-3 m/s^2, and
+advanced as one :class:`warpdem.ensemble.Batch`: one launch of the persistent step kernel, one block
+per world.  Timed: ``--steps`` steps after a warm-up stretch (the kernel compiled and loaded), no output
+frames.  Also printed: the set-up (building M simulations, recording and writing the tables), the
+world-steps/s of one world alone with the same kernel (``M = 1``), and the wall time the 1-s case of
+all M worlds would take at the measured rate.
+
+``--column``: the liquefaction column (1e4 beads, 8 x 8 x 24 cells, one world, captured graphs) as a
+per-kernel profile: ``--column-steps`` steps launched one by one under Warp's timing (CUDA events per
+kernel) from the scene's loose initial array (the raining deposit, not the settled one), kernels by
+total time, and the steps/s of the captured graphs.
+
+    python benchmarks/ensemble.py --device cpu --worlds 1 16 64
+    python benchmarks/ensemble.py --device cuda:0 --worlds 1 16 64 256 1024 4096 --block-dim 64 128
+    python benchmarks/ensemble.py --device cuda:0 --case 3d --worlds 1 16 64 --block-dim 128 256
+    python benchmarks/ensemble.py --device cuda:0 --worlds --column
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import time
+
+import warp as wp
+
+from warpdem import precision
+from warpdem.ensemble import Batch
+from warpdem.scene import select_precision
+
+
+def seed_worlds(module, count: int, packings: list[dict], device: str, block_dim: int) -> list:
+    from warpdem.scenes import seed_shaking
+
+    sims = []
+    for w in range(count):
+        p = module.Params(block_dim=block_dim, step_kernel="persistent", amplitude=1.0 + 2.0 * w / max(count - 1, 1))
+        sim, _ = seed_shaking.shaking_simulation(p, packings[w % len(packings)], device)
+        sims.append(sim)
+    return sims
+
+
+def measure_worlds(args, module, packings) -> list[dict]:
+    rows = []
+    for block_dim in args.block_dim:
+        for m in args.worlds:
+            t0 = time.perf_counter()
+            sims = seed_worlds(module, m, packings, args.device, block_dim)
+            batch = Batch(sims)
+            build = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            batch.step(args.warmup)  # records the worlds, writes the tables, compiles (cached) and loads
+            wp.synchronize_device(args.device)
+            setup = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            batch.step(args.steps)
+            wp.synchronize_device(args.device)
+            wall = time.perf_counter() - t0
+            rate = m * args.steps / wall
+            row = {
+                "worlds": m,
+                "block_dim": block_dim,
+                "world_steps_per_s": rate,
+                "us_per_step": 1e6 * wall / args.steps,
+                "one_s_case_all_worlds_s": m * round(1.0 / sims[0].dt) / rate,
+                "build_s": build,
+                "first_steps_s": setup,
+            }
+            rows.append(row)
+            print(
+                f"{m:>6} {block_dim:>5} {rate:>14,.0f} {row['us_per_step']:>10.1f} "
+                f"{row['one_s_case_all_worlds_s']:>12.1f} {build:>8.1f} {setup:>8.1f}",
+                flush=True,
+            )
+            del batch, sims
+    return rows
+
+
+def profile_column(args) -> dict:
+    import warpdem as wd
+    from warpdem.scenes import liquefaction_column as column
+
+    p = column.Params()
+    sim = wd.Simulation(
+        column.build(p, args.device, p.pore_pressure).finalize(device=args.device),
+        dt=p.dt,
+        gravity=(0, 0, -p.gravity),
+        fluid_substeps=p.fluid_substeps,
+        step_kernel="graph",
+    )
+    sim.set_body_acceleration(wd.Sinusoid(amplitude=p.amplitude, frequency=p.frequency, direction=(-1, 0, 0)))
+    sim.step(args.column_steps)  # graphs captured, buffers grown
+    wp.synchronize_device(args.device)
+    t0 = time.perf_counter()
+    sim.step(args.column_steps)
+    wp.synchronize_device(args.device)
+    graph_rate = args.column_steps / (time.perf_counter() - t0)
+    if not wp.get_device(args.device).is_cuda:
+        return {"steps_per_s_graph": graph_rate}
+    wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
+    sim._launch_steps(args.column_steps, sim.step_count)  # the same launches, one by one
+    wp.synchronize_device(args.device)
+    results = wp.timing_end()
+    total: dict[str, list] = {}
+    for r in results:
+        entry = total.setdefault(r.name, [0.0, 0])
+        entry[0] += r.elapsed
+        entry[1] += 1
+    ranked = sorted(total.items(), key=lambda kv: -kv[1][0])
+    kernel_ms = sum(v[0] for v in total.values())
+    print(f"column: {graph_rate:,.0f} steps/s with captured graphs; per-kernel profile of {args.column_steps} steps:")
+    print(f"{'kernel':>60} {'ms':>9} {'% kernels':>9} {'launches':>8} {'us/launch':>9}")
+    for name, (ms, n) in ranked[:25]:
+        print(f"{name[:60]:>60} {ms:>9.2f} {100 * ms / kernel_ms:>9.1f} {n:>8} {1e3 * ms / n:>9.2f}")
+    return {
+        "steps_per_s_graph": graph_rate,
+        "kernel_ms_per_step": kernel_ms / args.column_steps,
+        "kernels": [{"name": k, "ms": v[0], "launches": v[1]} for k, v in ranked],
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--precision", default=None, choices=precision.CHOICES, help="build of the kernels")
+    ap.add_argument("--case", choices=("slab", "3d"), default="slab")
+    ap.add_argument("--worlds", type=int, nargs="*", default=[1, 16, 64], help="the values of M")
+    ap.add_argument("--block-dim", type=int, nargs="+", default=[256], help="threads per world's block")
+    ap.add_argument("--packings", type=int, default=4, help="distinct packings (seeds 1..K) dealt out to the worlds")
+    ap.add_argument(
+        "--packing-files",
+        nargs="*",
+        default=None,
+        help="settled packings (.npz of scenes/deposit.py) to deal out instead",
+    )
+    ap.add_argument("--steps", type=int, default=2000, help="timed steps")
+    ap.add_argument("--warmup", type=int, default=200, help="steps before the timing")
+    ap.add_argument("--column", action="store_true", help="also profile the liquefaction column (one world)")
+    ap.add_argument("--column-steps", type=int, default=200)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    select_precision(args.precision, command_line=True)
+    logging.getLogger("warpdem").setLevel(logging.ERROR)  # M times the seed case's dt-above-Rayleigh warning
+    wp.config.quiet = True
+    wp.init()
+    from warpdem.scenes import seed_shaking, seed_shaking_3d
+
+    module = seed_shaking if args.case == "slab" else seed_shaking_3d
+    out = {"device": args.device, "name": wp.get_device(args.device).name, "case": args.case}
+    out["precision"] = precision.PRECISION
+    print(f"device: {args.device} ({out['name']}), case {args.case}, {precision.PRECISION}", flush=True)
+    if args.worlds:
+        import tempfile
+        from pathlib import Path
+
+        import numpy as np
+
+        packings = [dict(np.load(f)) for f in args.packing_files or []]
+        with tempfile.TemporaryDirectory() as tmp:
+            for seed in range(1, 0 if packings else args.packings + 1):
+                p = dataclasses.replace(module.Params(), seed=seed)
+                packings.append(seed_shaking.settled_packing(p, Path(tmp) / f"s{seed}", args.device, quiet=True)[0])
+        print(f"{'worlds':>6} {'block':>5} {'world-steps/s':>14} {'us/step':>10} {'1-s case [s]':>12} "
+              f"{'build':>8} {'first':>8}")  # fmt: skip
+        out["worlds"] = measure_worlds(args, module, packings)
+    if args.column:
+        out["column"] = profile_column(args)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

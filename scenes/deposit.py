@@ -16,6 +16,7 @@ scene that starts from it starts in equilibrium) for the shaking scenes to reuse
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,16 +26,17 @@ import numpy as np
 import warpdem as wd
 from warpdem import precision
 from warpdem.errors import ConfigError, check_nonnegative, check_positive
+from warpdem.files import load_checked_npz, save_checked_npz
 from warpdem.geometry import container_particles, loose_array
 from warpdem.runner import History, run_frames
-from warpdem.scene import atomic_save_npz, param, scene_main, source_digest
+from warpdem.scene import param, scene_main, source_digest
 from warpdem.usd import UsdWriter, write_particle_frame
 
 DESCRIPTION = "rain the seed case's 49 particles into its 20 mm container of fixed particles (slab; dry or in water)"
 log = logging.getLogger("warpdem")
 #: bumped whenever what a packing file holds changes; a change of the code that makes it changes
 #: the key through ``source_digest`` by itself
-PACKING_FORMAT = 2
+PACKING_FORMAT = 3
 
 
 @dataclass(frozen=True)
@@ -197,6 +199,31 @@ def packing_key(p: Params) -> dict:
     return key
 
 
+def save_packing(path: Path, p: Params, **arrays) -> None:
+    """A packing file: ``arrays`` with the deposition's key (:func:`packing_key`, JSON), a format version
+    and a checksum (warpdem/files.py)."""
+    key = json.dumps(packing_key(p), sort_keys=True, default=list)
+    save_checked_npz(path, "packing", PACKING_FORMAT, key=np.array(key), **arrays)
+
+
+def load_packing(path) -> dict:
+    """The arrays of a :func:`save_packing` file, checked (``CorruptFile`` when it cannot be used)."""
+    return load_checked_npz(path, "packing", PACKING_FORMAT)
+
+
+def packing_differences(data: dict, p: Params) -> list[str]:
+    """How the deposition a packing file was made with differs from the one ``p`` asks for ('key = A in
+    the packing, B here'); the code that made it may differ."""
+    theirs = json.loads(str(data["key"]))
+    ours = json.loads(json.dumps(packing_key(p), sort_keys=True, default=list))
+    out = []
+    for k in sorted((set(theirs) | set(ours)) - {"code"}):
+        a, b = theirs.get(k, "(not set)"), ours.get(k, "(not set)")
+        if a != b:
+            out.append(f"{k} = {a} in the packing, {b} here")
+    return out
+
+
 def packing_porosity(p: Params, x: np.ndarray, radius: np.ndarray) -> float:
     """Porosity [-] of a deposited packing: 1 - V_s / V of the container's inner box (``container_geometry``)
     from its floor up to the highest free bead's centre, V_s the beads' volume below that height (each
@@ -253,7 +280,7 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
     lo, hi = container_geometry(p)
     x, r = s.x[free], sim.model.host.radius[free]
     state = {f"state_{k}": v for k, v in sim.particle_state().items()}  # with the contact history
-    atomic_save_npz(out / "packing.npz", x=x, radius=r, time=s.time, params=repr(packing_key(p)), **state)
+    save_packing(out / "packing.npz", p, x=x, radius=r, time=s.time, **state)
     speed = np.linalg.norm(s.v[free], axis=1)
     return {
         "settled": bool(speed.max() < p.settle_speed),

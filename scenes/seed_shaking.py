@@ -46,6 +46,7 @@ import warpdem as wd
 from warpdem import paper_metrics as pm
 from warpdem.coupling import CouplingConfig
 from warpdem.errors import ConfigError, check_finite, check_nonnegative, check_positive
+from warpdem.files import CorruptFile, move_aside
 from warpdem.kernels.porosity import compute_solid_volume
 from warpdem.pore_pressure import MODELS, PorePressureConfig
 from warpdem.precision import cache_root, np_real, real
@@ -177,26 +178,40 @@ def prepare(p: Params, out: Path, device: str, quiet: bool) -> str:
 
 
 def settled_packing(p: Params, out: Path, device: str, quiet: bool) -> tuple[dict, str]:
-    """The settled packing (npz contents): ``p.packing``, else the cache, else a new deposition."""
-    if p.packing:
-        return dict(np.load(p.packing)), p.packing
+    """The settled packing (npz contents): ``p.packing`` (refused, saying what differs, when it was made
+    for other deposition parameters or another build), else the cache (an entry that cannot be read is
+    reported, moved aside and made again), else a new deposition."""
     dp = deposit_params(p, preparation=True)
-    path = Path(prepare_key(p))
-    if not path.exists():
-        log.info("no cached packing for these parameters: depositing in water (%s)", path)
-        folder = out / "deposit"
-        folder.mkdir(parents=True, exist_ok=True)
-        summary = deposit.run(dp, folder, device=device, quiet=quiet)
-        if not summary["settled"]:
-            raise wd.SimulationError(
-                f"the deposition did not settle within max_duration = {dp.max_duration} s "
-                f"(largest speed {summary['max_speed_m_s']:.3g} m/s): raise max_duration or settle_speed"
+    if p.packing:
+        data = deposit.load_packing(p.packing)
+        differ = deposit.packing_differences(data, dp)
+        if differ:
+            raise ConfigError(
+                f"packing = {p.packing!r} was made for another deposition: {'; '.join(differ)} (set these "
+                "parameters to the packing's, or leave packing empty to deposit one)"
             )
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp.npz")
-        shutil.copyfile(folder / "packing.npz", tmp)
-        os.replace(tmp, path)
-    return dict(np.load(path)), str(path)
+        return data, p.packing
+    path = Path(prepare_key(p))
+    if path.exists():
+        try:
+            return deposit.load_packing(path), str(path)
+        except CorruptFile as exc:
+            bad = move_aside(path)
+            log.warning("the cached packing cannot be used (%s): moved to %s, depositing it again", exc, bad)
+    log.info("no cached packing for these parameters: depositing in water (%s)", path)
+    folder = out / "deposit"
+    folder.mkdir(parents=True, exist_ok=True)
+    summary = deposit.run(dp, folder, device=device, quiet=quiet)
+    if not summary["settled"]:
+        raise wd.SimulationError(
+            f"the deposition did not settle within max_duration = {dp.max_duration} s "
+            f"(largest speed {summary['max_speed_m_s']:.3g} m/s): raise max_duration or settle_speed"
+        )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    shutil.copyfile(folder / "packing.npz", tmp)
+    os.replace(tmp, path)
+    return deposit.load_packing(path), str(path)
 
 
 def start_from_packing(sim, packing: dict) -> None:
@@ -251,7 +266,7 @@ def rest_drift(
     (model, dt [s], the largest initial vertical effective stress sigma'_v0 [Pa], peak |p_ex| [Pa])."""
     dp = deposit.Params(particle_count=particles, settle_speed=2e-3, max_duration=0.6, frame_interval=0.005)
     deposit.run(dp, work, device, quiet=True)
-    d = dict(np.load(work / "packing.npz"))
+    d = deposit.load_packing(work / "packing.npz")
     state = {k[len("state_") :]: v for k, v in d.items() if k.startswith("state_")}
     # let it find its equilibrium in water (buoyancy) with the incompressible fluid first
     wet = Params(particle_count=particles, pore_pressure="conservative", bulk_modulus=1e30)

@@ -1,8 +1,40 @@
 """warpdem: DEM spheres in a porosity-weighted Navier-Stokes fluid, with excess pore water pressure."""
 
+import os
+import sys
+import tempfile
+
 import warp as wp
 
 from . import precision
+
+#: what Warp's native library prints at start-up on a machine without a CUDA driver: not a problem for
+#: a CPU run, so it is not shown (a CUDA device asked for there is refused by name: scene.resolve_device)
+NO_DRIVER_NOTICE = "Could not find or load the NVIDIA CUDA driver"
+
+
+def _init_warp() -> None:
+    """wp.init() with the native library's missing-driver notice left out of stderr (the rest kept)."""
+    if wp._src.context.runtime is not None:  # already started by the caller
+        return
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile(mode="w+b") as capture:
+        os.dup2(capture.fileno(), 2)
+        try:
+            wp.init()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        capture.seek(0)
+        text = capture.read().decode(errors="replace")
+    kept = [line for line in text.splitlines(keepends=True) if NO_DRIVER_NOTICE not in line]
+    sys.stderr.write("".join(kept))
+    sys.stderr.flush()
+
+
+wp.config.log_level = wp.LOG_WARNING  # no start-up banner
+_init_warp()
 
 precision.install()  # before any kernel module is imported: the float64 build rewrites them
 
@@ -12,8 +44,6 @@ from .materials import Material  # noqa: E402
 from .model import Model, SceneBuilder, State  # noqa: E402
 from .pore_pressure import PorePressureConfig  # noqa: E402
 from .simulation import Simulation, Sinusoid  # noqa: E402
-
-wp.config.log_level = wp.LOG_WARNING
 
 __all__ = [
     "Batch",

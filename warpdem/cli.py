@@ -138,11 +138,22 @@ def _cmd_run_ensemble(args, resume: Path | None) -> int:
 
 
 def _duration_key(module, name: str) -> str:
-    fields = {f.name for f in dataclasses.fields(module.Params)}
-    key = "duration" if "duration" in fields else "max_duration"
-    if key not in fields:
-        raise ConfigError(f"scene {name} has no duration parameter")
-    return key
+    """The parameter ``--duration`` sets: ``duration``, else ``max_duration``; a scene with neither is
+    refused, naming the parameters that set its length instead."""
+    fields = {f.name: f for f in dataclasses.fields(module.Params)}
+    for key in ("duration", "max_duration"):
+        if key in fields:
+            return key
+    instead = [f for n, f in fields.items() if "duration" in n]
+    said = "; ".join(f"{f.name} ({f.metadata.get('help', '')})" for f in instead)
+    raise ConfigError(
+        f"--duration: scene {name} has no duration parameter; "
+        + (
+            f"its length is set by {said}: use --set KEY=VALUE"
+            if instead
+            else f"it runs until its own end condition (python -m warpdem.scenes.{name} --help)"
+        )
+    )
 
 
 def run_precision(args) -> str | None:

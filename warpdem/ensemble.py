@@ -255,11 +255,13 @@ def _lockstep_loop(tasks, threads, lock: _Lockstep, batch: Batch, progress) -> N
     """The main thread's part of :func:`run_worlds`."""
     from .runner import shared_signals
 
-    with shared_signals():
+    with shared_signals() as (received, seen):
         for t in threads:
             t.start()
         world_steps = 0
         while True:
+            if received and not seen:  # a signal: every world sees it at the end of this round's frame
+                seen.extend(received)
             for w in range(len(tasks)):  # every ready world runs until it waits or finishes, in world order
                 if lock.state[w] == "ready":
                     lock.give_turn(w)

@@ -38,8 +38,16 @@ import numpy as np
 
 from . import precision
 from .errors import ConfigError
-from .runner import Interrupted
-from .scene import _coerce, apply_overrides, atomic_write_text, params_to_toml, resolve_device, write_json
+from .runner import Interrupted, set_run_identity
+from .scene import (
+    _coerce,
+    apply_overrides,
+    atomic_write_text,
+    params_to_toml,
+    resolve_device,
+    run_identity_of,
+    write_json,
+)
 
 log = logging.getLogger("warpdem")
 
@@ -266,6 +274,7 @@ def _world_task(module, name: str, p, folder: Path, device: str, figures: bool, 
             folder / "config.toml", params_to_toml(name, p, {"device": device, "precision": precision.PRECISION})
         )
         start = time.perf_counter()
+        set_run_identity(run_identity_of(name, p))
         summary = module.run(p, folder, device=device, quiet=True, **kwargs)
         summary.setdefault("wall_time_s", time.perf_counter() - start)
         summary.setdefault("scene", name)

@@ -30,6 +30,19 @@ log = logging.getLogger("warpdem")
 MAX_OVERLAP_FRACTION = 0.05
 
 
+_identity = threading.local()
+
+
+def set_run_identity(identity: dict | None) -> None:
+    """What this thread's run is (the scene, its parameters): stored in its checkpoints, and matched
+    by a resume (:meth:`warpdem.simulation.Simulation.load_checkpoint`)."""
+    _identity.value = identity
+
+
+def run_identity() -> dict | None:
+    return getattr(_identity, "value", None)
+
+
 class Interrupted(Exception):  # noqa: N818 - it is a control-flow signal, not an error
     """SIGINT/SIGTERM arrived; the loop stopped cleanly after a whole frame."""
 
@@ -73,12 +86,15 @@ def catch_signals():
 
 @contextmanager
 def shared_signals():
-    """:func:`catch_signals` in the main thread, its flag shared with the threads that run worlds."""
+    """:func:`catch_signals` in the main thread, for the threads that run worlds: yields (received, seen),
+    ``received`` filled by the handler, ``seen`` what the worlds' catch_signals() return; the caller
+    copies the one into the other between rounds, so that every world stops at the same frame."""
     global _shared_received
+    seen: list[int] = []
     with catch_signals() as received:
-        _shared_received = received
+        _shared_received = seen
         try:
-            yield received
+            yield received, seen
         finally:
             _shared_received = None
 
@@ -224,7 +240,7 @@ def run_frames(
         raise ConfigError(f"frame_interval = {frame_interval!r} s must be > 0")
     frame = 0
     if resume is not None:
-        extra = sim.load_checkpoint(resume)
+        extra = sim.load_checkpoint(resume, identity=run_identity())
         frame = int(extra.get("frame", 0))
         if history is not None and "history" in extra:
             history.restore(extra["history"])
@@ -242,7 +258,7 @@ def run_frames(
                 extra["history"] = history.array()
             if record is not None:
                 extra.update({f"record_{k}": v for k, v in record.arrays().items()})
-            sim.save_checkpoint(checkpoint, extra)
+            sim.save_checkpoint(checkpoint, extra, identity=run_identity())
 
     stats = RunStats()
     stream = sys.stderr

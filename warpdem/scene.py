@@ -15,16 +15,15 @@ import json
 import logging
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import tomllib
 
 from . import precision
 from .errors import ConfigError
+from .files import _json_default, atomic_save_npz, atomic_write_text, write_json  # noqa: F401 - re-exported
 
 log = logging.getLogger("warpdem")
 
@@ -129,47 +128,6 @@ def params_to_toml(scene: str, params, extra: dict[str, Any] | None = None) -> s
     for f in dataclasses.fields(params):
         lines.append(f"{f.name} = {_toml_value(getattr(params, f.name))}  # {f.metadata.get('help', '')}")
     return "\n".join(lines) + "\n"
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write through a temporary file in the same folder and rename: never a truncated file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_save_npz(path: str | os.PathLike, **arrays) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp.npz")
-    os.close(fd)
-    try:
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _json_default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(type(o).__name__)
-
-
-def write_json(path: str | os.PathLike, data: dict) -> None:
-    atomic_write_text(path, json.dumps(data, indent=2, default=_json_default, allow_nan=True) + "\n")
 
 
 def prepare_out(out: str | os.PathLike, force: bool) -> Path:
@@ -284,6 +242,11 @@ def scene_params(module, args: argparse.Namespace, flag_overrides: dict[str, Any
     return apply_overrides(params, dict(flag_overrides or {}, **parse_set(args.set)))
 
 
+def run_identity_of(scene: str, params) -> dict:
+    """What a scene run's checkpoints must match on resume: the scene and every parameter (as text)."""
+    return {"scene": scene, "params": {f.name: repr(getattr(params, f.name)) for f in dataclasses.fields(params)}}
+
+
 def run_scene(
     module, name: str, args: argparse.Namespace, flag_overrides: dict[str, Any] | None = None, resume=None
 ) -> dict:
@@ -304,6 +267,9 @@ def run_scene(
     )
     start = time.perf_counter()
     kwargs = {"resume": Path(resume)} if resume is not None else {}
+    from .runner import set_run_identity
+
+    set_run_identity(run_identity_of(name, params))
     summary = module.run(params, out, device=device, quiet=args.quiet, **kwargs)
     summary.setdefault("wall_time_s", time.perf_counter() - start)
     summary.setdefault("scene", name)

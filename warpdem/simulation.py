@@ -22,6 +22,8 @@ from .timestep import TimeStepReport, report_time_step, time_step_report
 
 log = logging.getLogger("warpdem")
 
+#: format version of Simulation.save_checkpoint files (bumped whenever what they hold changes)
+CHECKPOINT_FORMAT = 2
 #: Simulation(step_kernel=...): how a stretch of steps is launched
 STEP_KERNELS = ("auto", "graph", "persistent")
 #: Simulation(run_steps=...): from this many steps on, step_kernel="auto" takes the persistent kernel on
@@ -81,6 +83,18 @@ class Sinusoid:
         t = np.asarray(t, np.float64)[..., None]
         drift = math.cos(phi) / omega * t
         return 0.5 * a0 * t**2 + amp * (drift - (np.sin(omega * t + phi) - math.sin(phi)) / omega**2)
+
+
+def _differences(theirs: dict, ours: dict, prefix: str = "") -> list[str]:
+    """'key = A in the checkpoint, B here' for every entry in which two identities differ (nested)."""
+    out = []
+    for k in sorted(set(theirs) | set(ours)):
+        a, b = theirs.get(k, "(not set)"), ours.get(k, "(not set)")
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _differences(a, b, f"{prefix}{k}.")
+        elif a != b:
+            out.append(f"{prefix}{k} = {a} in the checkpoint, {b} here")
+    return out
 
 
 class _ContactBuffers:
@@ -670,13 +684,19 @@ class Simulation:
         self._check_initial_overlap(self.max_initial_overlap)  # and the gate's first contact-force sums
 
     # ------------------------------------------------------------------ checkpoints
-    def save_checkpoint(self, path, extra: dict[str, np.ndarray] | None = None) -> None:
-        """Write every state array, the step count and the buffer capacities to ``path`` (.npz, atomic).
+    def save_checkpoint(self, path, extra: dict[str, np.ndarray] | None = None, identity: dict | None = None) -> None:
+        """Write every state array, the step count and the buffer capacities to ``path`` (.npz, atomic,
+        with a format version and a checksum: warpdem/files.py).
 
         ``extra`` holds arrays of the caller's own (histories, frame counters), stored with the prefix
-        ``extra_``.  Resuming from the file on the same device continues the run bit for bit on the CPU.
+        ``extra_``; ``identity`` (JSON-able: the scene, its parameters, the build) is what a resume must
+        match (:meth:`load_checkpoint`).  Resuming from the file on the same device continues the run bit
+        for bit on the CPU.
         """
-        from .scene import atomic_save_npz
+        import json
+
+        from .files import save_checked_npz
+        from .precision import PRECISION
 
         data = {f"state_{k}": v for k, v in self._host_copy().items()}
         data["meta_steps"] = np.array(self._steps, np.int64)
@@ -685,16 +705,26 @@ class Simulation:
         data["meta_particle_count"] = np.array(self.model.particle_count, np.int64)
         data["meta_order"] = self._order.astype(np.int64)  # memory order of the arrays (reorder())
         data["meta_last_reorder"] = np.array(self._last_reorder, np.int64)
+        data["meta_identity"] = np.array(json.dumps({"build": PRECISION, **(identity or {})}, sort_keys=True))
         for k, v in (extra or {}).items():
             data[f"extra_{k}"] = np.asarray(v)
-        atomic_save_npz(path, **data)
+        save_checked_npz(path, "checkpoint", CHECKPOINT_FORMAT, **data)
 
-    def load_checkpoint(self, path) -> dict[str, np.ndarray]:
-        """Restore a :meth:`save_checkpoint` file into this (identically built) simulation; returns ``extra``."""
-        try:
-            data = dict(np.load(path, allow_pickle=False))
-        except (OSError, ValueError) as exc:
-            raise ConfigError(f"checkpoint {path}: cannot read ({exc})") from None
+    def load_checkpoint(self, path, identity: dict | None = None) -> dict[str, np.ndarray]:
+        """Restore a :meth:`save_checkpoint` file into this (identically built) simulation; returns ``extra``.
+        A truncated or corrupt file, or one of another run (``identity``, the build, the particle count,
+        dt) is refused with what is wrong or what differs."""
+        import json
+
+        from .files import load_checked_npz
+        from .precision import PRECISION
+
+        data = load_checked_npz(path, "checkpoint", CHECKPOINT_FORMAT)
+        theirs = json.loads(str(data["meta_identity"]))
+        ours = {"build": PRECISION, **(identity or {})}
+        differ = _differences(theirs, ours)
+        if differ:
+            raise ConfigError(f"checkpoint {path} belongs to another run: {'; '.join(differ)}")
         if int(data["meta_particle_count"]) != self.model.particle_count:
             raise ConfigError(
                 f"checkpoint {path} holds {int(data['meta_particle_count'])} particles, the scene has "

@@ -44,7 +44,7 @@ import warp as wp
 
 import warpdem as wd
 from warpdem import paper_metrics as pm
-from warpdem.coupling import CouplingConfig
+from warpdem.coupling import DRAG_LAWS, CouplingConfig
 from warpdem.errors import ConfigError, check_finite, check_nonnegative, check_positive
 from warpdem.files import CorruptFile, move_aside
 from warpdem.kernels.porosity import compute_solid_volume
@@ -115,6 +115,8 @@ class Params(deposit.Params):
         check_nonnegative("preparation_friction", self.preparation_friction)
         check_nonnegative("amplitude", self.amplitude, "m/s^2")
         check_finite("phase", self.phase)
+        if self.drag not in DRAG_LAWS:
+            raise ConfigError(f"drag = {self.drag!r} must be one of {sorted(DRAG_LAWS)}")
         if self.shaking not in ("frame", "kinematic"):
             raise ConfigError(f"shaking = {self.shaking!r} must be 'frame' or 'kinematic'")
         if self.shaking == "kinematic":

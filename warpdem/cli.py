@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import errno
 import importlib
 import importlib.util
 import json
@@ -24,6 +25,8 @@ from .runner import Interrupted
 from .scene import add_common_arguments, load_toml, run_scene, scene_precision, select_precision
 
 log = logging.getLogger("warpdem")
+#: OSError numbers that mean "cannot write there" (reported in one line, status 2)
+WRITE_ERRORS = (errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EROFS, errno.EPERM)
 
 
 def scene_names() -> list[str]:
@@ -271,6 +274,11 @@ def main(argv: list[str] | None = None) -> int:
     except SimulationError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 3
+    except OSError as exc:  # a file that cannot be written (disk full, no permission): named, nothing half-written
+        if exc.errno not in WRITE_ERRORS:
+            raise
+        print(f"error: cannot write {exc.filename or 'a file'}: {exc.strerror}", file=sys.stderr)
+        return 2
     except Interrupted as exc:
         print(f"interrupted by {exc}; the checkpoint in the output folder resumes the run", file=sys.stderr)
         return 130

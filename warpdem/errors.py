@@ -18,22 +18,22 @@ class SimulationError(RuntimeError):
     """The run cannot go on (non-finite state, excessive overlap, overflow that cannot grow)."""
 
 
-def check_finite(name: str, value: float) -> float:
+def check_finite(name: str, value: float, allowed: str = "a finite number") -> float:
     value = float(value)
     if not math.isfinite(value):
-        raise ConfigError(f"{name} = {value!r} is not a finite number")
+        raise ConfigError(f"{name} = {value!r} is not a finite number (allowed: {allowed})")
     return value
 
 
 def check_positive(name: str, value: float, unit: str = "") -> float:
-    value = check_finite(name, value)
+    value = check_finite(name, value, f"a finite number > 0{' ' + unit if unit else ''}")
     if not value > 0.0:
         raise ConfigError(f"{name} = {value!r}{' ' + unit if unit else ''} must be > 0")
     return value
 
 
 def check_nonnegative(name: str, value: float, unit: str = "") -> float:
-    value = check_finite(name, value)
+    value = check_finite(name, value, f"a finite number >= 0{' ' + unit if unit else ''}")
     if value < 0.0:
         raise ConfigError(f"{name} = {value!r}{' ' + unit if unit else ''} must be >= 0")
     return value

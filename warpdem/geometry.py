@@ -78,8 +78,9 @@ def loose_array(
     z_top = lo[2] + radius_max + (layers - 1) * a
     if z_top > hi[2] - radius_max + 1e-12:
         raise ConfigError(
-            f"{count} particles need {layers} layers up to z = {z_top + radius_max:.4g} m, above the release "
-            f"region's top {hi[2]:.4g} m: raise the region or lower the count"
+            f"particle_count = {count}: {count} particles need {layers} layers up to z = "
+            f"{z_top + radius_max:.4g} m, above the release region's top {hi[2]:.4g} m: raise the region or "
+            "lower the count"
         )
     x0 = lo[0] + radius_max + 0.5 * (hi[0] - lo[0] - 2.0 * radius_max - (nx - 1) * a)
     y0 = 0.5 * (lo[1] + hi[1]) if slab else lo[1] + radius_max + 0.5 * (hi[1] - lo[1] - 2 * radius_max - (ny - 1) * a)

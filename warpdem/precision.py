@@ -44,8 +44,11 @@ from .errors import ConfigError
 
 CHOICES = ("float32", "float64")
 _name = os.environ.get("WARPDEM_PRECISION", "float32").strip().lower() or "float32"
-if _name not in CHOICES:
-    raise ConfigError(f"WARPDEM_PRECISION = {_name!r} must be one of {CHOICES} (the floating-point build of kernels)")
+if _name not in CHOICES:  # the environment is wrong before any command runs: say so and stop (status 2)
+    sys.stderr.write(
+        f"error: WARPDEM_PRECISION = {_name!r} must be one of {CHOICES} (the floating-point build of kernels)\n"
+    )
+    raise SystemExit(2)
 
 #: "float32" or "float64": the build of this process
 PRECISION: str = _name

@@ -15,6 +15,7 @@ import json
 import logging
 import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -133,9 +134,15 @@ def params_to_toml(scene: str, params, extra: dict[str, Any] | None = None) -> s
 def prepare_out(out: str | os.PathLike, force: bool) -> Path:
     """Create the output folder; refuse a non-empty one unless ``force``."""
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"output folder {out} is a file: name a folder (--out)")
     if out.exists() and any(out.iterdir()) and not force:
         raise ConfigError(f"output folder {out} is not empty: pass --force to reuse it")
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        tempfile.TemporaryFile(dir=out).close()
+    except OSError as exc:
+        raise ConfigError(f"output folder {out} cannot be written ({exc.strerror}): name another (--out)") from None
     return out
 
 

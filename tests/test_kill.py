@@ -1,0 +1,79 @@
+"""SIGKILL at any moment loses nothing: the last checkpoint stays loadable (it is replaced by rename,
+never rewritten in place), and resuming from it ends, bit for bit on the CPU, where the uninterrupted
+run ends.  Reference: the uninterrupted run itself.
+
+20 trials (two at a time): a deposition is started, killed at a moment drawn at random (seeded) after
+its first checkpoint appeared, resumed with --resume, and its packing and history compared with the
+uninterrupted run's.
+"""
+
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from warpdem.files import load_checked_npz
+from warpdem.simulation import CHECKPOINT_FORMAT
+
+TRIALS = 20
+ARGS = ["--set", "particle_count=12", "--set", "frame_interval=0.0005", "--set", "max_duration=0.03"]
+ARGS += ["--set", "settle_speed=1e-9", "--device", "cpu", "--quiet"]
+
+
+def _cli(*args, **kw):
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.Popen([sys.executable, "-m", "warpdem.cli", *args], env=env, **kw)
+
+
+def _trial(k, folder, window, rng_seed):
+    rng = random.Random(rng_seed)
+    proc = _cli("run", "deposit", *ARGS, "--out", str(folder), stderr=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+    ckpt = folder / "checkpoint.npz"
+    deadline = time.time() + 300
+    while not ckpt.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.005)
+    time.sleep(rng.uniform(0.0, window))
+    finished = proc.poll() is not None
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=60)
+    load_checked_npz(ckpt, "checkpoint", CHECKPOINT_FORMAT)  # loadable, whatever the moment
+    stopped = float(np.load(ckpt)["state_clock_time"][0])
+    resumed = _cli(
+        "run", "--resume", str(ckpt), "--quiet", stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True
+    )
+    _, err = resumed.communicate(timeout=300)
+    assert resumed.returncode == 0, f"trial {k}: resume failed:\n{err}"
+    return stopped, finished
+
+
+def test_sigkill_at_random_moments_then_resume_equals_the_uninterrupted_run(tmp_path):
+    full = tmp_path / "full"
+    start = time.time()
+    proc = _cli("run", "deposit", *ARGS, "--out", str(full), stderr=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+    first = None
+    while proc.poll() is None:
+        if first is None and (full / "checkpoint.npz").exists():
+            first = time.time()
+        time.sleep(0.005)
+    assert proc.returncode == 0
+    window = time.time() - (first or start)  # from the first checkpoint to the end of the run
+    reference = np.load(full / "packing.npz")
+    history = (full / "history.csv").read_text()
+    folders = [tmp_path / f"t{k:02d}" for k in range(TRIALS)]
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        results = list(pool.map(lambda k: _trial(k, folders[k], window, 1000 + k), range(TRIALS)))
+    for k, folder in enumerate(folders):
+        b = np.load(folder / "packing.npz")
+        assert b["time"] == reference["time"], k
+        assert np.array_equal(b["x"], reference["x"]), f"trial {k} (stopped at t = {results[k][0]} s)"
+        assert (folder / "history.csv").read_text() == history, k
+    stops = {round(t, 6) for t, _ in results}
+    assert len(stops) >= 2, f"the kills all fell at one checkpoint: {stops}"  # the moments did differ
+    for folder in folders:
+        shutil.rmtree(folder)

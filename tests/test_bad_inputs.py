@@ -18,7 +18,7 @@ import pytest
 
 from warpdem import cli
 
-SMALL = ["--set", "particle_count=12", "--set", "frame_interval=0.001", "--device", "cpu", "--quiet"]
+SMALL = ["--set", "particle_count=12", "--set", "frame_interval=0.001", "--device", "cpu", "--quiet", "--no-animation"]
 
 # (arguments after `warpdem`, text the error must hold)
 FLAGS = [

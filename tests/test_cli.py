@@ -16,7 +16,7 @@ from warpdem.runner import run_frames
 
 CLI = [sys.executable, "-m", "warpdem.cli"]
 # a small, fast deposition: 12 particles, frames every 1 ms
-SMALL = ["--set", "particle_count=12", "--set", "frame_interval=0.001", "--device", "cpu", "--quiet"]
+SMALL = ["--set", "particle_count=12", "--set", "frame_interval=0.001", "--device", "cpu", "--quiet", "--no-animation"]
 
 
 def warpdem(*args, check=True, **kw):
@@ -49,7 +49,7 @@ def test_run_writes_config_summary_usd_and_info(tmp_path):
     assert warpdem("plot", str(out)).stdout.strip() == str(png) and png.stat().st_size > 1000
     # the written config repeats the run exactly
     again = tmp_path / "again"
-    warpdem("run", "--config", str(out / "config.toml"), "--out", str(again), "--quiet")
+    warpdem("run", "--config", str(out / "config.toml"), "--out", str(again), "--quiet", "--no-animation")
     a, b = np.load(out / "packing.npz"), np.load(again / "packing.npz")
     assert np.array_equal(a["x"], b["x"])
     # a non-empty output folder is refused without --force
@@ -117,7 +117,7 @@ def test_sigint_then_resume_equals_uninterrupted(tmp_path):
     t_stop = float(np.load(ckpt)["state_clock_time"][0])
     assert 0.0 < t_stop < 0.25
 
-    warpdem("run", "--resume", str(ckpt), "--quiet")
+    warpdem("run", "--resume", str(ckpt), "--quiet", "--no-animation")
     a, b = np.load(full / "packing.npz"), np.load(part / "packing.npz")
     assert a["time"] == b["time"]
     assert np.array_equal(a["x"], b["x"])

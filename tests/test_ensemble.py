@@ -153,7 +153,7 @@ def test_replica_of_an_ensemble_equals_its_single_run(tmp_path):
     import json
 
     ens = tmp_path / "ens"
-    common = [*DEPOSIT, "--set", "max_duration=0.01", "--device", "cpu", "--quiet"]
+    common = [*DEPOSIT, "--set", "max_duration=0.01", "--device", "cpu", "--quiet", "--no-animation"]
     _cli("run", "deposit", *common, "--replicas", "2", "--sweep", "friction=0.2,0.4", "--out", str(ens))
     single = tmp_path / "single"
     _cli("run", "deposit", *common, "--set", "seed=2", "--set", "friction=0.4", "--out", str(single))
@@ -218,7 +218,7 @@ def test_interrupted_ensemble_resumes_to_the_uninterrupted_result(tmp_path):
     import subprocess
     import sys
 
-    common = [*DEPOSIT, "--set", "max_duration=0.06", "--device", "cpu", "--quiet", "--replicas", "2"]
+    common = [*DEPOSIT, "--set", "max_duration=0.06", "--device", "cpu", "--quiet", "--no-animation", "--replicas", "2"]
     full = tmp_path / "full"
     _cli("run", "deposit", *common, "--sweep", "friction=0.2,0.4", "--out", str(full))
     part = tmp_path / "part"
@@ -232,7 +232,7 @@ def test_interrupted_ensemble_resumes_to_the_uninterrupted_result(tmp_path):
         float(np.load(part / "worlds" / f"w{w:05d}" / "checkpoint.npz")["state_clock_time"][0]) for w in range(4)
     ]
     assert len(set(stopped)) == 1 and 0.0 < stopped[0] < 0.06  # lockstep: every world at the same frame
-    _cli("run", "--resume", str(part / "ensemble.toml"), "--quiet")
+    _cli("run", "--resume", str(part / "ensemble.toml"), "--quiet", "--no-animation")
     for w in range(4):
         a = np.load(full / "worlds" / f"w{w:05d}" / "packing.npz")
         b = np.load(part / "worlds" / f"w{w:05d}" / "packing.npz")

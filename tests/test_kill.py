@@ -23,7 +23,7 @@ from warpdem.simulation import CHECKPOINT_FORMAT
 
 TRIALS = 20
 ARGS = ["--set", "particle_count=12", "--set", "frame_interval=0.0005", "--set", "max_duration=0.03"]
-ARGS += ["--set", "settle_speed=1e-9", "--device", "cpu", "--quiet"]
+ARGS += ["--set", "settle_speed=1e-9", "--device", "cpu", "--quiet", "--no-animation"]
 
 
 def _cli(*args, **kw):
@@ -45,7 +45,14 @@ def _trial(k, folder, window, rng_seed):
     load_checked_npz(ckpt, "checkpoint", CHECKPOINT_FORMAT)  # loadable, whatever the moment
     stopped = float(np.load(ckpt)["state_clock_time"][0])
     resumed = _cli(
-        "run", "--resume", str(ckpt), "--quiet", stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True
+        "run",
+        "--resume",
+        str(ckpt),
+        "--quiet",
+        "--no-animation",
+        stderr=subprocess.PIPE,
+        stdout=subprocess.DEVNULL,
+        text=True,
     )
     _, err = resumed.communicate(timeout=300)
     assert resumed.returncode == 0, f"trial {k}: resume failed:\n{err}"

@@ -162,7 +162,7 @@ def test_cli_precision_flag_runs_the_float64_build(tmp_path):
     """`warpdem run --precision float64` restarts itself in that build and records it."""
     out = tmp_path / "dep"
     cmd = [sys.executable, "-m", "warpdem.cli", "run", "deposit", "--precision", "float64", "--out", str(out)]
-    small = ["--set", "particle_count=8", "--set", "max_duration=0.005", "--device", "cpu", "--quiet"]
+    small = ["--set", "particle_count=8", "--set", "max_duration=0.005", "--device", "cpu", "--quiet", "--no-animation"]
     env = {k: v for k, v in os.environ.items() if k != "WARPDEM_PRECISION"}
     proc = subprocess.run([*cmd, *small], capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]

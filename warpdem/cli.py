@@ -88,6 +88,7 @@ def _cmd_run(args) -> int:
         overrides[_duration_key(module, name)] = args.duration
     summary = run_scene(module, name, args, overrides, resume=resume)
     print(json.dumps(summary, indent=2, default=str))
+    _animate_after(args, Path(summary["out"]))
     return 0
 
 
@@ -137,6 +138,7 @@ def _cmd_run_ensemble(args, resume: Path | None) -> int:
         module, name, params, out, devices, replicas, sweeps, keep, quiet=args.quiet, resume=resume is not None
     )
     print(json.dumps({k: v for k, v in summary.items() if k != "combinations"}, indent=2, default=str))
+    _animate_after(args, out)
     return 0
 
 
@@ -223,6 +225,29 @@ def _cmd_plot(args) -> int:
     return 0
 
 
+def _cmd_animate(args) -> int:
+    from .animate import animate
+
+    print(animate(args.dir, out=args.output, color=args.color, max_frames=args.max_frames))
+    return 0
+
+
+def _animate_after(args, folder: Path) -> None:
+    """The animation at the end of a run (unless --no-animation); a failure to draw it is reported,
+    the run's results stand."""
+    if args.no_animation:
+        return
+    from .animate import animate
+
+    try:
+        path = animate(folder)
+        log.info("animation: %s", path)
+    except ConfigError as exc:
+        log.info("no animation: %s", exc)
+    except Exception as exc:  # the run is done; its animation is an extra
+        log.warning("animation not written: %s", exc)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="warpdem", description="DEM + pore-fluid solver in NVIDIA Warp")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -248,6 +273,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--keep", default=None, metavar="I,J,...", help="ensemble worlds that write USD and figures (default: 0)"
     )
+    run.add_argument("--no-animation", action="store_true", help="no animation.mp4 at the end of the run")
     add_common_arguments(run)
     run.set_defaults(func=_cmd_run)
     lst = sub.add_parser("list", help="list the scenes")
@@ -255,6 +281,12 @@ def build_parser() -> argparse.ArgumentParser:
     info = sub.add_parser("info", help="what a run wrote")
     info.add_argument("dir")
     info.set_defaults(func=_cmd_info)
+    anim = sub.add_parser("animate", help="an MP4 (or GIF) of a run or an ensemble, from its USD")
+    anim.add_argument("dir")
+    anim.add_argument("--color", default="displacement", choices=("displacement", "speed"), help="particle colour")
+    anim.add_argument("--output", default=None, help="file to write (default DIR/animation.mp4; .gif for a GIF)")
+    anim.add_argument("--max-frames", type=int, default=150, help="output frames drawn at most (every k-th)")
+    anim.set_defaults(func=_cmd_animate)
     plot = sub.add_parser("plot", help="re-draw a run's figures from its saved histories")
     plot.add_argument("dir")
     plot.set_defaults(func=_cmd_plot)

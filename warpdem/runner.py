@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import shutil
 import signal
 import sys
 import threading
@@ -136,9 +137,43 @@ def check_health(sim, max_overlap: float = MAX_OVERLAP_FRACTION) -> None:
         sim.fluid.check(sim)
 
 
-def _progress(stream, t: float, t_end: float, sps: float, eta: float) -> None:
-    stream.write(f"\r  t = {t:.4f} / {t_end:.4f} s   {sps:,.0f} steps/s   ETA {eta:,.0f} s   ")
-    stream.flush()
+class _Progress:
+    """A progress bar (tqdm) of simulated time with steps/s and ETA when stderr is a terminal; plain
+    log lines every 2 s of wall time when it is not (a file, a pipe, CI); nothing when ``quiet``."""
+
+    def __init__(self, t0: float, until: float, total_steps: int, quiet: bool) -> None:
+        self.until, self.total, self.quiet = until, total_steps, quiet
+        self.start = self.last = time.perf_counter()
+        self.bar = None
+        if not quiet and sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(
+                total=total_steps,
+                unit=" steps",
+                unit_scale=True,
+                ncols=shutil.get_terminal_size(fallback=(100, 24)).columns,  # a terminal that says 0 columns
+                bar_format="{l_bar}{bar}| {postfix} {rate_fmt}, ETA {remaining}",
+                desc=f"t / {until:.4g} s",
+            )
+            self.bar.set_postfix_str(f"t = {t0:.4f} s", refresh=False)
+
+    def update(self, t: float, done: int, steps: int) -> None:
+        if self.bar is not None:
+            self.bar.set_postfix_str(f"t = {t:.4f} s", refresh=False)
+            self.bar.update(steps)
+            return
+        now = time.perf_counter()
+        if not self.quiet and (now - self.last > 2.0 or done == self.total):
+            sps = done / max(now - self.start, 1e-12)
+            eta = (self.total - done) / sps if sps > 0 else math.nan
+            log.info("t = %.4f / %.4f s, %.0f steps/s, ETA %.0f s", t, self.until, sps, eta)
+            self.last = now
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
 
 
 class History:
@@ -261,56 +296,47 @@ def run_frames(
             sim.save_checkpoint(checkpoint, extra, identity=run_identity())
 
     stats = RunStats()
-    stream = sys.stderr
-    show = not quiet and stream.isatty()
     if on_frame is not None and resume is None:
         on_frame(sim, frame)
     start = time.perf_counter()
-    last_report = start
-    with catch_signals() as received:
-        done = 0
-        for _ in range(frames):
-            n = min(steps_per_frame, total_steps - done)
-            sim.step(n)
-            done += n
-            try:
-                check_health(sim)
-            except SimulationError:
-                sim.rewind()  # keep the last good state in the checkpoint
-                save()
-                if checkpoint is not None:
-                    log.error("checkpoint of the last good state (t = %.6g s): %s", sim.time, checkpoint)
-                raise
-            frame += 1
-            if on_frame is not None:
-                on_frame(sim, frame)
-            now = time.perf_counter()
-            stats.steps, stats.frames, stats.wall_time = done, frame, now - start
-            if not quiet and (now - last_report > 2.0 or done == total_steps):
-                sps = stats.steps_per_second
-                eta = (total_steps - done) / sps if sps > 0 else math.nan
-                if show:
-                    _progress(stream, sim.time, until, sps, eta)
-                else:
-                    log.info("t = %.4f / %.4f s, %.0f steps/s, ETA %.0f s", sim.time, until, sps, eta)
-                last_report = now
-            if received:
-                if show:
-                    stream.write("\n")
-                save()
-                if checkpoint is not None:
-                    log.warning(
-                        "stopped at t = %.6g s; checkpoint %s; resume with: warpdem run --resume %s",
-                        sim.time,
-                        checkpoint,
-                        checkpoint,
-                    )
-                raise Interrupted(received[0])
-            if checkpoint is not None and frame % checkpoint_every == 0:
-                save()
-            if stop_when is not None and stop_when(sim):
-                break
+    progress = _Progress(sim.time, until, total_steps, quiet)
+    try:
+        with catch_signals() as received:
+            done = 0
+            for _ in range(frames):
+                n = min(steps_per_frame, total_steps - done)
+                sim.step(n)
+                done += n
+                try:
+                    check_health(sim)
+                except SimulationError:
+                    sim.rewind()  # keep the last good state in the checkpoint
+                    save()
+                    if checkpoint is not None:
+                        log.error("checkpoint of the last good state (t = %.6g s): %s", sim.time, checkpoint)
+                    raise
+                frame += 1
+                if on_frame is not None:
+                    on_frame(sim, frame)
+                now = time.perf_counter()
+                stats.steps, stats.frames, stats.wall_time = done, frame, now - start
+                progress.update(sim.time, done, n)
+                if received:
+                    progress.close()
+                    save()
+                    if checkpoint is not None:
+                        log.warning(
+                            "stopped at t = %.6g s; checkpoint %s; resume with: warpdem run --resume %s",
+                            sim.time,
+                            checkpoint,
+                            checkpoint,
+                        )
+                    raise Interrupted(received[0])
+                if checkpoint is not None and frame % checkpoint_every == 0:
+                    save()
+                if stop_when is not None and stop_when(sim):
+                    break
+    finally:
+        progress.close()
     save()
-    if show:
-        stream.write("\n")
     return stats

@@ -282,6 +282,7 @@ def run_scene(
     summary.setdefault("scene", name)
     summary.setdefault("device", device)
     summary.setdefault("precision", precision.PRECISION)
+    summary.setdefault("out", str(out))
     write_json(out / "summary.json", summary)
     return summary
 

@@ -7,7 +7,8 @@ and an extent on every frame.  Time code ``k`` is output frame ``k``.
 
 The stage is saved after every ``save_every`` frames (USD writes a temporary file and
 renames it), so a run that is interrupted leaves a readable file with every frame
-saved so far.
+saved so far.  The same frames go to a ParaView ``.pvd`` series beside it (warpdem/vtk.py) unless
+``paraview = False``.
 """
 
 from __future__ import annotations
@@ -35,12 +36,25 @@ class UsdWriter:
     path          output file (.usd, .usda or .usdc)
     frame_rate    output frames per simulated second [1/s] (becomes timeCodesPerSecond)
     save_every    save the stage after this many frames (1: every frame)
+    paraview      also write the frames as a ParaView ``.pvd`` series beside the file (warpdem/vtk.py)
     """
 
-    def __init__(self, path: str | os.PathLike, frame_rate: float, save_every: int = 1, append: bool = False) -> None:
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        frame_rate: float,
+        save_every: int = 1,
+        append: bool = False,
+        paraview: bool = True,
+    ) -> None:
         if not frame_rate > 0.0:
             raise ConfigError(f"frame_rate = {frame_rate!r} 1/s must be > 0")
         self.path = Path(path)
+        self.vtk = None
+        if paraview:
+            from .vtk import VtkSeries
+
+            self.vtk = VtkSeries(self.path.with_suffix(".pvd"), frame_rate, append=append)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.save_every = max(1, int(save_every))
         self.frame_rate = float(frame_rate)
@@ -124,6 +138,8 @@ class UsdWriter:
         lo = (positions - r[:, None]).min(axis=0) if len(r) else np.zeros(3)
         hi = (positions + r[:, None]).max(axis=0) if len(r) else np.zeros(3)
         pts.GetExtentAttr().Set(Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))]), code)
+        if self.vtk is not None:
+            self.vtk.add_particles(frame, positions, r, velocities, displacement, fixed, ids)
         self._after_frame()
 
     def add_fluid_frame(
@@ -168,6 +184,8 @@ class UsdWriter:
             pv["p_ex"].Set(_float_array(np.asarray(p_ex).reshape(-1)), code)
         if porosity is not None:
             pv["porosity"].Set(_float_array(np.asarray(porosity).reshape(-1)), code)
+        if self.vtk is not None:
+            self.vtk.add_fluid(frame, centers, velocity, pressure, p_ex, porosity)
         self._after_frame()
 
     def _after_frame(self) -> None:
@@ -177,6 +195,8 @@ class UsdWriter:
 
     def save(self) -> None:
         self.stage.GetRootLayer().Save()
+        if self.vtk is not None:
+            self.vtk.save()
 
     def close(self) -> None:
         """Save the stage; the file stays valid and can be reopened."""

@@ -1,0 +1,248 @@
+"""``warpdem animate DIR``: an MP4 (or, without an encoder, a GIF) of a run, drawn from its USD file.
+
+One panel per run (an ensemble's folder: its worlds with a USD, side by side, at most four): the x-z
+plane (for a 3-D run the middle layer of cells in y, and the particles near it), the particles drawn
+to scale and coloured by their displacement since the start or by their speed, the excess pore
+pressure p_ex of the fluid cells behind them (a diverging colour scale, centred on zero, fixed over
+the whole run), the fluid velocity as arrows, and on screen the simulated time and, for a shaken
+scene, the table's acceleration and displacement (from the run's ``config.toml``: a(t) = A sin(2 pi f
+t + phase), ``warpdem.Sinusoid``).  At most ``max_frames`` output frames are drawn (every k-th).
+
+The encoder is the ffmpeg that ``imageio-ffmpeg`` ships; matplotlib's Pillow writer makes a GIF when
+it cannot be used.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ConfigError
+
+log = logging.getLogger("warpdem")
+
+COLORS = ("displacement", "speed")
+
+
+class _Run:
+    """What one panel draws: per time code the particles and the fluid cells of a USD file."""
+
+    def __init__(self, usd: Path) -> None:
+        from pxr import Usd, UsdGeom
+
+        self.path = usd
+        stage = self.stage = Usd.Stage.Open(str(usd))  # kept: its prims live as long as it does
+        self.rate = stage.GetTimeCodesPerSecond()
+        self.codes = list(range(int(stage.GetStartTimeCode()), int(stage.GetEndTimeCode()) + 1))
+        self.particles = stage.GetPrimAtPath("/World/particles")
+        self.fluid = stage.GetPrimAtPath("/World/fluid")
+        self.table = _table(usd.parent)
+        if self.particles:
+            pts = UsdGeom.Points(self.particles)
+            self.radius = 0.5 * np.array(pts.GetWidthsAttr().Get(), np.float64)
+            api = UsdGeom.PrimvarsAPI(pts)
+            self.fixed = np.array(api.GetPrimvar("fixed").Get(), np.int32)
+            self._points, self._disp, self._speed = pts.GetPointsAttr(), api.GetPrimvar("displacement"), None
+            self._speed = api.GetPrimvar("speed")
+        if self.fluid:
+            pts = UsdGeom.Points(self.fluid)
+            api = UsdGeom.PrimvarsAPI(pts)
+            self.centers = np.array(pts.GetPointsAttr().Get(self.codes[0]), np.float64)
+            self._p_ex, self._vel = api.GetPrimvar("p_ex"), api.GetPrimvar("velocity")
+
+    def particles_at(self, code: int):
+        x = np.array(self._points.Get(code), np.float64)
+        disp = np.array(self._disp.Get(code), np.float64)
+        speed = np.array(self._speed.Get(code), np.float64)
+        return x, np.linalg.norm(disp, axis=1), speed
+
+    def fluid_at(self, code: int):
+        p = self._p_ex.Get(code)
+        p = np.zeros(len(self.centers)) if p is None else np.array(p, np.float64)
+        return p, np.array(self._vel.Get(code), np.float64).reshape(-1, 3)
+
+
+def _table(folder: Path):
+    """The table's a(t) and displacement of a shaken run (config.toml), else None."""
+    import tomllib
+
+    cfg = folder / "config.toml"
+    if not cfg.exists():
+        return None
+    params = tomllib.loads(cfg.read_text()).get("params", {})
+    if not {"amplitude", "frequency"} <= set(params):
+        return None
+    from .simulation import Sinusoid
+
+    return Sinusoid(float(params["amplitude"]), float(params["frequency"]), phase=float(params.get("phase", 0.0)))
+
+
+def _runs(folder: Path) -> list[_Run]:
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ConfigError(f"{folder} is not a folder")
+    own = sorted(folder.glob("*.usdc")) + sorted(folder.glob("*.usda")) + sorted(folder.glob("*.usd"))
+    if own:
+        # the run's last stage (a scene's main output, e.g. shaking.usdc, not its deposition's)
+        return [_Run(max(own, key=lambda p: p.stat().st_mtime))]
+    worlds = sorted((folder / "worlds").glob("w*/*.usdc")) if (folder / "worlds").is_dir() else []
+    if worlds:
+        return [_Run(p) for p in worlds[:4]]
+    raise ConfigError(f"{folder} holds no USD file to animate (nor an ensemble's worlds with one)")
+
+
+def animate(folder, out=None, color: str = "displacement", max_frames: int = 150, fps: int = 20, dpi: int = 90) -> Path:
+    """Draw the run (or the ensemble) in ``folder``; returns the file written (``animation.mp4``, or
+    ``animation.gif`` without an encoder)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib import animation
+    from matplotlib.collections import EllipseCollection
+
+    if color not in COLORS:
+        raise ConfigError(f"color = {color!r} must be one of {COLORS}")
+    if isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1:
+        raise ConfigError(f"max_frames = {max_frames!r} must be an integer >= 1")
+    folder = Path(folder)
+    runs = _runs(folder)
+    codes = runs[0].codes
+    stride = max(1, math.ceil(len(codes) / max_frames))
+    shown = codes[::stride]
+    fig, axes = plt.subplots(1, len(runs), figsize=(4.6 * len(runs), 6.2), squeeze=False, constrained_layout=True)
+    updates = []
+    for ax, run in zip(axes[0], runs, strict=True):
+        updates.append(_panel(ax, fig, run, color, shown, EllipseCollection))
+        ax.set_title(run.path.parent.name if len(runs) > 1 else run.path.name, fontsize=8)
+    text = fig.suptitle("", fontsize=9)
+
+    def draw(k: int):
+        code = shown[k]
+        artists = [a for u in updates for a in u(code)]
+        t = code / runs[0].rate
+        line = f"t = {t:.4f} s"
+        table = runs[0].table
+        if table is not None:
+            a = float(table(t)[0])
+            x = float(table.displacement(np.array([t]))[0, 0])
+            line += f"    table: a = {a:+.2f} m/s^2, displacement {1e3 * x:+.3f} mm"
+        text.set_text(line)
+        return [*artists, text]
+
+    anim = animation.FuncAnimation(fig, draw, frames=len(shown), blit=False)
+    target = Path(out) if out is not None else folder / "animation.mp4"
+    try:
+        import imageio_ffmpeg
+
+        matplotlib.rcParams["animation.ffmpeg_path"] = imageio_ffmpeg.get_ffmpeg_exe()
+        if target.suffix.lower() == ".gif":
+            raise RuntimeError("a GIF was asked for")
+        anim.save(str(target), writer=animation.FFMpegWriter(fps=fps, bitrate=1800), dpi=dpi)
+    except Exception as exc:  # no encoder: a GIF with Pillow (matplotlib's own writer)
+        if target.suffix.lower() != ".gif":
+            log.warning("no MP4 encoder (%s): writing a GIF", exc)
+        target = target.with_suffix(".gif")
+        anim.save(str(target), writer=animation.PillowWriter(fps=fps), dpi=dpi)
+    plt.close(fig)
+    return target
+
+
+def _panel(ax, fig, run: _Run, color: str, shown, ellipses):
+    """Set up one run's panel; returns update(code) -> artists."""
+    artists_fluid = None
+    y_mid = None
+    if run.fluid:
+        c = run.centers
+        ys = np.unique(np.round(c[:, 1], 12))
+        y_mid = ys[len(ys) // 2]
+        layer = np.isclose(c[:, 1], y_mid)
+        xs, zs = np.unique(np.round(c[layer, 0], 12)), np.unique(np.round(c[layer, 2], 12))
+        dx = xs[1] - xs[0] if len(xs) > 1 else 1.0
+        dz = zs[1] - zs[0] if len(zs) > 1 else 1.0
+        ix = np.rint((c[layer, 0] - xs[0]) / dx).astype(int)
+        iz = np.rint((c[layer, 2] - zs[0]) / dz).astype(int)
+        bound = max(max(float(np.abs(run.fluid_at(k)[0][layer]).max()) for k in shown), 1e-12)
+        grid = np.zeros((len(zs), len(xs)))
+        mesh = ax.pcolormesh(
+            np.append(xs - dx / 2, xs[-1] + dx / 2) * 1e3,
+            np.append(zs - dz / 2, zs[-1] + dz / 2) * 1e3,
+            grid,
+            cmap="coolwarm",
+            vmin=-bound,
+            vmax=bound,
+        )
+        fig.colorbar(mesh, ax=ax, label="p_ex [Pa]", location="bottom", shrink=0.8, pad=0.02)
+        top_speed = max(max(float(np.linalg.norm(run.fluid_at(k)[1][layer], axis=1).max()) for k in shown), 1e-12)
+        quiver = ax.quiver(  # the fastest cell of the run: an arrow of 0.9 cell
+            c[layer, 0] * 1e3,
+            c[layer, 2] * 1e3,
+            np.zeros(ix.size),
+            np.zeros(ix.size),
+            color="k",
+            angles="xy",
+            scale_units="xy",
+            scale=top_speed / (0.9 * min(dx, dz) * 1e3),
+            width=0.004,
+        )
+        ax.text(
+            0.01,
+            0.99,
+            f"arrows: fluid velocity (longest {1e3 * top_speed:.3g} mm/s)",
+            transform=ax.transAxes,
+            va="top",
+            fontsize=7,
+        )
+        extent = ((xs[0] - dx / 2) * 1e3, (xs[-1] + dx / 2) * 1e3, (zs[0] - dz / 2) * 1e3, (zs[-1] + dz / 2) * 1e3)
+        artists_fluid = (layer, ix, iz, mesh, quiver, grid)
+    coll = None
+    if run.particles:
+        x0, _, _ = run.particles_at(run.codes[0])
+        near = np.ones(len(x0), bool)
+        if y_mid is not None and np.ptp(x0[:, 1]) > 4 * run.radius.max():  # 3-D: the particles near the layer
+            near = np.abs(x0[:, 1] - y_mid) < 2 * run.radius.max()
+        d = 2e3 * run.radius[near]
+        coll = ellipses(d, d, np.zeros(d.size), units="xy", offsets=x0[near][:, [0, 2]] * 1e3, transOffset=ax.transData)
+        coll.set_cmap("viridis")
+        values = [run.particles_at(k)[1 if color == "displacement" else 2][near] for k in shown]
+        free = run.fixed[near] == 0
+        top = max(max(float(v[free].max()) if free.any() else 0.0 for v in values), 1e-12)
+        coll.set_clim(0.0, top)
+        coll.set_edgecolor("k")
+        coll.set_linewidth(0.2)
+        ax.add_collection(coll)
+        unit = "displacement [mm]" if color == "displacement" else "speed [mm/s]"
+        fig.colorbar(coll, ax=ax, label=f"particle {unit}", location="bottom", shrink=0.8, pad=0.02)
+        if not run.fluid:
+            pad = 2e3 * run.radius.max()
+            ax.set(xlim=(x0[:, 0].min() * 1e3 - pad, x0[:, 0].max() * 1e3 + pad))
+            ax.set(ylim=(x0[:, 2].min() * 1e3 - pad, x0[:, 2].max() * 1e3 + pad))
+    if run.fluid:
+        ax.set(xlim=extent[:2], ylim=extent[2:])
+    ax.set(xlabel="x [mm]", ylabel="z [mm]", aspect="equal")
+
+    def update(code: int):
+        out = []
+        if artists_fluid is not None:
+            layer, ix, iz, mesh, quiver, grid = artists_fluid
+            p, v = run.fluid_at(code)
+            grid[iz, ix] = p[layer]
+            mesh.set_array(grid.ravel())
+            quiver.set_UVC(v[layer, 0], v[layer, 2])
+            out += [mesh, quiver]
+        if coll is not None:
+            x, disp, speed = run.particles_at(code)
+            coll.set_offsets(x[near][:, [0, 2]] * 1e3)
+            value = disp if color == "displacement" else speed
+            coll.set_array(1e3 * value[near])
+            coll.set_clim(0.0, 1e3 * top)
+            out.append(coll)
+        return out
+
+    return update
+
+
+__all__ = ["COLORS", "animate"]

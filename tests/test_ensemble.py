@@ -275,6 +275,11 @@ def test_seed_scene_ensemble_writes_its_figures_for_the_kept_worlds(tmp_path, mo
         assert (folder / "shaking.usdc").exists() == (w in (0, 3))
         assert (folder / "fig1_t0.001.png").exists() == (w in (0, 3))
         assert json.loads((folder / "summary.json").read_text())["steps"] == 4000
+    # the animation shows the kept worlds side by side: two panels of 4.6 in at 90 dpi
+    import imageio_ffmpeg
+
+    meta = next(imageio_ffmpeg.read_frames(str(out / "animation.mp4")))
+    assert meta["size"][0] >= 2 * 4.6 * 90 - 2, meta["size"]
     # the same seed with either amplitude starts from the same packing
     x0 = [np.load(out / "worlds" / f"w{w:05d}" / "snapshots.npz")["radius"] for w in range(4)]
     assert np.array_equal(x0[0], x0[2]) and not np.array_equal(x0[0], x0[1])

@@ -202,7 +202,7 @@ class History:
         self.rows = [list(map(float, r)) for r in np.asarray(data).reshape(-1, len(self.columns))]
 
     def write_csv(self, path) -> None:
-        from .scene import atomic_write_text
+        from .files import atomic_write_text
 
         lines = [",".join(self.columns)] + [",".join(f"{v:.9g}" for v in r) for r in self.rows]
         atomic_write_text(path, "\n".join(lines) + "\n")

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The GPU figures of benchmarks/RESULTS.md, "Ensembles" (one GPU, float64: the seed scenes' build on
+# The GPU figures of docs/notes/results.md, "Ensembles" (one GPU, float64: the seed scenes' build on
 # CUDA), from the repository root with warpdem importable.  Settled packings (.npz of scenes/deposit.py)
 # in $PACKINGS/slab and $PACKINGS/3d; JSON results in $RESULTS.
 set -u

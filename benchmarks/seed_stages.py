@@ -1,4 +1,4 @@
-"""Per-stage cost of one step of the seed's case, slab or 3-D (the tables of benchmarks/NOTES-step.md).
+"""Per-stage cost of one step of the seed's case, slab or 3-D (the tables of docs/notes/step.md).
 
 Each stage's launches are captured ``--repeat`` times into one graph and replayed (best of 3), so
 a figure is the stage's cost inside a captured step loop, launch overhead included.  Stages

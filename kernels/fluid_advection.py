@@ -2,7 +2,7 @@
 
 For velocity component ``a`` (interstitial velocity u_a on the faces normal to
 axis a, face porosity eps_a, superficial velocity q_a = eps_a u_a) the
-predictor integrates the porosity-weighted momentum equation of SEED.md sec. 3
+predictor integrates the porosity-weighted momentum equation of docs/model.md
 (extended to 3-D) explicitly over one fluid step dt (forward Euler):
 
     eps_a^{n+1} u_a* = q_a^n + dt [ - sum_b d/dx_b (q_b u_a)                       advection
@@ -25,7 +25,7 @@ predictor integrates the porosity-weighted momentum equation of SEED.md sec. 3
 * p is the pressure *relative to the frame-hydrostatic pressure*
   rho_f (g + a_frame) . (x - x_ref).  Gravity and the frame acceleration then
   cancel exactly against the hydrostatic gradient and never appear here
-  (SEED.md, Our reading 3).  The gradient form -(eps_a/rho_f) dp/dx_a is used on
+  (docs/model.md).  The gradient form -(eps_a/rho_f) dp/dx_a is used on
   each face, i.e. the seed's -(1/rho_f) d(eps p)/dx with the p d(eps)/dx part
   counted in the interphase force: with the same face porosity weighting the
   explicit body force eps_a f_a, a fluid at rest with the hydrostatic pressure

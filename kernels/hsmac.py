@@ -1,7 +1,7 @@
 """Stage 7 -- HSMAC: pressure--velocity coupling, cell by cell, until continuity holds.
 
 HSMAC (Highly Simplified MAC; Hirt & Cook 1972, J. Comput. Phys. 10, 324) with
-the porosity-weighted continuity and the storage term of SEED.md, Our reading 3.
+the porosity-weighted continuity and the storage term of docs/model.md.
 The continuity residual of cell c, in [1/s], is
 
     R_c = (1/K) (p_c - p_c^n) / dt + D_c - s_c,

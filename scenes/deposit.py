@@ -1,6 +1,6 @@
 """Deposition: rain the seed case's particles into its container of fixed particles and let them settle.
 
-The seed paper (SEED.md §5): 49 particles of diameter 2.0 ± 0.2 mm (uniform), density
+The seed paper (docs/model.md): 49 particles of diameter 2.0 ± 0.2 mm (uniform), density
 2740 kg/m^3, E = 1e11 Pa, nu = 0.26, mu = 0.25, damping ratio h = 1, in a container of
 fixed particles 20 mm wide and 20 mm high inside, centred on the floor of a 50 mm wide
 domain.  Quasi-2-D by default: one particle layer between two flat frictionless walls

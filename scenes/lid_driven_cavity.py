@@ -35,9 +35,10 @@ from pathlib import Path
 import numpy as np
 
 from warpdem.errors import ConfigError, check_positive
-from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid, fluid_simulation, stable_time_step
+from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid, stable_time_step
 from warpdem.runner import run_frames
 from warpdem.scene import atomic_write_text, param, scene_main
+from warpdem.simulation import fluid_simulation
 
 DESCRIPTION = "lid-driven cavity (2-D slab, fluid only) to steady state, compared with Ghia, Ghia & Shin (1982)"
 log = logging.getLogger("warpdem")

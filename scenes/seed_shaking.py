@@ -1,10 +1,10 @@
 """The seed paper's case: a saturated loose packing in a container of fixed particles, shaken.
 
-Kikumoto, Takahara & Yamagami (SEED.md sec. 5 and 6): 49 particles, d = 2.0 +- 0.2 mm, in a
+Kikumoto, Takahara & Yamagami (docs/model.md): 49 particles, d = 2.0 +- 0.2 mm, in a
 20 mm x 20 mm container of fixed particles, open at the top, centred on the floor of a
 50 mm x 50 mm domain of water on 10 mm cells; shaken horizontally at 200 gal (2.0 m/s^2),
 5 Hz, for 1 s; dt = 1e-6 s.  Quasi-2-D here: one particle layer between two flat frictionless
-walls (SEED.md, Our reading 1); ``seed_shaking_3d`` is the full 3-D version.
+walls (docs/model.md); ``seed_shaking_3d`` is the full 3-D version.
 
 Steps: (1) the loose packing is made by raining the particles into the container in water and
 letting them settle (scenes/deposit.py with ``water = true``) with the inter-particle friction
@@ -407,7 +407,7 @@ def run(
             "shaking = 'kinematic' with pore_pressure = 'gated_storage': pushed through the tank's still water, "
             "the beads shift against the container several times as much as in the table frame, and the gated "
             "mass balance keeps each compaction: in the closed box p_ex ratchets (+6.0 MPa at 1 s, "
-            "benchmarks/RESULTS.md). Use shaking = 'frame', or the 'paper' or 'conservative' model"
+            "docs/notes/results.md). Use shaking = 'frame', or the 'paper' or 'conservative' model"
         )
     data, packing = settled_packing(p, out, device, quiet)
     sim, table = shaking_simulation(p, data, device)

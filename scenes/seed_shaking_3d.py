@@ -1,6 +1,6 @@
 """The seed paper's shaking case in full 3-D: a 20 mm cubic container of fixed particles holding
 343 particles (7^3, d = 2.0 +- 0.2 mm) in a 50 mm cube of water on 5 x 5 x 5 cells of 10 mm,
-shaken at 200 gal, 5 Hz for 1 s (SEED.md, Our reading 1).  Everything else -- deposition in
+shaken at 200 gal, 5 Hz for 1 s (docs/model.md).  Everything else -- deposition in
 water (cached), the pore-pressure model and its options, outputs -- is ``seed_shaking``'s; the
 figures show the middle y layer of cells and the particles near it.
 """

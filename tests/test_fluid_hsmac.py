@@ -10,7 +10,8 @@ import warp as wp
 
 import warpdem as wd
 from warpdem.errors import SimulationError
-from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid, FluidSolver, fluid_simulation, stable_time_step
+from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid, FluidSolver, stable_time_step
+from warpdem.simulation import fluid_simulation
 
 LID = {"z+": FluidBoundary.moving((1.0, 0.0, 0.0)), "y-": "free_slip", "y+": "free_slip"}
 

@@ -2,9 +2,9 @@
 never rewritten in place), and resuming from it ends, bit for bit on the CPU, where the uninterrupted
 run ends.  Reference: the uninterrupted run itself.
 
-20 trials (two at a time): a deposition is started, killed at a moment drawn at random (seeded) after
-its first checkpoint appeared, resumed with --resume, and its packing and history compared with the
-uninterrupted run's.
+20 trials: a deposition is started (two at a time), killed at a moment drawn at random (seeded) after
+its first checkpoint appeared, then resumed with ``warpdem run --resume``, and its packing and history
+compared with the uninterrupted run's.
 """
 
 import os
@@ -18,6 +18,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
+from warpdem import cli
 from warpdem.files import load_checked_npz
 from warpdem.simulation import CHECKPOINT_FORMAT
 
@@ -31,7 +32,9 @@ def _cli(*args, **kw):
     return subprocess.Popen([sys.executable, "-m", "warpdem.cli", *args], env=env, **kw)
 
 
-def _trial(k, folder, window, rng_seed):
+def _kill(k, folder, window, rng_seed):
+    """Start a run, kill it with SIGKILL at a random moment after its first checkpoint; its checkpoint
+    must load.  Returns the time it had reached."""
     rng = random.Random(rng_seed)
     proc = _cli("run", "deposit", *ARGS, "--out", str(folder), stderr=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
     ckpt = folder / "checkpoint.npz"
@@ -39,24 +42,10 @@ def _trial(k, folder, window, rng_seed):
     while not ckpt.exists() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.005)
     time.sleep(rng.uniform(0.0, window))
-    finished = proc.poll() is not None
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=60)
     load_checked_npz(ckpt, "checkpoint", CHECKPOINT_FORMAT)  # loadable, whatever the moment
-    stopped = float(np.load(ckpt)["state_clock_time"][0])
-    resumed = _cli(
-        "run",
-        "--resume",
-        str(ckpt),
-        "--quiet",
-        "--no-animation",
-        stderr=subprocess.PIPE,
-        stdout=subprocess.DEVNULL,
-        text=True,
-    )
-    _, err = resumed.communicate(timeout=300)
-    assert resumed.returncode == 0, f"trial {k}: resume failed:\n{err}"
-    return stopped, finished
+    return float(np.load(ckpt)["state_clock_time"][0])
 
 
 def test_sigkill_at_random_moments_then_resume_equals_the_uninterrupted_run(tmp_path):
@@ -73,14 +62,15 @@ def test_sigkill_at_random_moments_then_resume_equals_the_uninterrupted_run(tmp_
     reference = np.load(full / "packing.npz")
     history = (full / "history.csv").read_text()
     folders = [tmp_path / f"t{k:02d}" for k in range(TRIALS)]
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        results = list(pool.map(lambda k: _trial(k, folders[k], window, 1000 + k), range(TRIALS)))
-    for k, folder in enumerate(folders):
+    with ThreadPoolExecutor(max_workers=2) as pool:  # the kills, two at a time
+        stopped = list(pool.map(lambda k: _kill(k, folders[k], window, 1000 + k), range(TRIALS)))
+    for k, folder in enumerate(folders):  # each resumed (in this process: its kernels are compiled once)
+        assert cli.main(["run", "--resume", str(folder / "checkpoint.npz"), "--quiet", "--no-animation"]) == 0, k
         b = np.load(folder / "packing.npz")
         assert b["time"] == reference["time"], k
-        assert np.array_equal(b["x"], reference["x"]), f"trial {k} (stopped at t = {results[k][0]} s)"
+        assert np.array_equal(b["x"], reference["x"]), f"trial {k} (stopped at t = {stopped[k]} s)"
         assert (folder / "history.csv").read_text() == history, k
-    stops = {round(t, 6) for t, _ in results}
+    stops = {round(t, 6) for t in stopped}
     assert len(stops) >= 2, f"the kills all fell at one checkpoint: {stops}"  # the moments did differ
     for folder in folders:
         shutil.rmtree(folder)

@@ -103,7 +103,7 @@ def test_a_cached_packing_is_keyed_on_the_code_that_made_it(tmp_path):
     """The packing cache key carries a digest of the sources: a packing deposited by other code
     (here: one changed byte in one file) is not reused.  Found the hard way: a packing cached by a
     morning's code, reused in the evening, ended the 1-s seed case at 296 kPa where a fresh one
-    gave 4.9 kPa (benchmarks/RESULTS.md)."""
+    gave 4.9 kPa (docs/notes/results.md)."""
     from warpdem.scene import source_digest
     from warpdem.scenes import deposit
 

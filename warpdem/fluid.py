@@ -1,6 +1,6 @@
 """The fluid engine: porosity-weighted Navier--Stokes on a 3-D MAC grid with HSMAC pressure coupling.
 
-Model (SEED.md sec. 3 and Our reading 3, 8, 9), for the interstitial velocity
+Model (docs/model.md, "Fluid"), for the interstitial velocity
 u, face porosity eps, superficial velocity eps u and the pressure p *relative
 to the frame-hydrostatic pressure* rho_f (g + a(t)) . (x - x_ref):
 
@@ -410,7 +410,7 @@ class FluidSolver:
         face_velocity[a]        interstitial velocity of component a on its faces [m/s]
                                 (face_u, face_v, face_w are the same arrays)
         cell_p                  pressure relative to the frame-hydrostatic pressure [Pa]
-                                (the excess pore pressure p_ex of SEED.md, Our reading 3)
+                                (the excess pore pressure p_ex, docs/model.md)
         cell_porosity           eps per cell [-] (default 1; written by the coupling stage; output
                                 only: the fluid equations use the face porosities)
         face_porosity[a]        eps per face [-] (default 1; written by the coupling stage)
@@ -877,28 +877,6 @@ class FluidSolver:
         return s
 
 
-def fluid_simulation(grid: FluidGrid, config: FluidConfig | None, dt: float, device=None, **simulation_kwargs):
-    """A :class:`~warpdem.simulation.Simulation` of this fluid alone (no particles; gravity 0 by default).
-
-    ``dt`` [s] is the Simulation's step (the fluid step times ``fluid_substeps``);
-    further keyword arguments go to ``Simulation``.
-    """
-    from .materials import Material
-    from .model import SceneBuilder
-    from .simulation import Simulation
-
-    builder = SceneBuilder()
-    builder.set_fluid(grid, config)
-    try:
-        model = builder.finalize(device=device)
-    except ConfigError:
-        # SceneBuilder.finalize wants a material; a plane without particles touches nothing
-        builder.add_plane(material=Material(1.0e9, 0.3, 1000.0))
-        model = builder.finalize(device=device)
-    simulation_kwargs.setdefault("gravity", (0.0, 0.0, 0.0))
-    return Simulation(model, dt=dt, **simulation_kwargs)
-
-
 __all__ = [
     "FACE_NAMES",
     "FluidBoundary",
@@ -906,7 +884,6 @@ __all__ = [
     "FluidGrid",
     "FluidSolver",
     "FluidTimeStep",
-    "fluid_simulation",
     "stable_time_step",
     "time_step_report",
     "velocity_scale",

@@ -3,7 +3,7 @@
 Why.  The seed's case is 10^6 steps of 81 particles on 25 cells.  Each step is ~20 kernel launches
 (and a conditional and a loop node); in a captured CUDA graph every node still costs 2-4 us of
 launch latency and ramp-up, so the step costs ~90 us on an H200 however little work it holds
-(``benchmarks/NOTES-step.md``).  Here one thread block runs the same launches one after another,
+(``docs/notes/step.md``).  Here one thread block runs the same launches one after another,
 for a whole stretch of steps, with a barrier (:func:`warpdem.kernels.block.block_sync`) where a
 launch boundary was.  No launch, no host round-trip, no graph node inside the stretch.
 

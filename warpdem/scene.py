@@ -206,7 +206,7 @@ def scene_precision(module, device: str | None, requested: str | None) -> str | 
     """The build a scene runs in: ``requested`` (``--precision``, or the build recorded in the
     ``config.toml`` a run repeats or resumes); else, when ``$WARPDEM_PRECISION`` is unset and the run is on
     CUDA, the scene's ``CUDA_PRECISION`` (the pore-pressure scenes: ``"float64"``, since in float32 on
-    CUDA a packing at rest generates hundreds of pascals, ``benchmarks/RESULTS.md``); else None (the
+    CUDA a packing at rest generates hundreds of pascals, ``docs/notes/results.md``); else None (the
     build this process has, float32 unless ``$WARPDEM_PRECISION`` says otherwise)."""
     if requested is not None:
         return requested

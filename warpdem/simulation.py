@@ -29,7 +29,7 @@ STEP_KERNELS = ("auto", "graph", "persistent")
 #: Simulation(run_steps=...): from this many steps on, step_kernel="auto" takes the persistent kernel on
 #: the CPU (its one compile, ~10 s when Warp's kernel cache is cold, is then repaid: the seed case's
 #: 10^6 steps took 40.6 s of shaking against 53.6 s with captured graphs, the 3-D case 333 against 439
-#: us per step, benchmarks/RESULTS.md)
+#: us per step, docs/notes/results.md)
 PERSISTENT_CPU_MIN_STEPS = 100_000
 
 
@@ -149,7 +149,7 @@ class Simulation:
                        up: meant for the persistent kernel, where one thread per particle leaves most
                        of the block idle (e.g. L = block_dim // n).  A particle's contact forces are
                        then summed in another order (round-off only).  Not yet timed on a GPU
-                       (benchmarks/NOTES-step.md, change 18), hence not the default
+                       (docs/notes/step.md, change 18), hence not the default
     """
 
     def __init__(
@@ -344,7 +344,7 @@ class Simulation:
 
     # ------------------------------------------------------------------ the step
     def _step(self, step: int) -> None:
-        """Step number ``step`` (0-based), launches only (graph-capturable): the algorithm of SEED.md."""
+        """Step number ``step`` (0-based), launches only (graph-capturable): the algorithm of docs/model.md."""
         m, s, coupling = self.model, self.state_data, self.coupling
         if m.particle_count:
             parity = step % 2  # which contact-history buffer is read
@@ -807,3 +807,25 @@ class Simulation:
     def contact_count(self) -> np.ndarray:
         """Number of contacts of each particle after the last step (host copy)."""
         return self._to_ids(self.contacts.buffers[self._steps % 2].count.numpy())
+
+
+def fluid_simulation(grid, config, dt: float, device=None, **simulation_kwargs):
+    """A :class:`Simulation` of the fluid ``grid`` (:class:`warpdem.fluid.FluidGrid`, ``config`` a
+    :class:`warpdem.fluid.FluidConfig` or None) alone (no particles; gravity 0 by default).
+
+    ``dt`` [s] is the Simulation's step (the fluid step times ``fluid_substeps``);
+    further keyword arguments go to ``Simulation``.
+    """
+    from .materials import Material
+    from .model import SceneBuilder
+
+    builder = SceneBuilder()
+    builder.set_fluid(grid, config)
+    try:
+        model = builder.finalize(device=device)
+    except ConfigError:
+        # SceneBuilder.finalize wants a material; a plane without particles touches nothing
+        builder.add_plane(material=Material(1.0e9, 0.3, 1000.0))
+        model = builder.finalize(device=device)
+    simulation_kwargs.setdefault("gravity", (0.0, 0.0, 0.0))
+    return Simulation(model, dt=dt, **simulation_kwargs)

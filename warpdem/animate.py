@@ -100,6 +100,7 @@ def animate(folder, out=None, color: str = "displacement", max_frames: int = 150
     import matplotlib
 
     matplotlib.use("Agg")
+    logging.getLogger("matplotlib").setLevel(logging.WARNING)  # not its encoder's command line
     import matplotlib.pyplot as plt
     from matplotlib import animation
     from matplotlib.collections import EllipseCollection

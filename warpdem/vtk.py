@@ -33,7 +33,7 @@ def _write_vtu(path: Path, points: np.ndarray, point_data: dict[str, np.ndarray]
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp.vtu")
     os.close(fd)
     try:
-        meshio.write(tmp, mesh, file_format="vtu")
+        meshio.write(tmp, mesh, file_format="vtu", compression=None)  # half the time of zlib; the frames are small
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -218,14 +218,14 @@ def timed_steps(fluid_substeps: int, steps: int) -> int:
 
 
 def stage_shares(sim: wd.Simulation, steps: int) -> tuple[list, float]:
-    """Per-stage times of ``steps`` steps launched one by one (``Simulation._launch_steps``, the step
+    """Per-stage times of ``steps`` steps launched one by one (``Simulation.launch_steps``, the step
     without graph capture: a synchronise inside a capture is not allowed).  The simulation is not
     advanced consistently afterwards (its step counter stays): discard it."""
     timer = StageTimer(sim)
     with timer.active():
         wp.synchronize_device(sim.device)
         t0 = time.perf_counter()
-        sim._launch_steps(steps, sim.step_count)
+        sim.launch_steps(steps, sim.step_count)
         wp.synchronize_device(sim.device)
         wall = time.perf_counter() - t0
     if sim.overflow.numpy().any():

@@ -105,7 +105,7 @@ def profile_column(args) -> dict:
     if not wp.get_device(args.device).is_cuda:
         return {"steps_per_s_graph": graph_rate}
     wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
-    sim._launch_steps(args.column_steps, sim.step_count)  # the same launches, one by one
+    sim.launch_steps(args.column_steps, sim.step_count)  # the same launches, one by one
     wp.synchronize_device(args.device)
     results = wp.timing_end()
     total: dict[str, list] = {}

@@ -121,7 +121,7 @@ def main() -> None:
                 sim, _table = seed_shaking.shaking_simulation(p, data, "cpu")
                 sim.step(2 * sim.graph_steps)  # neighbour lists and histories of a running case
                 plan = PersistentSteps(
-                    sim._launch_steps, sim._period, "cpu", args.block_dim, twin_inline=inline, concurrent=concurrent
+                    sim.launch_steps, sim.step_period, "cpu", args.block_dim, twin_inline=inline, concurrent=concurrent
                 )
                 folder = tmp / f"k{len(kernels)}"
                 folder.mkdir()
@@ -133,7 +133,7 @@ def main() -> None:
                 row = {"contact_lanes": lanes, "twins": twins, "concurrent": concurrent, "bytes": size, **res}
                 kernels.append(row)
                 if inline is None and not concurrent and lanes == args.contact_lanes[0]:
-                    steps = record(sim._launch_steps, sim._period)
+                    steps = record(sim.launch_steps, sim.step_period)
         print(
             f"\n{'lanes':>5} {'twins':>8} {'conc':>4} {'kB':>7} {'regs':>5} {'stack B':>8} {'spill st':>8}"
             f" {'spill ld':>8}"

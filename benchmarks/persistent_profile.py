@@ -64,8 +64,8 @@ def main() -> None:
         key, _, value = item.partition("=")
         options[key] = ast.literal_eval(value)
     plan = PersistentSteps(
-        sim._launch_steps,
-        sim._period,
+        sim.launch_steps,
+        sim.step_period,
         sim.device,
         args.block_dim,
         profile_steps=args.steps,
@@ -73,10 +73,10 @@ def main() -> None:
         twin_inline=False if args.twins_noinline else None,
         concurrent=args.concurrent,
     )
-    phase = sim._steps % sim._period
+    phase = sim.step_count % sim.step_period
     plan.launch(phase, 2)  # compiles
     wp.synchronize_device(dev)
-    phase = (phase + 2) % sim._period
+    phase = (phase + 2) % sim.step_period
     t0 = time.perf_counter()
     plan.launch(phase, args.steps)
     wp.synchronize_device(dev)

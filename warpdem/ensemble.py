@@ -56,7 +56,7 @@ class Batch:
         self.sims = list(sims)
         self._plans: dict = {}  # (world ids, layout versions, period, block_dim) -> [PersistentSteps]
         self._waiting: dict = {}  # lockstep: simulation -> steps it asked for
-        self._lockstep = None
+        self.lockstep = None
         for s in self.sims:
             s.batch = None  # stepped through step() of this object, not through its own requests
 
@@ -82,46 +82,46 @@ class Batch:
         steps, overflow check; the worlds whose buffers overflowed go back to their snapshot with
         larger buffers and run the call again (the others are done)."""
         for s in sims:
-            s._begin_call()
+            s.begin_call()
         pending = list(sims)
         for _attempt in range(8):
             self._run(pending, steps)
-            pending = [s for s in pending if s._repeat_after_overflow()]
+            pending = [s for s in pending if s.repeat_after_overflow()]
             if not pending:
                 return
-        raise pending[0]._overflow_error()
+        raise pending[0].overflow_error()
 
     def _run(self, sims: list, steps: int) -> None:
         alone = [s for s in sims if not self._batchable(s, len(sims))]
         for s in alone:
-            s._run(steps)
+            s.run_launches(steps)
         groups: dict = {}
         for s in sims:
             if s not in alone:
                 options = repr(sorted(s.persistent_options.items()))
-                key = (str(s.device), s._period, s.block_dim, s._steps % s._period, options)
+                key = (str(s.device), s.step_period, s.block_dim, s.step_count % s.step_period, options)
                 groups.setdefault(key, []).append(s)
         for group in groups.values():
             if len(group) == 1:
-                group[0]._run(steps)
+                group[0].run_launches(steps)
                 continue
             plans = self._plans_for(group)
             done = 0
             chunk_size = min(s.graph_steps for s in group)
             while done < steps:
                 chunk = min(steps - done, chunk_size)
-                phase = group[0]._steps % group[0]._period
+                phase = group[0].step_count % group[0].step_period
                 for _worlds, plan in plans:
                     plan.launch(phase, chunk)
                 for s in group:
-                    s._steps += chunk
+                    s.advance_step_count(chunk)
                 done += chunk
 
     @staticmethod
     def _batchable(sim, count: int) -> bool:
         if count < 2 or sim.model.particle_count == 0 and sim.fluid is None:
             return False
-        if sim.step_kernel == "graph" and sim._requested_step_kernel == "auto":
+        if sim.step_kernel == "graph" and sim.requested_step_kernel == "auto":
             sim.step_kernel = "persistent"  # in a batch of several worlds, "auto" takes the batched kernel
         return sim.step_kernel == "persistent"
 
@@ -135,8 +135,8 @@ class Batch:
             first = group[0]
             try:
                 parts = batched_steps(
-                    [s._launch_steps for s in group],
-                    first._period,
+                    [s.launch_steps for s in group],
+                    first.step_period,
                     first.device,
                     first.block_dim,
                     **first.persistent_options,
@@ -154,9 +154,9 @@ class Batch:
     # ------------------------------------------------------------------ lockstep (run_worlds)
     def request(self, sim, steps: int) -> None:
         """``sim.step(steps)`` from a world's thread: wait until the batch has advanced it."""
-        if self._lockstep is None:
+        if self.lockstep is None:
             raise SimulationError("Simulation.step of a batched world outside run_worlds")
-        self._lockstep.wait_for_step(sim, steps)
+        self.lockstep.wait_for_step(sim, steps)
 
 
 class _OncePerMessage(logging.Filter):
@@ -227,7 +227,7 @@ def run_worlds(tasks: Sequence[Callable[[], object]], progress: Callable[[int, i
     batched call."""
     batch = Batch()
     lock = _Lockstep(batch, len(tasks))
-    batch._lockstep = lock
+    batch.lockstep = lock
     results: list = [None] * len(tasks)
 
     def body(w: int, task) -> None:

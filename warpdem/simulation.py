@@ -365,11 +365,11 @@ class Simulation:
                 coupling.after_fluid_step(s)  # the fluid state the particles see in the next interval
         tick(self.clock)  # time and a(t) for the next step
 
-    def _launch_steps(self, count: int, first: int) -> None:
+    def launch_steps(self, count: int, first: int) -> None:
         for k in range(count):
             self._step(first + k)
 
-    def _run(self, count: int) -> None:
+    def run_launches(self, count: int) -> None:
         """Run ``count`` steps in stretches of ``graph_steps``: a captured graph each, or a launch of the
         persistent kernel."""
         if self.model.particle_count == 0 and self.fluid is None:
@@ -384,7 +384,7 @@ class Simulation:
                     plan = self._graphs.get("persistent")
                     if plan is None:
                         plan = PersistentSteps(
-                            self._launch_steps, self._period, self.device, self.block_dim, **self.persistent_options
+                            self.launch_steps, self._period, self.device, self.block_dim, **self.persistent_options
                         )
                         self._graphs["persistent"] = plan
                     plan.launch(phase, chunk)  # refused before it runs if the block is too large
@@ -399,7 +399,7 @@ class Simulation:
                 graph = self._graphs.get(key)
                 if graph is None:
                     with wp.ScopedCapture(device=self.device) as capture:
-                        self._launch_steps(chunk, phase)
+                        self.launch_steps(chunk, phase)
                     graph = self._graphs[key] = capture.graph
                 wp.capture_launch(graph)
             self._steps += chunk
@@ -422,20 +422,20 @@ class Simulation:
         if self.batch is not None:
             self.batch.request(self, steps)
             return
-        self._begin_call()
+        self.begin_call()
         for _attempt in range(8):
-            self._run(steps)
-            if not self._repeat_after_overflow():
+            self.run_launches(steps)
+            if not self.repeat_after_overflow():
                 return
-        raise self._overflow_error()
+        raise self.overflow_error()
 
-    def _begin_call(self) -> None:
+    def begin_call(self) -> None:
         """What a :meth:`step` call does before its steps: the due reordering, the snapshot to repeat from."""
         if self.reorder_interval and self._steps - self._last_reorder >= self.reorder_interval:
             self.reorder()
         self._last_snapshot = self._snapshot()
 
-    def _repeat_after_overflow(self) -> bool:
+    def repeat_after_overflow(self) -> bool:
         """After a call's steps: False if no buffer overflowed; else back to the call's snapshot with the
         buffers enlarged, True (the call's steps are to be run again)."""
         need = self.overflow.numpy().copy()
@@ -446,7 +446,7 @@ class Simulation:
         return True
 
     @staticmethod
-    def _overflow_error() -> SimulationError:
+    def overflow_error() -> SimulationError:
         return SimulationError("neighbour, contact or cell buffers kept overflowing after 8 enlargements")
 
     # ------------------------------------------------------------------ memory order
@@ -775,6 +775,20 @@ class Simulation:
         self.clock.table_scalars.assign(np.array([omega, phi], np.float64))
         if self.coupling is not None:  # the fixed particles' solid volume now changes every step
             self.coupling.set_fixed_particles_move(self.state_data, self.clock)
+
+    @property
+    def requested_step_kernel(self) -> str:
+        """The ``step_kernel`` the simulation was made with ("auto" included; ``step_kernel``: what it runs)."""
+        return self._requested_step_kernel
+
+    @property
+    def step_period(self) -> int:
+        """Steps after which the pattern of a step's launches repeats (contact-history parity, fluid interval)."""
+        return self._period
+
+    def advance_step_count(self, steps: int) -> None:
+        """Count ``steps`` steps that a batch launch ran for this simulation (warpdem/ensemble.py)."""
+        self._steps += int(steps)
 
     @property
     def time(self) -> float:

@@ -80,7 +80,7 @@ def predictor_pass(solver: FluidSolver) -> None:
     """The predictor into u* and u* into the state (held faces of the lid box are 0 in both)."""
     predict(solver, solver.face_porosity_prev)
     for axis in range(3):
-        wp.copy(solver.face_velocity[axis], solver._velocity_star[axis])
+        wp.copy(solver.face_velocity[axis], solver.velocity_star[axis])
 
 
 def time_per_call(device: str, fn, reps: int, replays: int, trials: int = 7) -> float:

@@ -104,7 +104,7 @@ def main() -> None:
     timeit("6 predictor", lambda k: predict(f, f.face_porosity_prev))
     timeit("7 HSMAC", lambda k: hsmac_solve(f, commit_porosity=True))
     timeit("fluid sample (pads + kernel)", lambda k: c.sample(s))
-    flat = f._flat
+    flat = f.flat_view
     timeit(
         "  pads",
         lambda k: wp.launch(

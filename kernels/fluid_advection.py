@@ -400,13 +400,13 @@ def interior_face_count(shape) -> int:
 
 
 def predict(solver, eps_old) -> None:
-    """Launch the predictor of every free face into ``solver._velocity_star`` (held faces untouched).
+    """Launch the predictor of every free face into ``solver.velocity_star`` (held faces untouched).
 
     ``solver`` is a :class:`warpdem.fluid.FluidSolver`; ``eps_old`` the (u, v, w) face porosities
-    at the start of the step.  The kernels take flat views of the arrays (``solver._flat``).
+    at the start of the step.  The kernels take flat views of the arrays (``solver.flat_view``).
     """
     s = solver
-    flat = s._flat
+    flat = s.flat_view
     common = [
         s.config.viscosity,
         s.config.density,
@@ -419,21 +419,21 @@ def predict(solver, eps_old) -> None:
         flat(s.cell_p),
         s.max_speed,
     ]
-    outputs = [*flat(s._velocity_star), s._max_speed_bits]
-    if s._predict_box is not None:
-        box = s._predict_box
+    outputs = [*flat(s.velocity_star), s.max_speed_bits]
+    if s.predict_box is not None:
+        box = s.predict_box
         wp.launch(
             predict_interior,
             dim=(3 * box[0], box[1], box[2]),
-            inputs=[s.mac_grid, s._ghost_maps, box[0], s.scheme_id, *common],
+            inputs=[s.mac_grid, s.ghost_maps, box[0], s.scheme_id, *common],
             outputs=outputs,
             device=s.device,
         )
-    if s._predict_faces.shape[0] > 0:
+    if s.predict_faces.shape[0] > 0:
         wp.launch(
             predict_listed,
-            dim=s._predict_faces.shape[0],
-            inputs=[s.mac_grid, s._ghost_maps, s._predict_faces, s.scheme_id, *common],
+            dim=s.predict_faces.shape[0],
+            inputs=[s.mac_grid, s.ghost_maps, s.predict_faces, s.scheme_id, *common],
             outputs=outputs,
             device=s.device,
         )

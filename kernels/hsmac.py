@@ -505,7 +505,7 @@ def hsmac_finish(
 
 
 # ---------------------------------------------------------------------- launchers
-# ``solver`` is a :class:`warpdem.fluid.FluidSolver`; the kernels take flat views (``solver._flat``).
+# ``solver`` is a :class:`warpdem.fluid.FluidSolver`; the kernels take flat views (``solver.flat_view``).
 def _cells(solver) -> int:
     nx, ny, nz = solver.cell_p.shape
     return nx * ny * nz
@@ -518,7 +518,7 @@ def _nodes(solver) -> int:
 
 def _sweep(solver) -> None:
     """One HSMAC sweep over every cell (2 launches: red then black, or the Jacobi cell and face passes)."""
-    s, c, dev, flat = solver, solver.config, solver.device, solver._flat
+    s, c, dev, flat = solver, solver.config, solver.device, solver.flat_view
     vel, eps = flat(s.face_velocity), flat(s.face_porosity)
     if s.red_black:
         nx, ny, nz = s.cell_p.shape
@@ -542,7 +542,7 @@ def _sweep(solver) -> None:
     wp.launch(
         hsmac_face_jacobi,
         dim=_nodes(s),
-        inputs=[s.mac_grid, s._ghost_maps, c.density, s.dt, flat(s.dp_sweep)],
+        inputs=[s.mac_grid, s.ghost_maps, c.density, s.dt, flat(s.dp_sweep)],
         outputs=vel,
         device=dev,
     )
@@ -553,7 +553,7 @@ def _check(solver, sweeps: int) -> None:
     wp.launch(
         hsmac_check,
         dim=1,
-        inputs=[s.tolerance, s.config.max_iterations, sweeps, s._residual_slots],
+        inputs=[s.tolerance, s.config.max_iterations, sweeps, s.residual_slots],
         outputs=[s.residual_scratch, s.solver_stats, s.solver_residuals, s.hsmac_condition],
         device=s.device,
     )
@@ -561,11 +561,11 @@ def _check(solver, sweeps: int) -> None:
 
 def measure_residual(solver) -> None:
     """max_c |R_c| / eps_c of the current state into ``solver.residual_scratch`` (float bits, per slot)."""
-    s, c, flat = solver, solver.config, solver._flat
+    s, c, flat = solver, solver.config, solver.flat_view
     wp.launch(
         hsmac_residual,
         dim=_cells(s),
-        inputs=[s.mac_grid, s._residual_slots, c.density, c.inverse_bulk_modulus, s.dt, *flat(s.face_velocity)]
+        inputs=[s.mac_grid, s.residual_slots, c.density, c.inverse_bulk_modulus, s.dt, *flat(s.face_velocity)]
         + [*flat(s.face_porosity), flat(s.cell_source), flat(s.dp_step)],
         outputs=[s.residual_scratch],
         device=s.device,
@@ -580,14 +580,14 @@ def _block(solver) -> None:
 
 
 def hsmac_solve(solver, commit_porosity: bool = False) -> None:
-    """Take u* (``solver._velocity_star``) and sweep until max_c |R_c| / eps_c <= tolerance or
+    """Take u* (``solver.velocity_star``) and sweep until max_c |R_c| / eps_c <= tolerance or
     max_iterations (checked every k sweeps on the device); then p += p - p^n and, with
     ``commit_porosity``, face_porosity_prev = face_porosity."""
-    s, c, flat = solver, solver.config, solver._flat
+    s, c, flat = solver, solver.config, solver.flat_view
     wp.launch(
         hsmac_begin,
         dim=_nodes(s),
-        inputs=[s.mac_grid, s._residual_slots, c.density, c.inverse_bulk_modulus, s.dt, *flat(s._velocity_star)]
+        inputs=[s.mac_grid, s.residual_slots, c.density, c.inverse_bulk_modulus, s.dt, *flat(s.velocity_star)]
         + [*flat(s.face_porosity), flat(s.cell_source)],
         outputs=[*flat(s.face_velocity), flat(s.dp_step), s.residual_scratch, s.solver_stats],
         device=s.device,

@@ -546,9 +546,9 @@ def ref_step(f: FluidSolver, scratch) -> None:
     """FluidSolver.step as it was: 3 predictor launches, 3 copies, begin, measure, sweeps, finish, 3 copies."""
     for sub in range(f.substeps):
         eps_old = f.face_porosity_prev if sub == 0 else f.face_porosity
-        ref_predict(f, eps_old, f._velocity_star)
+        ref_predict(f, eps_old, f.velocity_star)
         for axis in range(3):
-            wp.copy(f.face_velocity[axis], f._velocity_star[axis])
+            wp.copy(f.face_velocity[axis], f.velocity_star[axis])
         wp.launch(ref_hsmac_begin, dim=f.cell_shape, outputs=[f.dp_step, scratch, f.solver_stats], device=f.device)
         ref_measure(f, scratch, 0)
         wp.capture_while(f.hsmac_condition, lambda: ref_block(f, scratch))
@@ -659,14 +659,14 @@ def test_predictor_matches_generic(device, case, advection, use_interior):
     assert f.mac_grid.inert_axes[1] == INERT_Y[case]
     f._setup_predictor_launches(use_interior)
     if not case.startswith("slab"):
-        assert (f._predict_box is not None) == use_interior
+        assert (f.predict_box is not None) == use_interior
     for a in range(3):
-        f._velocity_star[a].fill_(float("nan"))
+        f.velocity_star[a].fill_(float("nan"))
     predict(f, f.face_porosity_prev)
-    new = [a.numpy().copy() for a in f._velocity_star]
+    new = [a.numpy().copy() for a in f.velocity_star]
     speed = f.max_speed.numpy().copy()
     f.max_speed.zero_()
-    ref_out = [wp.empty_like(a) for a in f._velocity_star]
+    ref_out = [wp.empty_like(a) for a in f.velocity_star]
     ref_predict(f, f.face_porosity_prev, ref_out)
     for a in range(3):
         mask = free_mask(f, a)

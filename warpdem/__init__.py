@@ -14,9 +14,8 @@ NO_DRIVER_NOTICE = "Could not find or load the NVIDIA CUDA driver"
 
 
 def _init_warp() -> None:
-    """wp.init() with the native library's missing-driver notice left out of stderr (the rest kept)."""
-    if wp._src.context.runtime is not None:  # already started by the caller
-        return
+    """wp.init() with the native library's missing-driver notice left out of stderr (the rest kept);
+    a no-op when the caller has started Warp already."""
     sys.stderr.flush()
     saved = os.dup(2)
     with tempfile.TemporaryFile(mode="w+b") as capture:

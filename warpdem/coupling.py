@@ -133,7 +133,7 @@ class Coupling:
         self.cell_gate = wp.ones(shape, dtype=int, device=dev)
         self.interval_dt = wp.array([interval_dt], dtype=real, device=dev)
         self.low_porosity = wp.zeros(1, dtype=int, device=dev)
-        inert = [fluid._inert_axis(a) for a in range(3)]  # a single pad layer along these (pad_dims)
+        inert = [fluid.inert_axis(a) for a in range(3)]  # a single pad layer along these (pad_dims)
 
         def pad_shape(staggered_axis: int) -> tuple[int, ...]:
             dims = [n + 2 + (a == staggered_axis) for a, n in enumerate(shape)]
@@ -209,7 +209,7 @@ class Coupling:
     def sample(self, state, first: bool = False) -> None:
         """After a fluid step: the fluid velocity, acceleration, porosity and pressure force at each particle."""
         f, m = self.fluid, self.model
-        flat = f._flat
+        flat = f.flat_view
         wp.launch(
             pad_fields,
             dim=self._pad_total,
@@ -283,8 +283,8 @@ class Coupling:
         wp.launch(
             face_porosity_from_cells,
             dim=(nx + 1) * (ny + 1) * (nz + 1),
-            inputs=[f.mac_grid, f._flat(f.cell_porosity)],
-            outputs=[*f._flat(f.face_porosity), *f._flat(f.face_source)],
+            inputs=[f.mac_grid, f.flat_view(f.cell_porosity)],
+            outputs=[*f.flat_view(f.face_porosity), *f.flat_view(f.face_source)],
             device=dev,
         )
 
@@ -351,14 +351,14 @@ class Coupling:
             scatter_exchange,
             dim=m.particle_count,
             inputs=[f.mac_grid, self.origin, f.config.density, self.interval_dt, state.particle_x],
-            outputs=[state.particle_exchange_impulse, *f._flat(self.source_pad)],
+            outputs=[state.particle_exchange_impulse, *f.flat_view(self.source_pad)],
             device=m.device,
         )
         wp.launch(
             fold_exchange,
             dim=self._face_pad_total,
             inputs=[self.pad_maps],
-            outputs=[*f._flat(self.source_pad), *f._flat(f.face_source)],
+            outputs=[*f.flat_view(self.source_pad), *f.flat_view(f.face_source)],
             device=m.device,
         )
 

@@ -32,15 +32,11 @@ import threading
 from collections.abc import Callable, Sequence
 
 from .errors import ConfigError, SimulationError
+from .runner import set_current_batch
 
 log = logging.getLogger("warpdem")
 
 _local = threading.local()
-
-
-def current_batch():
-    """The batch the calling thread's new simulations belong to (:func:`run_worlds`), else None."""
-    return getattr(_local, "batch", None)
 
 
 class Batch:
@@ -231,7 +227,8 @@ def run_worlds(tasks: Sequence[Callable[[], object]], progress: Callable[[int, i
     results: list = [None] * len(tasks)
 
     def body(w: int, task) -> None:
-        _local.batch, _local.world = batch, w
+        set_current_batch(batch)
+        _local.world = w
         with lock.cond:
             lock.cond.wait_for(lambda: lock.turn == w)
         try:
@@ -293,4 +290,4 @@ def split_worlds(count: int, devices: Sequence[str]) -> list[str]:
     return [devices[w % len(devices)] for w in range(count)]
 
 
-__all__ = ["Batch", "current_batch", "run_worlds", "split_worlds"]
+__all__ = ["Batch", "run_worlds", "split_worlds"]

@@ -464,15 +464,15 @@ class FluidSolver:
         self.solver_residuals = wp.zeros(RES_COUNT, dtype=real, device=dev)
         self.max_speed = wp.zeros(3, dtype=wp.float32, device=dev)  # float32 in both builds
         # the same memory as int32 bit patterns: the predictor's integer atomic maximum (speeds >= 0)
-        self._max_speed_bits = self.max_speed.view(wp.int32)
+        self.max_speed_bits = self.max_speed.view(wp.int32)
         # scratch
-        self._velocity_star = [zeros(s) for s in shapes]
+        self.velocity_star = [zeros(s) for s in shapes]
         self.dp_step = zeros(self.cell_shape)
         self.dp_sweep = zeros(self.cell_shape) if not self.red_black else zeros((1, 1, 1))
         #: int32 bit patterns of the running residual maximum, one partial maximum per slot
         #: (kernels/hsmac.py RESIDUAL_SLOTS; 0 between measurements)
         self.residual_scratch = wp.zeros(int(RESIDUAL_SLOTS) * int(RESIDUAL_SLOT_STRIDE), dtype=wp.int32, device=dev)
-        self._residual_slots = min(int(RESIDUAL_SLOTS), max(1, -(-grid.cell_count // 32)))
+        self.residual_slots = min(int(RESIDUAL_SLOTS), max(1, -(-grid.cell_count // 32)))
         self.hsmac_condition = wp.zeros(1, dtype=int, device=dev)
         self._setup_predictor_launches()
 
@@ -485,10 +485,10 @@ class FluidSolver:
         self.mac_grid.bc_pressure = vec6(*[b.pressure for b in self._bcs])
         self.mac_grid.face_strides = mat33i(*[st for s in shapes for st in (s[1] * s[2], s[2], 1)])
         self.mac_grid.cell_strides = wp.vec3i(ny * nz, nz, 1)
-        self.mac_grid.inert_axes = wp.vec3i(*[int(self._inert_axis(a)) for a in range(3)])
+        self.mac_grid.inert_axes = wp.vec3i(*[int(self.inert_axis(a)) for a in range(3)])
         self._flat_views: dict[int, tuple[wp.array, wp.array]] = {}
         #: one-axis ghost tables of the boundary paths (kernels/fluid_bc.py)
-        self._ghost_maps = make_ghost_maps(self.mac_grid, dev)
+        self.ghost_maps = make_ghost_maps(self.mac_grid, dev)
 
         #: U [m/s]: FluidConfig.velocity_scale, or the largest prescribed boundary speed
         self.velocity_scale = velocity_scale(config)
@@ -509,7 +509,7 @@ class FluidSolver:
         if dt is not None:
             self.set_dt(dt)
 
-    def _flat(self, arrays):
+    def flat_view(self, arrays):
         """1-D views (same memory) of a field array or of a list of them, as the hot kernels take them."""
         if isinstance(arrays, wp.array):
             entry = self._flat_views.get(id(arrays))
@@ -517,9 +517,9 @@ class FluidSolver:
                 entry = (arrays, arrays.flatten())
                 self._flat_views[id(arrays)] = entry
             return entry[1]
-        return [self._flat(a) for a in arrays]
+        return [self.flat_view(a) for a in arrays]
 
-    def _inert_axis(self, axis: int) -> bool:
+    def inert_axis(self, axis: int) -> bool:
         """True for an axis of one cell between free-slip walls along which no boundary moves (MacGrid.inert_axes)."""
         lo, hi = self._bcs[2 * axis], self._bcs[2 * axis + 1]
         sliding = any(b.kind == "velocity" and b.velocity[axis] != 0.0 for b in self._bcs)
@@ -539,9 +539,9 @@ class FluidSolver:
             use_interior = interior > 0 and interior >= INTERIOR_LAUNCH_FRACTION * free
         use_interior = bool(use_interior and interior > 0)
         #: (n_x - 3, n_y - 3, n_z - 3) box of the interior launch, or None
-        self._predict_box = tuple(n - 3 for n in shape) if use_interior else None
+        self.predict_box = tuple(n - 3 for n in shape) if use_interior else None
         faces = free_boundary_faces(shape, kinds, use_interior)
-        self._predict_faces = wp.array(faces.reshape(-1, 4), dtype=wp.vec4i, device=self.device)
+        self.predict_faces = wp.array(faces.reshape(-1, 4), dtype=wp.vec4i, device=self.device)
 
     def _validate(self) -> None:
         g, c = self.grid, self.config

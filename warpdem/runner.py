@@ -44,6 +44,16 @@ def run_identity() -> dict | None:
     return getattr(_identity, "value", None)
 
 
+def set_current_batch(batch) -> None:
+    """The batch (warpdem.ensemble.Batch) that this thread's new simulations hand their steps to."""
+    _identity.batch = batch
+
+
+def current_batch():
+    """The batch of :func:`set_current_batch` for this thread (warpdem.ensemble.run_worlds), else None."""
+    return getattr(_identity, "batch", None)
+
+
 class Interrupted(Exception):  # noqa: N818 - it is a control-flow signal, not an error
     """SIGINT/SIGTERM arrived; the loop stopped cleanly after a whole frame."""
 

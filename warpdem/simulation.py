@@ -293,7 +293,7 @@ class Simulation:
         #: counts the changes of the device arrays a recorded launch points to (a batch's kernels are rebuilt)
         self.layout_version = 0
         #: the warpdem.ensemble batch this simulation's step() calls go to (None: it steps alone)
-        from .ensemble import current_batch
+        from .runner import current_batch
 
         self.batch = current_batch()
         if isinstance(reorder_interval, bool) or not isinstance(reorder_interval, (int, np.integer)):

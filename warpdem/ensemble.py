@@ -50,8 +50,7 @@ class Batch:
 
     def __init__(self, sims: Sequence = ()) -> None:
         self.sims = list(sims)
-        self._plans: dict = {}  # (world ids, layout versions, period, block_dim) -> [PersistentSteps]
-        self._waiting: dict = {}  # lockstep: simulation -> steps it asked for
+        self._plans: dict = {}  # ((uid, layout version) of each world) -> [(worlds, PersistentSteps)]
         self.lockstep = None
         for s in self.sims:
             s.batch = None  # stepped through step() of this object, not through its own requests
@@ -125,7 +124,7 @@ class Batch:
         """[(worlds, PersistentSteps)]: one kernel launch per step structure among ``group``."""
         from .persistent import UnsupportedStep, batched_steps
 
-        key = tuple((id(s), s.layout_version) for s in group)
+        key = tuple((s.uid, s.layout_version) for s in group)
         plans = self._plans.get(key)
         if plans is None:
             first = group[0]
@@ -176,8 +175,7 @@ class _Lockstep:
     """The turns of :func:`run_worlds`: one world thread runs at a time; the main thread advances the
     waiting worlds together once every unfinished world waits in a step call."""
 
-    def __init__(self, batch: Batch, count: int) -> None:
-        self.batch = batch
+    def __init__(self, count: int) -> None:
         self.cond = threading.Condition()
         self.turn: int | None = None  # the world whose thread may run
         self.state = ["ready"] * count  # ready | waiting | done
@@ -208,7 +206,6 @@ class _Lockstep:
     def give_turn(self, w: int) -> None:
         """Let world ``w`` run until it waits in a step call or finishes."""
         with self.cond:
-            self.state[w] = "ready"
             self.turn = w
             self.cond.notify_all()
             self.cond.wait_for(lambda: self.turn is None)
@@ -222,7 +219,7 @@ def run_worlds(tasks: Sequence[Callable[[], object]], progress: Callable[[int, i
     its checkpoint).  ``progress(finished worlds, worlds, world-steps so far)`` is called after every
     batched call."""
     batch = Batch()
-    lock = _Lockstep(batch, len(tasks))
+    lock = _Lockstep(len(tasks))
     batch.lockstep = lock
     results: list = [None] * len(tasks)
 

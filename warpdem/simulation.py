@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import logging
 import math
 from dataclasses import dataclass
@@ -22,6 +23,7 @@ from .timestep import TimeStepReport, report_time_step, time_step_report
 
 log = logging.getLogger("warpdem")
 
+_UIDS = itertools.count()
 #: format version of Simulation.save_checkpoint files (bumped whenever what they hold changes)
 CHECKPOINT_FORMAT = 2
 #: Simulation(step_kernel=...): how a stretch of steps is launched
@@ -292,6 +294,8 @@ class Simulation:
         self._graphs: dict = {}  # (chunk, phase) -> captured graph; "persistent" -> PersistentSteps
         #: counts the changes of the device arrays a recorded launch points to (a batch's kernels are rebuilt)
         self.layout_version = 0
+        #: a number no other Simulation of this process has (a batch's kernels are cached by it, not by id())
+        self.uid = next(_UIDS)
         #: the warpdem.ensemble batch this simulation's step() calls go to (None: it steps alone)
         from .runner import current_batch
 

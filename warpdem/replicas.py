@@ -202,13 +202,12 @@ def run_ensemble(
         log.info("preparing %d distinct packing(s)", len(tasks))
         results = run_worlds(tasks, progress=reporter("prepared"))
         _raise_first(results, "preparation")
-    figures = "figures" in inspect.signature(module.run).parameters
+    takes_figures = "figures" in inspect.signature(module.run).parameters
     tasks = [
-        _world_task(module, name, p, out / "worlds" / f"w{w:05d}", dev, figures and w in keep, resume)
+        _world_task(module, name, p, out / "worlds" / f"w{w:05d}", dev, w in keep if takes_figures else None, resume)
         for w, ((p, _swept, _r), dev) in enumerate(zip(worlds, placed, strict=True))
     ]
     results = run_worlds(tasks, progress=reporter("finished"))
-    reporter.close()
     wall = time.perf_counter() - start
     interrupted = [r for r in results if isinstance(r, Interrupted | KeyboardInterrupt)]
     summary = _write_outputs(module, out, worlds, sweeps, results, wall)
@@ -239,9 +238,6 @@ class _Progress:
 
         return report
 
-    def close(self) -> None:
-        pass
-
 
 def _bind(fn, *args):
     return lambda: fn(*args)
@@ -258,7 +254,9 @@ def _raise_first(results: list, stage: str) -> None:
             raise type(r)(f"{stage} failed: {r}") from r
 
 
-def _world_task(module, name: str, p, folder: Path, device: str, figures: bool, resume: bool):
+def _world_task(module, name: str, p, folder: Path, device: str, figures: bool | None, resume: bool):
+    """World ``p``'s run in ``folder``; ``figures``: the scene's ``run(figures=...)`` (None: it takes none)."""
+
     def task() -> dict:
         done = folder / "summary.json"
         if resume and done.exists():
@@ -267,7 +265,7 @@ def _world_task(module, name: str, p, folder: Path, device: str, figures: bool, 
         ckpt = folder / "checkpoint.npz"
         if resume and ckpt.exists():
             kwargs["resume"] = ckpt
-        if "figures" in inspect.signature(module.run).parameters:
+        if figures is not None:
             kwargs["figures"] = figures
         folder.mkdir(parents=True, exist_ok=True)
         atomic_write_text(

@@ -291,6 +291,7 @@ class Simulation:
 
         self._steps = 0
         self._last_snapshot = None
+        self._snapshot_buffers: dict[str, wp.array] = {}  # the snapshot's device copies (Simulation._snapshot)
         self._graphs: dict = {}  # (chunk, phase) -> captured graph; "persistent" -> PersistentSteps
         #: counts the changes of the device arrays a recorded launch points to (a batch's kernels are rebuilt)
         self.layout_version = 0
@@ -628,8 +629,15 @@ class Simulation:
         """
         read = f"contact{self._steps % 2}_"
         skip = ("neighbor_count", "neighbor_indices", f"contact{1 - self._steps % 2}_")
-        arrays = self._named_arrays()
-        return self._steps, {k: wp.clone(a) for k, a in arrays.items() if k.startswith(read) or not k.startswith(skip)}
+        saved = {}
+        for k, a in self._named_arrays().items():
+            if k.startswith(read) or not k.startswith(skip):
+                buf = self._snapshot_buffers.get(k)
+                if buf is None or buf.shape != a.shape or buf.dtype != a.dtype:  # made once, reused by every call
+                    buf = self._snapshot_buffers[k] = wp.empty_like(a)
+                wp.copy(buf, a)
+                saved[k] = buf
+        return self._steps, saved
 
     def _host_copy(self) -> dict[str, np.ndarray]:
         return {k: a.numpy().copy() for k, a in self._named_arrays().items()}

@@ -94,7 +94,6 @@ def main() -> None:
     ap.add_argument("--block-dim", type=int, default=256)
     ap.add_argument("--contact-lanes", type=int, nargs="+", default=[1])
     ap.add_argument("--twins-noinline", action="store_true", help="also the build with each twin compiled once")
-    ap.add_argument("--concurrent", action="store_true", help="also the build with independent operations side by side")
     ap.add_argument("--ns-per-kb", type=float, default=62.0, help="cold-code cost inside the kernel [ns/kB]")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
@@ -111,18 +110,16 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         kernels = []
-        variants = [(None, False)] + [(False, False)] * args.twins_noinline + [(None, True)] * args.concurrent
+        variants = [None] + [False] * args.twins_noinline
         for lanes in args.contact_lanes:
-            for inline, concurrent in variants:
+            for inline in variants:
                 p = module.Params(
                     fluid_substeps=args.substeps, step_kernel="graph", block_dim=args.block_dim, contact_lanes=lanes
                 )
                 data, _ = seed_shaking.settled_packing(p, tmp, "cpu", quiet=True)
                 sim, _table = seed_shaking.shaking_simulation(p, data, "cpu")
                 sim.step(2 * sim.graph_steps)  # neighbour lists and histories of a running case
-                plan = PersistentSteps(
-                    sim.launch_steps, sim.step_period, "cpu", args.block_dim, twin_inline=inline, concurrent=concurrent
-                )
+                plan = PersistentSteps(sim.launch_steps, sim.step_period, "cpu", args.block_dim, twin_inline=inline)
                 folder = tmp / f"k{len(kernels)}"
                 folder.mkdir()
                 cubin = folder / "kernel.cubin"
@@ -130,17 +127,14 @@ def main() -> None:
                 size = next(v for k, v in text_sections(cubin).items() if k.startswith("persistent_steps_"))
                 res = next(v for k, v in report.items() if k.startswith("persistent_steps_"))
                 twins = "called" if inline is False else "inlined"
-                row = {"contact_lanes": lanes, "twins": twins, "concurrent": concurrent, "bytes": size, **res}
+                row = {"contact_lanes": lanes, "twins": twins, "bytes": size, **res}
                 kernels.append(row)
-                if inline is None and not concurrent and lanes == args.contact_lanes[0]:
+                if inline is None and lanes == args.contact_lanes[0]:
                     steps = record(sim.launch_steps, sim.step_period)
-        print(
-            f"\n{'lanes':>5} {'twins':>8} {'conc':>4} {'kB':>7} {'regs':>5} {'stack B':>8} {'spill st':>8}"
-            f" {'spill ld':>8}"
-        )
+        print(f"\n{'lanes':>5} {'twins':>8} {'kB':>7} {'regs':>5} {'stack B':>8} {'spill st':>8} {'spill ld':>8}")
         for r in kernels:
             print(
-                f"{r['contact_lanes']:>5} {r['twins']:>8} {int(r['concurrent']):>4} {r['bytes'] / 1024:>7.1f}"
+                f"{r['contact_lanes']:>5} {r['twins']:>8} {r['bytes'] / 1024:>7.1f}"
                 f" {r.get('registers', 0):>5} "
                 f"{r.get('stack', 0):>8} {r.get('spill_st', 0):>8} {r.get('spill_ld', 0):>8}"
             )

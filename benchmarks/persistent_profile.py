@@ -40,7 +40,6 @@ def main() -> None:
     ap.add_argument("--max-unroll", type=int, default=None, help="Warp's max_unroll in the kernel")
     ap.add_argument("--option", action="append", default=[], help="another module option, KEY=VALUE (Python literal)")
     ap.add_argument("--twins-noinline", action="store_true", help="each recorded kernel's twin compiled once, called")
-    ap.add_argument("--concurrent", action="store_true", help="independent operations side by side")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     select_precision(args.precision, command_line=True)
@@ -71,7 +70,6 @@ def main() -> None:
         profile_steps=args.steps,
         module_options=options,
         twin_inline=False if args.twins_noinline else None,
-        concurrent=args.concurrent,
     )
     phase = sim.step_count % sim.step_period
     plan.launch(phase, 2)  # compiles
@@ -90,7 +88,6 @@ def main() -> None:
         f"device: {dev} ({wp.get_device(dev).name}), case {args.case}, {precision.PRECISION}, N = {args.substeps}, "
         f"block {args.block_dim}, contact lanes {sim.contact_lanes}, {args.steps} steps, options {options}"
         + (", twins not inlined" if args.twins_noinline else "")
-        + (", concurrent operations" if args.concurrent else "")
     )
     print(
         f"wall {1e6 * wall / args.steps:.2f} us/step; clock {hz / 1e9:.3f} GHz; "

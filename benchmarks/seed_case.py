@@ -39,10 +39,6 @@ def main() -> None:
     ap.add_argument("--step-kernel", nargs="+", default=["auto"], choices=STEP_KERNELS)
     ap.add_argument("--block-dim", type=int, nargs="+", default=[256], help="persistent kernel's block sizes")
     ap.add_argument("--contact-lanes", type=int, nargs="+", default=[1], help="threads per particle, contact stage")
-    ap.add_argument(
-        "--concurrent", type=int, nargs="+", default=[0], choices=(0, 1),
-        help="persistent kernel: independent operations side by side (1) or one after another (0)",
-    )  # fmt: skip
     ap.add_argument("--pore-pressure", nargs="+", default=["paper"], help="pore-pressure models (paper, ...)")
     ap.add_argument("--preparation-friction", type=float, default=None, help="mu of the deposition (scene's)")
     ap.add_argument("--bandwidth", type=float, default=0.0, help="device copy bandwidth [GB/s] for the floor")
@@ -54,19 +50,18 @@ def main() -> None:
     rows = []
     print(f"device: {args.device} ({wp.get_device(args.device).name}), case {args.case}, {precision.PRECISION}")
     print(
-        f"{'model':>13} {'N':>4} {'kernel':>10} {'block':>5} {'lanes':>5} {'conc':>4} {'steps/s':>10} {'us/step':>9}"
+        f"{'model':>13} {'N':>4} {'kernel':>10} {'block':>5} {'lanes':>5} {'steps/s':>10} {'us/step':>9}"
         f" {'1-s case [s]':>13} {'set-up':>7} {'kB/step':>8} {'% of floor':>10} {'sweeps':>6}"
     )
     variants = [
-        (model, n, k, b, lanes, c)
+        (model, n, k, b, lanes)
         for model in args.pore_pressure
         for n in args.substeps
         for k in args.step_kernel
         for b in (args.block_dim if k != "graph" else [256])
         for lanes in args.contact_lanes
-        for c in (args.concurrent if k != "graph" else [0])
     ]
-    for model, n, kind, block, lanes, concurrent in variants:
+    for model, n, kind, block, lanes in variants:
         extra = {} if args.preparation_friction is None else {"preparation_friction": args.preparation_friction}
         p = module.Params(
             fluid_substeps=n, step_kernel=kind, block_dim=block, contact_lanes=lanes, pore_pressure=model, **extra
@@ -75,7 +70,6 @@ def main() -> None:
             data, _ = seed_shaking.settled_packing(p, Path(tmp), args.device, quiet=True)
         t0 = time.perf_counter()
         sim, _table = seed_shaking.shaking_simulation(p, data, args.device)
-        sim.persistent_options = {"concurrent": bool(concurrent)}
         sim.step(2 * sim.graph_steps)  # capture both parities, or build and compile the persistent kernel
         wp.synchronize_device(args.device)
         setup = time.perf_counter() - t0
@@ -93,7 +87,7 @@ def main() -> None:
         moved = coupled_bytes_per_step(sim, sweeps)
         floor = f"{100 * moved / (args.bandwidth * 1e9) * rate:.3f}" if args.bandwidth > 0 else "-"
         print(
-            f"{model:>13} {n:>4} {used:>10} {b:>5} {sim.contact_lanes:>5} {concurrent:>4} {rate:>10.0f}"
+            f"{model:>13} {n:>4} {used:>10} {b:>5} {sim.contact_lanes:>5} {rate:>10.0f}"
             f" {1e6 / rate:>9.1f} {full:>13.1f} {setup:>7.1f} {moved / 1e3:>8.1f} {floor:>10} {sweeps:>6.2f}"
         )
         rows.append(
@@ -103,7 +97,6 @@ def main() -> None:
                 "step_kernel": used,
                 "block_dim": block,
                 "contact_lanes": sim.contact_lanes,
-                "concurrent": bool(concurrent),
                 "steps_per_s": rate,
                 "us_per_step": 1e6 / rate,
                 "case_wall_s": full,

@@ -12,7 +12,7 @@ from conftest import assert_same_state
 
 import warpdem as wd
 from warpdem.errors import ConfigError
-from warpdem.persistent import PersistentSteps, UnsupportedStep, _parameter_access, _twin, record, schedule
+from warpdem.persistent import PersistentSteps, UnsupportedStep, _twin
 from warpdem.scenes import seed_shaking
 from warpdem.simulation import PERSISTENT_CPU_MIN_STEPS
 
@@ -40,105 +40,6 @@ def _count_down(flag: wp.array(dtype=int), counter: wp.array(dtype=int)):
 def _grid_index(g: wp.array(dtype=int, ndim=2)):
     i, j = wp.tid()
     g[i, j] = 100 * i + j
-
-
-@wp.func
-def _store_into(out: wp.array(dtype=float), i: int, value: float):
-    out[i] = value
-
-
-@wp.func
-def _peek(src: wp.array(dtype=float), i: int):
-    return src[i]
-
-
-@wp.kernel
-def _touching(
-    a: wp.array(dtype=float),
-    b: wp.array(dtype=float),
-    c: wp.array(dtype=float),
-    d: wp.array(dtype=float),
-    e: wp.array(dtype=float),
-    f: wp.array(dtype=float),
-    n: int,
-):
-    i = wp.tid()
-    x = a[i] + _peek(b, i) + float(c.shape[0] + n)
-    _store_into(d, i, x)
-    wp.atomic_add(e, 0, x)
-    g = f
-    g[i] = x
-    h = a if i > 0 else b
-    h[i] = x
-
-
-@wp.kernel
-def _reading(a: wp.array(dtype=float), b: wp.array(dtype=float), out: wp.array(dtype=float)):
-    i = wp.tid()
-    v = a[i] + _peek(b, i)
-    out[i] = v
-
-
-def test_access_analysis_finds_every_kind_of_write():
-    """Read-only: the shape (c), an element read and a wp.func that reads (_reading); written: a wp.func
-    that stores, an atomic, and (conservatively) an alias whose use is not followed, also one chosen by a
-    condition (a and b, read-only but for that alias)."""
-    access = _parameter_access(_touching.func)
-    assert access["c"] == (True, False)
-    assert all(access[p][1] for p in "abdef")
-    assert access["n"] == (True, False)
-    access = _parameter_access(_reading.func)  # an element read and a wp.func that reads: read only
-    assert access == {"a": (True, False), "b": (True, False), "out": (False, True)}
-
-
-@wp.kernel
-def _through_views(g: wp.array2d(dtype=float), h: wp.array2d(dtype=float), s: wp.array(dtype=float)):
-    i = wp.tid()
-    row = g[i]  # a row of a 2-D array: a view of g
-    row[0] = h[i, 0] + s[i]
-    tail = s[1:]  # a slice: a view of s
-    tail[0] = 2.0
-
-
-def test_access_analysis_follows_writes_through_views():
-    """``g[i]`` of a 2-D array and ``s[1:]`` are views: a store through them writes g and s (the
-    analysis took both for reads before); ``h[i, 0]``, every index given, stays an element read."""
-    access = _parameter_access(_through_views.func)
-    assert access == {"g": (True, True), "h": (True, False), "s": (True, True)}
-    g, h, s = wp.zeros((3, 2), dtype=float), wp.ones((3, 2), dtype=float), wp.zeros(3, dtype=float)
-    wp.launch(_through_views, dim=1, inputs=[g, h, s], device="cpu")
-    assert g.numpy()[0, 0] == 1.0 and s.numpy()[1] == 2.0  # Warp does write through them
-
-
-@wp.kernel
-def _through_address(address: wp.uint64, n: int):
-    a = wp.array(ptr=address, shape=(n,), dtype=int)
-    a[wp.tid()] = 7
-
-
-def test_schedule_groups_independent_operations_only():
-    """Two writers of separate arrays share a group; a reader of one of them waits for it; a group's
-    operations start at multiples of 32 indices and together fit the block."""
-    a, b, c = (wp.zeros(40, dtype=int) for _ in range(3))
-
-    def launch_steps(count, first):
-        wp.launch(_write_index, dim=40, inputs=[a, 1])
-        wp.launch(_write_index, dim=40, inputs=[b, 2])
-        wp.launch(_read_neighbour, dim=40, inputs=[a, c])
-        wp.launch(_write_index, dim=40, inputs=[a, 3])  # writes what the reader read: after it
-
-    ops = record(launch_steps, 1)[0]
-    groups = schedule(ops, 256)
-    assert [[ops.index(op) for op in g] for g in groups] == [[0, 1], [2], [3]]
-    assert [len(g) for g in schedule(ops, 104)] == [2, 1, 1]  # a's indices 0..39, b's 64..103
-    assert [len(g) for g in schedule(ops, 103)] == [1, 1, 1, 1]  # b does not fit beside a
-
-    def through_address(count, first):  # an address may reach any array: nothing moves past it
-        wp.launch(_write_index, dim=40, inputs=[a, 1])
-        wp.launch(_through_address, dim=40, inputs=[b.ptr, 40])
-        wp.launch(_write_index, dim=40, inputs=[c, 2])
-
-    assert [len(g) for g in schedule(record(through_address, 1)[0], 256)] == [1, 1, 1]
 
 
 def test_twin_replaces_the_thread_index():
@@ -259,36 +160,15 @@ def test_persistent_kernel_matches_the_captured_graph_bit_for_bit(tmp_path, monk
     assert_same_state(graph, persistent)
 
 
-@pytest.mark.parametrize("concurrent", [False, True])
-def test_persistent_kernel_with_a_block_of_lanes(tmp_path, monkeypatch, concurrent):
+def test_persistent_kernel_with_a_block_of_lanes(tmp_path, monkeypatch):
     """256 lanes (CPU fibers, run in lane order): every launch of the slab fits the block, so lane i
     does index i and the result is again the graph's, bit for bit; a missing barrier would show.
-    Three threads per particle in the contact stage (the lanes' sums, then their merge), in both.
-    Concurrent: independent operations share the block's lanes (each from a multiple of 32)."""
+    Three threads per particle in the contact stage (the lanes' sums, then their merge), in both."""
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
-    graph, persistent = _seed_sims(
-        tmp_path, monkeypatch, 1, 256, contact_lanes=3, persistent_options={"concurrent": concurrent}
-    )
+    graph, persistent = _seed_sims(tmp_path, monkeypatch, 1, 256, contact_lanes=3)
     assert graph.contact_lanes == persistent.contact_lanes == 3
     for sim in (graph, persistent):
         sim.step(60)
-    assert_same_state(graph, persistent)
-    if concurrent:  # the slab's step has such groups (e.g. the solid volume beside the exchange scatter)
-        joint = persistent._graphs["persistent"].joint_groups
-        assert any("accumulate_solid_volume" in g and "scatter_exchange" in g for g in joint), joint
-
-
-@pytest.mark.parametrize("reverse", [False, True])
-def test_independent_operations_side_by_side_change_no_bit(tmp_path, monkeypatch, reverse):
-    """Concurrent operations (warpdem.persistent.schedule) on one lane, groups of any size: each group's
-    operations run one after another, in the recorded order and then in the reverse one.  The result is
-    the graph's bit for bit only if no two operations of a group depend on each other (a write of one
-    that the other reads or writes): a dependence the access analysis missed would show here."""
-    options = {"concurrent": True, "group_items": 10**6, "reverse_groups": reverse}
-    graph, persistent = _seed_sims(tmp_path, monkeypatch, 3, 1, persistent_options=options)
-    for sim in (graph, persistent):
-        sim.step(100)
-        sim.step(200)
     assert_same_state(graph, persistent)
 
 

@@ -267,274 +267,7 @@ def _twin_modules(kernels, inline: bool | None = None) -> dict:
     return out
 
 
-# ---------------------------------------------------------------------------- 3. what an operation touches
-#: builtins of ``wp`` whose first argument they write (an array's element or its address)
-_WRITING_BUILTINS = ("atomic_", "tile_store", "tile_atomic", "address", "array_store")
-#: Python names a kernel may call that read their arguments only
-_READING_NAMES = frozenset({"len", "range", "int", "float", "bool", "min", "max", "abs", "round"})
-#: expressions whose value is computed from the parameters (bound or returned: a read), views aside
-_COMPUTED = (ast.Subscript, ast.Call, ast.BinOp, ast.UnaryOp, ast.Compare, ast.Constant)
-
-
-def _callee_functions(node, glob):
-    """The Python functions a call's name may run (a set: a wp.func and its overloads), "read" for a
-    builtin that only reads, "write-first" for one that writes its first argument, None when unknown."""
-    if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id == "wp":
-        return "write-first" if node.attr.startswith(_WRITING_BUILTINS) else "read"
-    if not isinstance(node, ast.Name):
-        return None
-    if node.id in _READING_NAMES and node.id not in glob:
-        return "read"
-    f = glob.get(node.id)
-    if isinstance(f, type) or isinstance(f, wp._src.codegen.Struct):
-        return "read"  # a vector, matrix or struct constructor
-    if isinstance(f, wp._src.context.Function):
-        if f.is_builtin():
-            return "write-first" if f.key.startswith(_WRITING_BUILTINS) else "read"
-        funcs = {f.func} | {o.func for o in getattr(f, "user_overloads", {}).values()}
-        return funcs if None not in funcs else None
-    return None
-
-
-def _root(node):
-    """The name at the root of ``a``, ``a.f``, ``a[i]``, ``a.f[i]``, ``a[i].f`` (None otherwise)."""
-    while isinstance(node, (ast.Attribute, ast.Subscript)):
-        node = node.value
-    return node.id if isinstance(node, ast.Name) else None
-
-
-_ACCESS_CACHE: dict = {}
-
-
-def _parameter_access(func) -> dict[str, tuple[bool, bool]]:
-    """{parameter: (read, written)} of a kernel's or wp.func's Python function, from its source:
-    written where it is the target (or part of one) of an assignment, the first argument of a
-    writing builtin (``wp.atomic_add``, ...), an argument that a called wp.func writes, or used in
-    any way this cannot follow (bound to another name, also as a view ``a[i]`` of fewer indices than
-    its dimensions, returned, passed to an unknown callee).
-    Conservative: what is not proven read-only counts as written."""
-    if func in _ACCESS_CACHE:
-        return _ACCESS_CACHE[func]
-    fn = _function_def(func)
-    if fn is None:
-        raise UnsupportedStep(f"{func.__qualname__}: unexpected source")
-    params = [a.arg for a in fn.args.args]
-    access = {p: [False, False] for p in params}
-    _ACCESS_CACHE[func] = {p: (True, True) for p in params}  # recursion: assume the worst
-    glob = func.__globals__
-
-    def mark(name, read=False, write=False):
-        if name in access:
-            access[name][0] |= read
-            access[name][1] |= write
-
-    types = getattr(func, "__annotations__", {})
-
-    def ndim(node) -> int:
-        """Dimensions of the array a parameter (or a struct parameter's field) is; 0: no array or not known."""
-        if isinstance(node, ast.Name):
-            t = types.get(node.id)
-        elif isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name):
-            t = getattr(getattr(types.get(node.value.id), "vars", {}).get(node.attr), "type", None)
-        else:
-            return 0
-        return int(getattr(t, "ndim", 0) or 0)
-
-    def computed(value) -> bool:
-        """A value computed from the parameters, not an alias of one.  ``a[i]`` of an array of more
-        dimensions than indices, or with a slice, is a view of ``a``: an alias a write goes through."""
-        if not isinstance(value, _COMPUTED):
-            return False
-        if isinstance(value, ast.Subscript):
-            index = value.slice.elts if isinstance(value.slice, ast.Tuple) else [value.slice]
-            return not any(isinstance(k, ast.Slice) for k in index) and len(index) >= ndim(value.value)
-        return True
-
-    def visit(node, ctx: str):
-        """ctx: "load" (a value is read), "store" (written: an assignment target), "escape" (unknown)."""
-        if ctx != "load" and not isinstance(node, (ast.Name, ast.Attribute, ast.Subscript)):
-            for n in ast.walk(node):  # e.g. ``a if c else b`` bound or passed on: every name in it, both ways
-                if isinstance(n, ast.Name):
-                    mark(n.id, read=True, write=True)
-            return
-        if isinstance(node, ast.Name):
-            if ctx == "store":
-                mark(node.id, write=True)
-            elif ctx == "load":
-                mark(node.id, read=True)
-            else:
-                mark(node.id, read=True, write=True)
-            return
-        if isinstance(node, ast.Attribute):
-            if node.attr in ("shape", "ptr") and ctx == "load":
-                mark(_root(node.value), read=True)  # metadata of an array
-                return
-            visit(node.value, ctx)
-            return
-        if isinstance(node, ast.Subscript):
-            visit(node.value, ctx)
-            visit(node.slice, "load")
-            return
-        if isinstance(node, ast.Call):
-            callee = _callee_functions(node.func, glob)
-            if isinstance(node.func, ast.Attribute) and not (
-                isinstance(node.func.value, ast.Name) and node.func.value.id == "wp"
-            ):
-                visit(node.func.value, "escape")  # a method of a parameter: unknown
-            args = list(node.args) + [k.value for k in node.keywords]
-            if callee is None:
-                for a in args:
-                    visit(a, "escape")
-                return
-            if callee == "read":
-                for a in args:
-                    visit(a, "load")
-                return
-            if callee == "write-first":
-                for k, a in enumerate(args):
-                    if k == 0:
-                        visit(a, "store")
-                    visit(a, "load")
-                return
-            for f in callee:
-                inner = _parameter_access(f)
-                names = list(inner)
-                bound = list(zip(names, node.args, strict=False))
-                bound += [(k.arg, k.value) for k in node.keywords]
-                for pname, a in bound:
-                    r, w = inner.get(pname, (True, True))
-                    if w:
-                        visit(a, "store")
-                    if r or not w:
-                        visit(a, "load")
-            return
-        if isinstance(node, ast.Assign):
-            for t in node.targets:
-                for el in t.elts if isinstance(t, ast.Tuple) else [t]:
-                    if isinstance(el, ast.Name):
-                        pass  # binding a local name writes no parameter
-                    else:
-                        visit(el, "store")
-            value = node.value
-            if computed(value):
-                visit(value, "load")  # a value computed from the parameters
-            elif isinstance(value, ast.Attribute) and _root(value) not in access:
-                visit(value, "load")
-            else:
-                visit(value, "escape")  # a parameter bound to another name (perhaps through a, b or x if c else y)
-            return
-        if isinstance(node, ast.AugAssign):
-            if not isinstance(node.target, ast.Name):
-                visit(node.target, "store")
-                visit(node.target, "load")
-            visit(node.value, "load")
-            return
-        if isinstance(node, ast.Return) and node.value is not None:
-            value = node.value
-            if computed(value):
-                visit(value, "load")
-            else:
-                visit(value, "escape")  # an array returned is an alias the caller may write through
-            return
-        for child in ast.iter_child_nodes(node):
-            visit(child, "load")
-
-    for stmt in fn.body:
-        visit(stmt, "load")
-    result = {p: (bool(r), bool(w)) for p, (r, w) in access.items()}
-    _ACCESS_CACHE[func] = result
-    return result
-
-
-def _ranges(value, out: list) -> None:
-    """Byte ranges [start, end) of the arrays in an argument (an array, or a struct's array fields)."""
-    if isinstance(value, wp.array):
-        if value.ptr:
-            out.append((int(value.ptr), int(value.ptr) + int(value.size) * wp.types.type_size_in_bytes(value.dtype)))
-        return
-    cls = getattr(value, "_cls", None)
-    if cls is not None and hasattr(cls, "vars"):
-        for name in cls.vars:
-            _ranges(getattr(value, name), out)
-
-
-def touches(op) -> tuple[list, list]:
-    """(read, written) byte ranges of a recorded launch, zero_, fill_ or copy."""
-    reads: list = []
-    writes: list = []
-    if isinstance(op, _Launch):
-        if any(p.type is wp.uint64 for p in op.kernel.adj.args):  # an address: it may reach any array
-            return [(0, 2**64)], [(0, 2**64)]
-        access = _parameter_access(op.kernel.func)
-        for param, value in zip(op.kernel.adj.args, op.args, strict=True):
-            r, w = access.get(param.label, (True, True))
-            if r:
-                _ranges(value, reads)
-            if w:
-                _ranges(value, writes)
-    elif isinstance(op, (_Zero, _Fill)):
-        _ranges(op.array, writes)
-    elif isinstance(op, _Copy):
-        size = wp.types.type_size_in_bytes(op.src.dtype)
-        reads.append((op.src.ptr + op.src_offset * size, op.src.ptr + (op.src_offset + op.count) * size))
-        size = wp.types.type_size_in_bytes(op.dest.dtype)
-        writes.append((op.dest.ptr + op.dest_offset * size, op.dest.ptr + (op.dest_offset + op.count) * size))
-    else:
-        raise TypeError(op)
-    return reads, writes
-
-
-def _overlap(a: list, b: list) -> bool:
-    return any(s < e2 and s2 < e for s, e in a for s2, e2 in b)
-
-
-def items(op) -> int:
-    """Threads' worth of work of a launch, zero_, fill_ or copy (its index count)."""
-    if isinstance(op, _Launch):
-        return int(np.prod(op.dim))
-    if isinstance(op, (_Zero, _Fill)):
-        return int(op.array.size)
-    return int(op.count)
-
-
-#: a group's operations start at multiples of this index (CUDA's warp), so that no warp runs two of them
-GROUP_ALIGN = 32
-
-
-def _aligned(n: int) -> int:
-    return -(-n // GROUP_ALIGN) * GROUP_ALIGN
-
-
-def schedule(ops: list, max_items: int) -> list[list]:
-    """The straight run ``ops`` (launches, zero_, fill_, copies; no conditional) in groups that may run
-    at once, each group after a barrier: an operation joins the earliest group after every earlier
-    operation it depends on -- one that writes what it reads or writes, or reads what it writes
-    (:func:`touches`) -- whose index counts, with its own, fit ``max_items`` (the block's lanes, so
-    that no thread runs two items where it ran one; each operation from a multiple of
-    :data:`GROUP_ALIGN`).  Within a group the recorded order is kept.
-    Operations that touch nothing in common commute exactly, so any such order gives the same result."""
-    groups: list[list] = []
-    sizes: list[int] = []
-    placed: list[tuple[int, list, list]] = []  # (group, reads, writes)
-    for op in ops:
-        r, w = touches(op)
-        level = 0
-        for g, r2, w2 in placed:
-            if _overlap(w2, r) or _overlap(w2, w) or _overlap(r2, w):
-                level = max(level, g + 1)
-        n = items(op)
-        while level < len(groups) and _aligned(sizes[level]) + n > max_items:
-            level += 1
-        if level == len(groups):
-            groups.append([])
-            sizes.append(0)
-        groups[level].append(op)
-        sizes[level] = _aligned(sizes[level]) + n
-        placed.append((level, r, w))
-    return groups
-
-
-# ---------------------------------------------------------------------------- 4. the kernel
+# ---------------------------------------------------------------------------- 3. the kernel
 def _scalar_name(t) -> str:
     for name in ("float16", "float32", "float64", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32"):
         if t is getattr(wp, name):
@@ -553,15 +286,9 @@ def _is_float(t) -> bool:
 class _Generator:
     """Writes the kernel source and fills the tables (P: uint64 pointers, I: int32, F: float64)."""
 
-    def __init__(
-        self, twins: dict, profile: bool = False, concurrent: bool = False, group_items: int = 1, reverse_groups=False
-    ) -> None:
+    def __init__(self, twins: dict, profile: bool = False) -> None:
         self.twins = twins
         self.profile = profile
-        self.concurrent = concurrent  # independent operations share a barrier (schedule)
-        self.group_items = group_items  # at most this many indices in a group of them
-        self.reverse_groups = reverse_groups  # tests: a group's operations in the other order
-        self.joint: set[str] = set()  # labels of the groups of more than one operation
         self.sites: list[str] = ["step start"]  # profiling: what ends at each clock site
         self.types: dict[str, str] = {}  # type expression -> alias
         self.imports: list[str] = []
@@ -683,50 +410,19 @@ class _StepWriter:
 
     # ---- operations
     def ops(self, depth: int, ops: list) -> None:
-        """Conditionals and loops in place; each straight run between them in groups (:func:`schedule`
-        when the kernel runs independent operations at once, else one operation a group)."""
-        run: list = []
-        for op in ops + [None]:
+        """Conditionals and loops in place; every other operation between two barriers."""
+        for op in ops:
             if isinstance(op, (_Launch, _Zero, _Fill, _Copy)):
-                run.append(op)
-                continue
-            if run:
-                gen = self.gen
-                groups = schedule(run, gen.group_items) if gen.concurrent else [[o] for o in run]
-                for group in groups:
-                    self.group(depth, group[::-1] if gen.reverse_groups else group)
-                run = []
-            if op is not None:
+                self.operation(depth, op)
+            else:
                 getattr(self, "op_" + type(op).__name__.lstrip("_").lower())(depth, op)
 
-    def group(self, depth: int, group: list) -> None:
-        """Operations that touch nothing in common, one index space: the first's indices, then the
-        second's from the next multiple of :data:`GROUP_ALIGN` (a warp on CUDA runs one operation's
-        code only), ...; one barrier after all of them."""
-        parts = [getattr(self, "part_" + type(op).__name__.lstrip("_").lower())(depth, op) for op in group]
+    def operation(self, depth: int, op) -> None:
+        """One launch, zero_, fill_ or copy: lane x does indices x, x + block_dim, ...; then a barrier."""
+        label, count, body = getattr(self, "part_" + type(op).__name__.lstrip("_").lower())(depth, op)
         u = self.fresh()
-        if len(parts) == 1:
-            _label, count, body = parts[0]
-            self.emit(depth, f"for _x@@_{u} in range(_lane, {count}, _bd):")
-            body(depth + 1, f"_x@@_{u}")
-        else:
-            starts = ["0"]
-            for k, (_label, count, _body) in enumerate(parts[:-1]):
-                a = GROUP_ALIGN
-                self.emit(depth, f"_s@@_{u}_{k + 1} = (({starts[k]} + {count} + {a - 1}) // {a}) * {a}")
-                starts.append(f"_s@@_{u}_{k + 1}")
-            self.emit(depth, f"for _x@@_{u} in range(_lane, {starts[-1]} + {parts[-1][1]}, _bd):")
-            for k, (_label, count, body) in enumerate(parts):
-                if k == 0:
-                    self.emit(depth + 1, f"if _x@@_{u} < {count}:")
-                elif k < len(parts) - 1:
-                    self.emit(depth + 1, f"elif _x@@_{u} >= {starts[k]} and _x@@_{u} < {starts[k]} + {count}:")
-                else:
-                    self.emit(depth + 1, f"elif _x@@_{u} >= {starts[k]}:")
-                body(depth + 2, f"_x@@_{u}" if k == 0 else f"(_x@@_{u} - {starts[k]})")
-        label = " + ".join(label for label, _c, _b in parts)
-        if len(parts) > 1:
-            self.gen.joint.add(label)
+        self.emit(depth, f"for _x@@_{u} in range(_lane, {count}, _bd):")
+        body(depth + 1, f"_x@@_{u}")
         self.barrier(depth, label)
 
     def barrier(self, depth: int, label: str) -> None:
@@ -888,31 +584,20 @@ class _WorldPlan:
         )
 
 
-def _plan_worlds(worlds, period, profile, twin_inline, concurrent, group_items, reverse_groups=False) -> list:
+def _plan_worlds(worlds, period, profile, twin_inline) -> list:
     """A :class:`_WorldPlan` per world (``launch_steps`` callables), their kernels' twins made once."""
     recorded = [record(f, period) for f in worlds]
     kernels: dict = {}
     for steps in recorded:
         _kernels([op for s in steps for op in s], kernels)
     twins = _twin_modules(list(kernels), twin_inline)
-    return [
-        _WorldPlan(steps, _Generator(twins, profile, concurrent, group_items, reverse_groups), period)
-        for steps in recorded
-    ]
+    return [_WorldPlan(steps, _Generator(twins, profile), period) for steps in recorded]
 
 
 def batched_steps(worlds, period: int, device, block_dim: int, **options) -> list[tuple[list[int], PersistentSteps]]:
     """The worlds (``launch_steps`` callables) as one :class:`PersistentSteps` per step structure:
     [(indices of its worlds, in order), kernel], the structures in the order of their first world."""
-    plans = _plan_worlds(
-        worlds,
-        int(period),
-        False,
-        options.get("twin_inline"),
-        options.get("concurrent", False),
-        int(options.get("group_items") or block_dim),
-        options.get("reverse_groups", False),
-    )
+    plans = _plan_worlds(worlds, int(period), False, options.get("twin_inline"))
     groups: dict = {}
     for w, plan in enumerate(plans):
         groups.setdefault(plan.structure, []).append(w)
@@ -945,13 +630,6 @@ class PersistentSteps:
     ``module_options`` (benchmarks): extra Warp module options of the generated kernel, such as
     ``{"fast_math": True}``; they apply to every inlined twin.  ``twin_inline`` (benchmarks): Warp's
     inline hint of the twins (False: each twin's code once, called from each of its launches).
-
-    ``concurrent``: operations of a straight run that touch no array in common (:func:`schedule`) run
-    side by side, lane x taking index x of their joint index space, with one barrier after them, as
-    long as their index counts together fit ``group_items`` (default: the block's lanes).  On one CPU
-    lane they run one after another in an order the dependences allow, bit for bit the graph's.
-    ``reverse_groups`` (tests): each such group in the other order, which changes a result only if two
-    of its operations do depend on each other.
     """
 
     def __init__(
@@ -963,9 +641,6 @@ class PersistentSteps:
         profile_steps: int = 0,
         module_options=None,
         twin_inline: bool | None = None,
-        concurrent: bool = False,
-        group_items: int | None = None,
-        reverse_groups: bool = False,
         _plans: list | None = None,
     ) -> None:
         self.device = wp.get_device(device)
@@ -978,8 +653,7 @@ class PersistentSteps:
         profile = self.profile_steps > 0
         if profile and len(worlds) > 1:
             raise ValueError("a profiling build runs one world")
-        options = (twin_inline, concurrent, self.block_dim if group_items is None else int(group_items))
-        plans = _plans if _plans is not None else _plan_worlds(worlds, self.period, profile, *options, reverse_groups)
+        plans = _plans if _plans is not None else _plan_worlds(worlds, self.period, profile, twin_inline)
         first = plans[0]
         for w, plan in enumerate(plans[1:], 1):
             if plan.structure != first.structure:
@@ -1046,8 +720,6 @@ class PersistentSteps:
         ]
         self._keep = [p.gen.keep for p in plans]
         self.sites = gen.sites
-        #: the groups of operations that run side by side (``concurrent``), labelled "a + b + ..."
-        self.joint_groups = sorted(gen.joint)
         self.prof = None
         if profile:
             self.prof = wp.zeros(self.profile_steps * len(self.sites), dtype=wp.int64, device=dev)

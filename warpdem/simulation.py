@@ -268,7 +268,7 @@ class Simulation:
         self.block_dim = check_step_kernel(step_kernel, block_dim)
         self._requested_step_kernel = step_kernel
         #: more keyword arguments of warpdem.persistent.PersistentSteps, read when the persistent kernel is
-        #: built (before the first step): benchmarks and tests, e.g. {"concurrent": True}
+        #: built (before the first step): benchmarks, e.g. {"twin_inline": False}
         self.persistent_options: dict = {}
         if isinstance(run_steps, bool) or not isinstance(run_steps, (int, np.integer)) or run_steps < 0:
             raise ConfigError(f"run_steps = {run_steps!r} must be an integer >= 0 (steps; 0: not said)")

@@ -349,7 +349,7 @@ class Simulation:
 
     # ------------------------------------------------------------------ the step
     def _step(self, step: int) -> None:
-        """Step number ``step`` (0-based), launches only (graph-capturable): the algorithm of docs/model.md."""
+        """Step number ``step`` (0-based), launches only (graph-capturable): the stages of docs/architecture.md."""
         m, s, coupling = self.model, self.state_data, self.coupling
         if m.particle_count:
             parity = step % 2  # which contact-history buffer is read
@@ -371,6 +371,8 @@ class Simulation:
         tick(self.clock)  # time and a(t) for the next step
 
     def launch_steps(self, count: int, first: int) -> None:
+        """The launches of steps ``first .. first + count - 1``, nothing else: what a captured graph, the
+        persistent kernel's recording and a batch of worlds replay."""
         for k in range(count):
             self._step(first + k)
 

@@ -102,7 +102,8 @@ def profile_column(args) -> dict:
     sim.step(args.column_steps)
     wp.synchronize_device(args.device)
     graph_rate = args.column_steps / (time.perf_counter() - t0)
-    if not wp.get_device(args.device).is_cuda:
+    if not wp.get_device(args.device).is_cuda:  # CUDA events give the per-kernel profile
+        print(f"column: {graph_rate:,.0f} steps/s with captured graphs")
         return {"steps_per_s_graph": graph_rate}
     wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
     sim.launch_steps(args.column_steps, sim.step_count)  # the same launches, one by one

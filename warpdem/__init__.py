@@ -17,7 +17,11 @@ def _init_warp() -> None:
     """wp.init() with the native library's missing-driver notice left out of stderr (the rest kept);
     a no-op when the caller has started Warp already."""
     sys.stderr.flush()
-    saved = os.dup(2)
+    try:
+        saved = os.dup(2)
+    except OSError:  # no file descriptor 2 (a detached process): nothing to filter
+        wp.init()
+        return
     with tempfile.TemporaryFile(mode="w+b") as capture:
         os.dup2(capture.fileno(), 2)
         try:

@@ -292,6 +292,7 @@ class Simulation:
         self._steps = 0
         self._last_snapshot = None
         self._snapshot_buffers: dict[str, wp.array] = {}  # the snapshot's device copies (Simulation._snapshot)
+        self._copy_plans: dict = {}  # address tables of _copy_arrays, by the arrays they copy
         self._graphs: dict = {}  # (chunk, phase) -> captured graph; "persistent" -> PersistentSteps
         #: counts the changes of the device arrays a recorded launch points to (a batch's kernels are rebuilt)
         self.layout_version = 0
@@ -631,15 +632,41 @@ class Simulation:
         """
         read = f"contact{self._steps % 2}_"
         skip = ("neighbor_count", "neighbor_indices", f"contact{1 - self._steps % 2}_")
-        saved = {}
+        saved, pairs = {}, []
         for k, a in self._named_arrays().items():
             if k.startswith(read) or not k.startswith(skip):
                 buf = self._snapshot_buffers.get(k)
                 if buf is None or buf.shape != a.shape or buf.dtype != a.dtype:  # made once, reused by every call
                     buf = self._snapshot_buffers[k] = wp.empty_like(a)
-                wp.copy(buf, a)
+                pairs.append((buf, a))
                 saved[k] = buf
+        self._copy_arrays(pairs)
         return self._steps, saved
+
+    def _copy_arrays(self, pairs: list) -> None:
+        """wp.copy(dst, src) for every (dst, src) of ``pairs`` (same sizes), in one launch
+        (kernels/spans.py): a table of addresses made once per set of arrays."""
+        from .kernels.spans import copy_words
+
+        pairs = [(d, s) for d, s in pairs if d.capacity]  # an empty array has no address and nothing to copy
+        key = tuple((d.ptr, s.ptr, d.capacity) for d, s in pairs)
+        plan = self._copy_plans.get(key)
+        if plan is None:
+            if any(d.capacity % 4 or d.capacity != s.capacity or not d.is_contiguous for d, s in pairs):
+                for d, s in pairs:
+                    wp.copy(d, s)
+                return
+            words = np.array([d.capacity // 4 for d, _s in pairs], np.int32)
+            table = np.array([[s.ptr, d.ptr] for d, s in pairs], np.uint64).reshape(-1)
+            dev = self.device
+            lanes = 256 if wp.get_device(dev).is_cuda else 1
+            plan = (wp.array(table, dtype=wp.uint64, device=dev), wp.array(words, dtype=int, device=dev), lanes)
+            if len(self._copy_plans) > 8:
+                self._copy_plans.clear()
+            self._copy_plans[key] = plan
+        table, words, lanes = plan
+        if pairs:
+            wp.launch(copy_words, dim=(len(pairs), lanes), inputs=[table, words, lanes], device=self.device)
 
     def _host_copy(self) -> dict[str, np.ndarray]:
         return {k: a.numpy().copy() for k, a in self._named_arrays().items()}
@@ -648,8 +675,7 @@ class Simulation:
         steps, saved = snapshot
         self._steps = steps
         arrays = self._named_arrays()
-        for name, src in saved.items():
-            wp.copy(arrays[name], src)
+        self._copy_arrays([(arrays[name], src) for name, src in saved.items()])
         self.neighbors.rebuild_flag.fill_(1)  # the neighbour list is rebuilt from the restored positions
 
     # ------------------------------------------------------------------ particle state transfer

@@ -45,7 +45,7 @@ class _Run:
             self.radius = 0.5 * np.array(pts.GetWidthsAttr().Get(), np.float64)
             api = UsdGeom.PrimvarsAPI(pts)
             self.fixed = np.array(api.GetPrimvar("fixed").Get(), np.int32)
-            self._points, self._disp, self._speed = pts.GetPointsAttr(), api.GetPrimvar("displacement"), None
+            self._points, self._disp = pts.GetPointsAttr(), api.GetPrimvar("displacement")
             self._speed = api.GetPrimvar("speed")
         if self.fluid:
             pts = UsdGeom.Points(self.fluid)

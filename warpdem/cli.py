@@ -105,7 +105,7 @@ def _ensemble_file(path: str) -> Path | None:
 def _cmd_run_ensemble(args, resume: Path | None) -> int:
     """``--replicas M --sweep key=v1,v2 --keep i,j`` (warpdem/replicas.py); ``--resume OUT/ensemble.toml``."""
     from .replicas import run_ensemble
-    from .scene import prepare_out, scene_params
+    from .scene import prepare_out, resolve_device, scene_params
 
     name = args.scene
     if resume is not None:
@@ -131,8 +131,6 @@ def _cmd_run_ensemble(args, resume: Path | None) -> int:
         overrides[_duration_key(module, name)] = args.duration
     params = scene_params(module, args, overrides)
     out = resume.parent if resume is not None else prepare_out(args.out or Path("runs") / name, args.force)
-    from .scene import resolve_device
-
     devices = [resolve_device(d) for d in devices]
     summary = run_ensemble(
         module, name, params, out, devices, replicas, sweeps, keep, quiet=args.quiet, resume=resume is not None

@@ -389,7 +389,9 @@ class _StepWriter:
                 self.gen.structs.append(value)
                 self.gen.struct_types.append(self.gen.type_alias(t))
                 k = len(self.gen.structs) - 1
-            return f"_st{k}"
+            # read where it is used, not copied whole into a local at the top: a struct held live across
+            # the step loop doubled the kernel's register spills on sm_90 (528 -> 1 216 B of stores)
+            return f"_S{k}[_block]"
         alias = self.gen.type_alias(t)
         kind = getattr(t, "_wp_generic_type_str_", None)
         if kind in ("vec_t", "mat_t", "quat_t"):
@@ -681,11 +683,10 @@ class PersistentSteps:
             "_nP: int, _nI: int, _nF: int):\n"
             "    _block, _lane = wp.tid()\n"
             "    _bd = wp.block_dim()\n"
-            # world _block's tables start at _block times their lengths; its struct arguments at _block
+            # world _block's tables start at _block times their lengths; its struct arguments are _S*[_block]
             "    _oP = _block * _nP\n"
             "    _oI = _block * _nI\n"
             "    _oF = _block * _nF\n"
-            + "".join(f"    _st{k} = _S{k}[_block]\n" for k in range(len(gen.struct_types)))
             + "    for _r in range(_count):\n"
             "        _s = (_first + _r) % _period\n"
             "        _v = _I[_oI + 4 * _s]\n"

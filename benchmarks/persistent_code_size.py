@@ -119,7 +119,9 @@ def main() -> None:
                 data, _ = seed_shaking.settled_packing(p, tmp, "cpu", quiet=True)
                 sim, _table = seed_shaking.shaking_simulation(p, data, "cpu")
                 sim.step(2 * sim.graph_steps)  # neighbour lists and histories of a running case
-                plan = PersistentSteps(sim.launch_steps, sim.step_period, "cpu", args.block_dim, twin_inline=inline)
+                plan = PersistentSteps(  # built on the CPU, written as for CUDA (struct arguments read at use)
+                    sim.launch_steps, sim.step_period, "cpu", args.block_dim, twin_inline=inline, struct_at_use=True
+                )
                 folder = tmp / f"k{len(kernels)}"
                 folder.mkdir()
                 cubin = folder / "kernel.cubin"

@@ -286,9 +286,10 @@ def _is_float(t) -> bool:
 class _Generator:
     """Writes the kernel source and fills the tables (P: uint64 pointers, I: int32, F: float64)."""
 
-    def __init__(self, twins: dict, profile: bool = False) -> None:
+    def __init__(self, twins: dict, profile: bool = False, struct_at_use: bool = False) -> None:
         self.twins = twins
         self.profile = profile
+        self.struct_at_use = struct_at_use  # struct arguments read at each use (CUDA) or once at the top
         self.sites: list[str] = ["step start"]  # profiling: what ends at each clock site
         self.types: dict[str, str] = {}  # type expression -> alias
         self.imports: list[str] = []
@@ -389,9 +390,10 @@ class _StepWriter:
                 self.gen.structs.append(value)
                 self.gen.struct_types.append(self.gen.type_alias(t))
                 k = len(self.gen.structs) - 1
-            # read where it is used, not copied whole into a local at the top: a struct held live across
-            # the step loop doubled the kernel's register spills on sm_90 (528 -> 1 216 B of stores)
-            return f"_S{k}[_block]"
+            # on CUDA read where it is used: copied whole into a local at the kernel's top, a struct held
+            # live across the step loop doubled ptxas's spill stores on sm_90 (528 -> 1 216 B; at use 572);
+            # on the CPU the copy at the top is the faster (a struct copied at every call costs time there)
+            return f"_S{k}[_block]" if self.gen.struct_at_use else f"_st{k}"
         alias = self.gen.type_alias(t)
         kind = getattr(t, "_wp_generic_type_str_", None)
         if kind in ("vec_t", "mat_t", "quat_t"):
@@ -586,20 +588,21 @@ class _WorldPlan:
         )
 
 
-def _plan_worlds(worlds, period, profile, twin_inline) -> list:
+def _plan_worlds(worlds, period, profile, twin_inline, struct_at_use=False) -> list:
     """A :class:`_WorldPlan` per world (``launch_steps`` callables), their kernels' twins made once."""
     recorded = [record(f, period) for f in worlds]
     kernels: dict = {}
     for steps in recorded:
         _kernels([op for s in steps for op in s], kernels)
     twins = _twin_modules(list(kernels), twin_inline)
-    return [_WorldPlan(steps, _Generator(twins, profile), period) for steps in recorded]
+    return [_WorldPlan(steps, _Generator(twins, profile, struct_at_use), period) for steps in recorded]
 
 
 def batched_steps(worlds, period: int, device, block_dim: int, **options) -> list[tuple[list[int], PersistentSteps]]:
     """The worlds (``launch_steps`` callables) as one :class:`PersistentSteps` per step structure:
     [(indices of its worlds, in order), kernel], the structures in the order of their first world."""
-    plans = _plan_worlds(worlds, int(period), False, options.get("twin_inline"))
+    cuda = wp.get_device(device).is_cuda
+    plans = _plan_worlds(worlds, int(period), False, options.get("twin_inline"), cuda)
     groups: dict = {}
     for w, plan in enumerate(plans):
         groups.setdefault(plan.structure, []).append(w)
@@ -632,6 +635,8 @@ class PersistentSteps:
     ``module_options`` (benchmarks): extra Warp module options of the generated kernel, such as
     ``{"fast_math": True}``; they apply to every inlined twin.  ``twin_inline`` (benchmarks): Warp's
     inline hint of the twins (False: each twin's code once, called from each of its launches).
+    ``struct_at_use`` (benchmarks): read the worlds' struct arguments where they are used (True) or copy
+    them into locals once (False); None: as the device runs faster (at use on CUDA, once on the CPU).
     """
 
     def __init__(
@@ -643,6 +648,7 @@ class PersistentSteps:
         profile_steps: int = 0,
         module_options=None,
         twin_inline: bool | None = None,
+        struct_at_use: bool | None = None,
         _plans: list | None = None,
     ) -> None:
         self.device = wp.get_device(device)
@@ -655,7 +661,8 @@ class PersistentSteps:
         profile = self.profile_steps > 0
         if profile and len(worlds) > 1:
             raise ValueError("a profiling build runs one world")
-        plans = _plans if _plans is not None else _plan_worlds(worlds, self.period, profile, twin_inline)
+        at_use = self.device.is_cuda if struct_at_use is None else bool(struct_at_use)
+        plans = _plans if _plans is not None else _plan_worlds(worlds, self.period, profile, twin_inline, at_use)
         first = plans[0]
         for w, plan in enumerate(plans[1:], 1):
             if plan.structure != first.structure:
@@ -687,6 +694,7 @@ class PersistentSteps:
             "    _oP = _block * _nP\n"
             "    _oI = _block * _nI\n"
             "    _oF = _block * _nF\n"
+            + "".join(f"    _st{k} = _S{k}[_block]\n" for k in range(len(gen.struct_types)) if not gen.struct_at_use)
             + "    for _r in range(_count):\n"
             "        _s = (_first + _r) % _period\n"
             "        _v = _I[_oI + 4 * _s]\n"

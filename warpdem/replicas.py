@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import csv
 import inspect
+import io
 import itertools
 import json
 import logging
@@ -38,14 +39,14 @@ import numpy as np
 
 from . import precision
 from .errors import ConfigError
-from .runner import Interrupted, set_run_identity
+from .runner import Interrupted
 from .scene import (
     _coerce,
     apply_overrides,
     atomic_write_text,
     params_to_toml,
     resolve_device,
-    run_identity_of,
+    run_in_folder,
     write_json,
 )
 
@@ -268,18 +269,7 @@ def _world_task(module, name: str, p, folder: Path, device: str, figures: bool |
         if figures is not None:
             kwargs["figures"] = figures
         folder.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(
-            folder / "config.toml", params_to_toml(name, p, {"device": device, "precision": precision.PRECISION})
-        )
-        start = time.perf_counter()
-        set_run_identity(run_identity_of(name, p))
-        summary = module.run(p, folder, device=device, quiet=True, **kwargs)
-        summary.setdefault("wall_time_s", time.perf_counter() - start)
-        summary.setdefault("scene", name)
-        summary.setdefault("device", device)
-        summary.setdefault("precision", precision.PRECISION)
-        write_json(done, summary)
-        return summary
+        return run_in_folder(module, name, p, folder, device, True, **kwargs)
 
     return task
 
@@ -298,12 +288,12 @@ def _write_outputs(module, out: Path, worlds, sweeps, results, wall: float) -> d
         rows.append(row)
     fixed = ["world", "replica", "seed", *keys, "status"]
     numbers = sorted({c for row in rows for c in row if c not in fixed})
-    with open(out / "replicas.csv.tmp", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=fixed + numbers, restval="")
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({k: (f"{v:.9g}" if isinstance(v, float) else v) for k, v in row.items()})
-    (out / "replicas.csv.tmp").replace(out / "replicas.csv")
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=fixed + numbers, restval="")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: (f"{v:.9g}" if isinstance(v, float) else v) for k, v in row.items()})
+    atomic_write_text(out / "replicas.csv", text.getvalue())
     combos = []
     for combo in itertools.product(*[v for _, v in sweeps]):
         swept = dict(zip(keys, combo, strict=True))

@@ -269,15 +269,22 @@ def run_scene(
     else:
         out = prepare_out(args.out or Path("runs") / name, args.force)
     log.info("scene %s on device %s, output in %s", name, device, out)
+    kwargs = {"resume": Path(resume)} if resume is not None else {}
+    return run_in_folder(module, name, params, out, device, args.quiet, **kwargs)
+
+
+def run_in_folder(module, name: str, params, out: Path, device: str, quiet: bool, **kwargs) -> dict:
+    """``module.run(params, out, ...)`` in the folder ``out``: its ``config.toml`` first (what repeats the
+    run), the run's identity for its checkpoints, then ``summary.json`` with wall time, scene, device,
+    build and folder.  ``kwargs`` go to ``module.run`` (``resume``, ``figures``)."""
+    from .runner import set_run_identity
+
     atomic_write_text(
         out / "config.toml", params_to_toml(name, params, {"device": device, "precision": precision.PRECISION})
     )
     start = time.perf_counter()
-    kwargs = {"resume": Path(resume)} if resume is not None else {}
-    from .runner import set_run_identity
-
     set_run_identity(run_identity_of(name, params))
-    summary = module.run(params, out, device=device, quiet=args.quiet, **kwargs)
+    summary = module.run(params, out, device=device, quiet=quiet, **kwargs)
     summary.setdefault("wall_time_s", time.perf_counter() - start)
     summary.setdefault("scene", name)
     summary.setdefault("device", device)

@@ -26,7 +26,7 @@ import numpy as np
 import warpdem as wd
 from warpdem import precision
 from warpdem.errors import ConfigError, check_nonnegative, check_positive
-from warpdem.files import load_checked_npz, save_checked_npz
+from warpdem.files import differences, load_checked_npz, save_checked_npz
 from warpdem.geometry import container_particles, loose_array
 from warpdem.runner import History, run_frames
 from warpdem.scene import param, scene_main, source_digest
@@ -216,12 +216,9 @@ def packing_differences(data: dict, p: Params) -> list[str]:
     the packing, B here'); the code that made it may differ."""
     theirs = json.loads(str(data["key"]))
     ours = json.loads(json.dumps(packing_key(p), sort_keys=True, default=list))
-    out = []
-    for k in sorted((set(theirs) | set(ours)) - {"code"}):
-        a, b = theirs.get(k, "(not set)"), ours.get(k, "(not set)")
-        if a != b:
-            out.append(f"{k} = {a} in the packing, {b} here")
-    return out
+    theirs.pop("code", None)
+    ours.pop("code", None)
+    return differences(theirs, ours, "packing")
 
 
 def packing_porosity(p: Params, x: np.ndarray, radius: np.ndarray) -> float:

@@ -121,6 +121,19 @@ def load_checked_npz(path: str | os.PathLike, kind: str, version: int) -> dict[s
     return data
 
 
+def differences(theirs: dict, ours: dict, where: str, prefix: str = "") -> list[str]:
+    """'key = A in the <where>, B here' for every entry in which the identity a file stores (``theirs``)
+    and the one the caller expects (``ours``) differ; nested dictionaries by dotted keys."""
+    out = []
+    for k in sorted(set(theirs) | set(ours)):
+        a, b = theirs.get(k, "(not set)"), ours.get(k, "(not set)")
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += differences(a, b, where, f"{prefix}{k}.")
+        elif a != b:
+            out.append(f"{prefix}{k} = {a} in the {where}, {b} here")
+    return out
+
+
 def move_aside(path: Path) -> Path:
     """Rename a bad file to ``<name>.bad-<n>`` beside it (kept for a look, out of the way); the new name."""
     n = 0
@@ -137,6 +150,7 @@ __all__ = [
     "atomic_save_npz",
     "atomic_write_text",
     "checksum",
+    "differences",
     "load_checked_npz",
     "move_aside",
     "save_checked_npz",

@@ -87,18 +87,6 @@ class Sinusoid:
         return 0.5 * a0 * t**2 + amp * (drift - (np.sin(omega * t + phi) - math.sin(phi)) / omega**2)
 
 
-def _differences(theirs: dict, ours: dict, prefix: str = "") -> list[str]:
-    """'key = A in the checkpoint, B here' for every entry in which two identities differ (nested)."""
-    out = []
-    for k in sorted(set(theirs) | set(ours)):
-        a, b = theirs.get(k, "(not set)"), ours.get(k, "(not set)")
-        if isinstance(a, dict) and isinstance(b, dict):
-            out += _differences(a, b, f"{prefix}{k}.")
-        elif a != b:
-            out.append(f"{prefix}{k} = {a} in the checkpoint, {b} here")
-    return out
-
-
 class _ContactBuffers:
     """One side of the double-buffered contact history (per-particle slots)."""
 
@@ -756,13 +744,13 @@ class Simulation:
         dt) is refused with what is wrong or what differs."""
         import json
 
-        from .files import load_checked_npz
+        from .files import differences, load_checked_npz
         from .precision import PRECISION
 
         data = load_checked_npz(path, "checkpoint", CHECKPOINT_FORMAT)
         theirs = json.loads(str(data["meta_identity"]))
         ours = {"build": PRECISION, **(identity or {})}
-        differ = _differences(theirs, ours)
+        differ = differences(theirs, ours, "checkpoint")
         if differ:
             raise ConfigError(f"checkpoint {path} belongs to another run: {'; '.join(differ)}")
         if int(data["meta_particle_count"]) != self.model.particle_count:

@@ -342,7 +342,7 @@ def eval_contacts(
     contact_xi_out: wp.array(dtype=wp.vec3),
     particle_f_out: wp.array(dtype=wp.vec3),
     particle_torque_out: wp.array(dtype=wp.vec3),
-    particle_overlap_out: wp.array(dtype=float),
+    particle_overlap_inout: wp.array(dtype=float),
     overflow_out: wp.array(dtype=int),
 ):
     """One thread per particle: all its contacts (:func:`particle_contacts`), written in place."""
@@ -350,7 +350,7 @@ def eval_contacts(
     f = wp.vec3(0.0)
     tau = wp.vec3(0.0)
     count = int(0)
-    max_overlap = particle_overlap_out[i]
+    max_overlap = particle_overlap_inout[i]
     if particle_fixed[i] == 0:
         r = particle_contacts(
             i,
@@ -399,7 +399,7 @@ def eval_contacts(
     contact_count_out[i] = wp.min(count, contact_capacity)
     particle_f_out[i] = f
     particle_torque_out[i] = tau
-    particle_overlap_out[i] = max_overlap
+    particle_overlap_inout[i] = max_overlap
 
 
 @wp.kernel

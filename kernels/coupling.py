@@ -212,13 +212,13 @@ def pad_fields(
     cell_p_ex: wp.array(dtype=float),
     cell_porosity: wp.array(dtype=float),
     # Out (flat views of the pads):
-    u_pad: wp.array(dtype=float),
-    v_pad: wp.array(dtype=float),
-    w_pad: wp.array(dtype=float),
-    gx_pad: wp.array(dtype=float),
-    gy_pad: wp.array(dtype=float),
-    gz_pad: wp.array(dtype=float),
-    porosity_pad: wp.array(dtype=float),
+    u_pad_out: wp.array(dtype=float),
+    v_pad_out: wp.array(dtype=float),
+    w_pad_out: wp.array(dtype=float),
+    gx_pad_out: wp.array(dtype=float),
+    gy_pad_out: wp.array(dtype=float),
+    gz_pad_out: wp.array(dtype=float),
+    porosity_pad_out: wp.array(dtype=float),
 ):
     """Face velocities, gradients of the pressure the particles feel (the fluid's relative pressure plus
     the paper's separate p_ex, zero in the other pore-pressure models) and cell porosity with their
@@ -227,12 +227,12 @@ def pad_fields(
     c, begin = pad_segment(maps, t)
     e = maps.index[t]
     if c == 3:
-        porosity_pad[t - begin] = cell_porosity[e[0]]
+        porosity_pad_out[t - begin] = cell_porosity[e[0]]
         return
     wt = maps.weight[t]
     grad = wt[2] * (cell_p[e[1]] + cell_p_ex[e[1]]) - wt[3] * (cell_p[e[2]] + cell_p_ex[e[2]]) + wt[4]
-    face_store(u_pad, v_pad, w_pad, c, t - begin, wt[0] * face_load(u, v, w, c, e[0]) + wt[1])
-    face_store(gx_pad, gy_pad, gz_pad, c, t - begin, grad)
+    face_store(u_pad_out, v_pad_out, w_pad_out, c, t - begin, wt[0] * face_load(u, v, w, c, e[0]) + wt[1])
+    face_store(gx_pad_out, gy_pad_out, gz_pad_out, c, t - begin, grad)
 
 
 @wp.func
@@ -285,7 +285,7 @@ def trilinear(field_pad: wp.array(dtype=float), base: int, stride: wp.vec3i, t: 
 
 
 @wp.func
-def scatter_trilinear(field_pad: wp.array(dtype=float), base: int, stride: wp.vec3i, t: wp.vec3, value: float):
+def scatter_trilinear(field_pad_out: wp.array(dtype=float), base: int, stride: wp.vec3i, t: wp.vec3, value: float):
     """Add ``value`` to a (flat) pad with the weights of :func:`trilinear` (its transpose); corners of
     zero weight (all the far corners along an inert axis) are skipped."""
     for c in range(8):
@@ -303,7 +303,7 @@ def scatter_trilinear(field_pad: wp.array(dtype=float), base: int, stride: wp.ve
             wz = t[2]
         w = wx * wy * wz
         if w != 0.0:
-            wp.atomic_add(field_pad, base + bx * stride[0] + by * stride[1] + bz * stride[2], w * value)
+            wp.atomic_add(field_pad_out, base + bx * stride[0] + by * stride[1] + bz * stride[2], w * value)
 
 
 @wp.kernel
@@ -325,7 +325,7 @@ def sample_fluid(
     gz_pad: wp.array(dtype=float),
     porosity_pad: wp.array(dtype=float),
     # Out (particle_fluid_velocity is read first: the value of the last sample):
-    particle_fluid_velocity: wp.array(dtype=wp.vec3),
+    particle_fluid_velocity_inout: wp.array(dtype=wp.vec3),
     particle_fluid_acceleration_out: wp.array(dtype=wp.vec3),
     particle_pressure_force_out: wp.array(dtype=wp.vec3),
     particle_porosity_out: wp.array(dtype=float),
@@ -342,8 +342,8 @@ def sample_fluid(
     grad_p = wp.vec3(trilinear(gx_pad, bu, su, tu), trilinear(gy_pad, bv, sv, tv), trilinear(gz_pad, bw, sw, tw))
     a_f = wp.vec3(0.0)
     if first == 0:
-        a_f = (uf - particle_fluid_velocity[i]) / fluid_dt_in[0]
-    particle_fluid_velocity[i] = uf
+        a_f = (uf - particle_fluid_velocity_inout[i]) / fluid_dt_in[0]
+    particle_fluid_velocity_inout[i] = uf
     particle_fluid_acceleration_out[i] = a_f
     particle_pressure_force_out[i] = -float(pressure_force) * (4.0 / 3.0 * wp.pi * r * r * r) * grad_p
     bc, sc, tc = pad_stencil(grid, origin, x, -1)
@@ -359,52 +359,52 @@ def scatter_exchange(
     fluid_dt_in: wp.array(dtype=float),
     # State in:
     particle_x: wp.array(dtype=wp.vec3),
-    particle_impulse: wp.array(dtype=wp.vec3),
+    particle_impulse_inout: wp.array(dtype=wp.vec3),
     # Out (flat pads of the face shapes, zero on entry; fold_exchange empties them):
-    source_u_pad: wp.array(dtype=float),
-    source_v_pad: wp.array(dtype=float),
-    source_w_pad: wp.array(dtype=float),
+    source_u_pad_out: wp.array(dtype=float),
+    source_v_pad_out: wp.array(dtype=float),
+    source_w_pad_out: wp.array(dtype=float),
 ):
     """Return minus each particle's exchanged impulse J [N s] to the faces of its stencil, with the
     interpolation's own weights:  S_a += -w J_a / (rho_f V_cell dt_f)  [m/s^2]  (into the pads;
     :func:`fold_exchange` moves them onto the faces)."""
     i = wp.tid()
     x = particle_x[i]
-    J = particle_impulse[i]
+    J = particle_impulse_inout[i]
     vol = grid.spacing[0] * grid.spacing[1] * grid.spacing[2]
     scale = -1.0 / (fluid_density * vol * fluid_dt_in[0])
     bu, su, tu = pad_stencil(grid, origin, x, 0)
     bv, sv, tv = pad_stencil(grid, origin, x, 1)
     bw, sw, tw = pad_stencil(grid, origin, x, 2)
-    scatter_trilinear(source_u_pad, bu, su, tu, J[0] * scale)
-    scatter_trilinear(source_v_pad, bv, sv, tv, J[1] * scale)
-    scatter_trilinear(source_w_pad, bw, sw, tw, J[2] * scale)
-    particle_impulse[i] = wp.vec3(0.0)
+    scatter_trilinear(source_u_pad_out, bu, su, tu, J[0] * scale)
+    scatter_trilinear(source_v_pad_out, bv, sv, tv, J[1] * scale)
+    scatter_trilinear(source_w_pad_out, bw, sw, tw, J[2] * scale)
+    particle_impulse_inout[i] = wp.vec3(0.0)
 
 
 @wp.kernel
 def fold_exchange(
     maps: PadMaps,
     # In/out (flat views): the exchange pads, emptied
-    source_u_pad: wp.array(dtype=float),
-    source_v_pad: wp.array(dtype=float),
-    source_w_pad: wp.array(dtype=float),
+    source_u_pad_inout: wp.array(dtype=float),
+    source_v_pad_inout: wp.array(dtype=float),
+    source_w_pad_inout: wp.array(dtype=float),
     # Out (flat, zero on entry: face_porosity_from_cells clears them):
-    face_source_u: wp.array(dtype=float),
-    face_source_v: wp.array(dtype=float),
-    face_source_w: wp.array(dtype=float),
+    face_source_u_out: wp.array(dtype=float),
+    face_source_v_out: wp.array(dtype=float),
+    face_source_w_out: wp.array(dtype=float),
 ):
     """Fold each face pad entry onto its face (:class:`PadMaps`: the nearest in-range face, or the
     periodic image, whose twin face receives the same share) and empty the pad."""
     t = wp.tid()
     c, begin = pad_segment(maps, t)
-    s = face_load(source_u_pad, source_v_pad, source_w_pad, c, t - begin)
+    s = face_load(source_u_pad_inout, source_v_pad_inout, source_w_pad_inout, c, t - begin)
     if s != 0.0:
-        face_store(source_u_pad, source_v_pad, source_w_pad, c, t - begin, 0.0)
+        face_store(source_u_pad_inout, source_v_pad_inout, source_w_pad_inout, c, t - begin, 0.0)
         e = maps.index[t]
-        face_atomic_add(face_source_u, face_source_v, face_source_w, c, e[3], s)
+        face_atomic_add(face_source_u_out, face_source_v_out, face_source_w_out, c, e[3], s)
         if e[4] >= 0:
-            face_atomic_add(face_source_u, face_source_v, face_source_w, c, e[4], s)
+            face_atomic_add(face_source_u_out, face_source_v_out, face_source_w_out, c, e[4], s)
 
 
 SOURCE_FULL = wp.constant(0)  # volume source in every cell ("full")
@@ -424,7 +424,7 @@ def table_shift(
     table_velocity: wp.array(dtype=wp.vec3),
     table_travel: wp.array(dtype=wp.vec3d),
     # In/out: the table's travel at the last fluid step in, this one's out
-    travel_prev: wp.array(dtype=wp.vec3d),
+    travel_prev_inout: wp.array(dtype=wp.vec3d),
     # Out:
     shift_out: wp.array(dtype=wp.vec3d),
 ):
@@ -432,8 +432,8 @@ def table_shift(
     (kinematic shaking): its travel so far (the clock's, which lacks this step's dt V until the clock
     ticks) minus its travel at the last fluid step.  One thread."""
     now = table_travel[0] + table_step(dt_in[0], table_velocity[0])
-    shift_out[0] = now - travel_prev[0]
-    travel_prev[0] = now
+    shift_out[0] = now - travel_prev_inout[0]
+    travel_prev_inout[0] = now
 
 
 @wp.kernel
@@ -448,8 +448,8 @@ def porosity_from_solid(
     cell_carried: wp.array3d(dtype=wp.float64),
     cell_force: wp.array3d(dtype=wp.float64),
     # In/out: the values of the last fluid step in, this step's out
-    cell_solid_prev: wp.array3d(dtype=wp.float64),
-    cell_force_prev: wp.array3d(dtype=wp.float64),
+    cell_solid_prev_inout: wp.array3d(dtype=wp.float64),
+    cell_force_prev_inout: wp.array3d(dtype=wp.float64),
     # Out:
     cell_gate_out: wp.array3d(dtype=int),
     cell_porosity_out: wp.array3d(dtype=float),
@@ -489,7 +489,7 @@ def porosity_from_solid(
     opposite sign as transport."""
     i, j, k = wp.tid()
     solid = cell_solid[i, j, k]
-    prev = cell_solid_prev[i, j, k]
+    prev = cell_solid_prev_inout[i, j, k]
     carried = cell_carried[i, j, k]
     eps = wp.float64(1.0) - solid / cell_volume
     eps32 = float(eps)
@@ -498,7 +498,7 @@ def porosity_from_solid(
         eps32 = porosity_floor
     cell_porosity_out[i, j, k] = eps32
     force = cell_force[i, j, k]
-    gate = contact_gate(force, cell_force_prev[i, j, k])
+    gate = contact_gate(force, cell_force_prev_inout[i, j, k])
     cell_gate_out[i, j, k] = gate
     sourced = wp.float64(1.0)
     weight = wp.float64(1.0)  # of the change relative to the table
@@ -511,8 +511,8 @@ def porosity_from_solid(
     d_source = sourced * (weight * d_relative + d_carried)
     cell_source_out[i, j, k] = -float(d_source) / fluid_dt_in[0]
     cell_delta_porosity_out[i, j, k] = d_relative
-    cell_solid_prev[i, j, k] = solid
-    cell_force_prev[i, j, k] = force
+    cell_solid_prev_inout[i, j, k] = solid
+    cell_force_prev_inout[i, j, k] = force
 
 
 @wp.func

@@ -206,7 +206,7 @@ def predict_face(
     v_out: wp.array(dtype=float),
     w_out: wp.array(dtype=float),
     max_speed_in: wp.array(dtype=wp.float32),
-    max_speed_bits: wp.array(dtype=wp.int32),
+    max_speed_bits_out: wp.array(dtype=wp.int32),
 ):
     """u_a* of the free a-face ``idx`` (module docstring) into the out array; |u_a| into the speed maximum."""
     f = face_flat(grid, a, idx)
@@ -232,7 +232,7 @@ def predict_face(
     # A float32 diagnostic in either build (the bit trick needs 32 bits)
     speed = wp.float32(wp.abs(u0))
     if speed > max_speed_in[a]:
-        wp.atomic_max(max_speed_bits, a, wp.cast(speed, wp.int32))
+        wp.atomic_max(max_speed_bits_out, a, wp.cast(speed, wp.int32))
 
 
 @wp.kernel
@@ -265,7 +265,7 @@ def predict_interior(
     u_out: wp.array(dtype=float),
     v_out: wp.array(dtype=float),
     w_out: wp.array(dtype=float),
-    max_speed_bits: wp.array(dtype=wp.int32),
+    max_speed_bits_out: wp.array(dtype=wp.int32),
 ):
     """Fast path: u* on the faces whose stencil is inside the arrays, no ghost logic.
 
@@ -281,21 +281,21 @@ def predict_interior(
             predict_face(
                 grid, maps, 0, 0, idx, scheme, viscosity, density, body_force[0], dt, u_in, v_in, w_in,
                 eps_u_old, eps_v_old, eps_w_old, eps_u_new, eps_v_new, eps_w_new, source_u, source_v, source_w,
-                p_in, u_out, v_out, w_out, max_speed_in, max_speed_bits,
+                p_in, u_out, v_out, w_out, max_speed_in, max_speed_bits_out,
             )  # fmt: skip
     elif a == 1:
         if stencil_inside(grid, 1, idx):
             predict_face(
                 grid, maps, 1, 0, idx, scheme, viscosity, density, body_force[1], dt, u_in, v_in, w_in,
                 eps_u_old, eps_v_old, eps_w_old, eps_u_new, eps_v_new, eps_w_new, source_u, source_v, source_w,
-                p_in, u_out, v_out, w_out, max_speed_in, max_speed_bits,
+                p_in, u_out, v_out, w_out, max_speed_in, max_speed_bits_out,
             )  # fmt: skip
     else:
         if stencil_inside(grid, 2, idx):
             predict_face(
                 grid, maps, 2, 0, idx, scheme, viscosity, density, body_force[2], dt, u_in, v_in, w_in,
                 eps_u_old, eps_v_old, eps_w_old, eps_u_new, eps_v_new, eps_w_new, source_u, source_v, source_w,
-                p_in, u_out, v_out, w_out, max_speed_in, max_speed_bits,
+                p_in, u_out, v_out, w_out, max_speed_in, max_speed_bits_out,
             )  # fmt: skip
 
 
@@ -329,7 +329,7 @@ def predict_listed(
     u_out: wp.array(dtype=float),
     v_out: wp.array(dtype=float),
     w_out: wp.array(dtype=float),
-    max_speed_bits: wp.array(dtype=wp.int32),
+    max_speed_bits_out: wp.array(dtype=wp.int32),
 ):
     """Ghost path: u* on the listed free faces (component, i, j, k), boundary ghosts resolved per stencil point."""
     f = faces[wp.tid()]
@@ -339,19 +339,19 @@ def predict_listed(
         predict_face(
             grid, maps, 0, 1, idx, scheme, viscosity, density, body_force[0], dt, u_in, v_in, w_in,
             eps_u_old, eps_v_old, eps_w_old, eps_u_new, eps_v_new, eps_w_new, source_u, source_v, source_w,
-            p_in, u_out, v_out, w_out, max_speed_in, max_speed_bits,
+            p_in, u_out, v_out, w_out, max_speed_in, max_speed_bits_out,
         )  # fmt: skip
     elif f[0] == 1:
         predict_face(
             grid, maps, 1, 1, idx, scheme, viscosity, density, body_force[1], dt, u_in, v_in, w_in,
             eps_u_old, eps_v_old, eps_w_old, eps_u_new, eps_v_new, eps_w_new, source_u, source_v, source_w,
-            p_in, u_out, v_out, w_out, max_speed_in, max_speed_bits,
+            p_in, u_out, v_out, w_out, max_speed_in, max_speed_bits_out,
         )  # fmt: skip
     else:
         predict_face(
             grid, maps, 2, 1, idx, scheme, viscosity, density, body_force[2], dt, u_in, v_in, w_in,
             eps_u_old, eps_v_old, eps_w_old, eps_u_new, eps_v_new, eps_w_new, source_u, source_v, source_w,
-            p_in, u_out, v_out, w_out, max_speed_in, max_speed_bits,
+            p_in, u_out, v_out, w_out, max_speed_in, max_speed_bits_out,
         )  # fmt: skip
 
 

@@ -363,27 +363,29 @@ def face_load(u: wp.array(dtype=float), v: wp.array(dtype=float), w: wp.array(dt
 
 
 @wp.func(inline=True)
-def face_store(u: wp.array(dtype=float), v: wp.array(dtype=float), w: wp.array(dtype=float), c: int, f: int, x: float):
+def face_store(
+    u_out: wp.array(dtype=float), v_out: wp.array(dtype=float), w_out: wp.array(dtype=float), c: int, f: int, x: float
+):
     """Entry ``f`` of the (flat) array of component ``c`` = x."""
     if c == 0:
-        u[f] = x
+        u_out[f] = x
     elif c == 1:
-        v[f] = x
+        v_out[f] = x
     else:
-        w[f] = x
+        w_out[f] = x
 
 
 @wp.func(inline=True)
 def face_atomic_add(
-    u: wp.array(dtype=float), v: wp.array(dtype=float), w: wp.array(dtype=float), c: int, f: int, x: float
+    u_out: wp.array(dtype=float), v_out: wp.array(dtype=float), w_out: wp.array(dtype=float), c: int, f: int, x: float
 ):
     """Entry ``f`` of the (flat) array of component ``c`` += x, atomically."""
     if c == 0:
-        wp.atomic_add(u, f, x)
+        wp.atomic_add(u_out, f, x)
     elif c == 1:
-        wp.atomic_add(v, f, x)
+        wp.atomic_add(v_out, f, x)
     else:
-        wp.atomic_add(w, f, x)
+        wp.atomic_add(w_out, f, x)
 
 
 @wp.func(inline=True)

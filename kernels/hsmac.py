@@ -157,22 +157,27 @@ def residual_norm(residual: float, eps_mean: float):
 
 
 @wp.func(inline=True)
-def record_residual(value: float, residual_bits: wp.array(dtype=wp.int32), thread: int, slots: int):
+def record_residual(value: float, residual_bits_inout: wp.array(dtype=wp.int32), thread: int, slots: int):
     """Slot maximum = max(slot, value) for value >= 0 (bit patterns order like the values); the slot of
     ``thread`` is that of its group of 32, modulo ``slots``.  The maximum is kept in float32 in either
     build (the bit trick needs 32 bits; 7 digits are plenty for a convergence test)."""
     slot = ((thread // 32) % slots) * RESIDUAL_SLOT_STRIDE
     bits = wp.cast(wp.float32(value), wp.int32)
-    if bits > residual_bits[slot]:
-        wp.atomic_max(residual_bits, slot, bits)
+    if bits > residual_bits_inout[slot]:
+        wp.atomic_max(residual_bits_inout, slot, bits)
 
 
 @wp.func(inline=True)
 def add_face(
-    u: wp.array(dtype=float), v: wp.array(dtype=float), w: wp.array(dtype=float), a: int, f: int, value: float
+    u_inout: wp.array(dtype=float),
+    v_inout: wp.array(dtype=float),
+    w_inout: wp.array(dtype=float),
+    a: int,
+    f: int,
+    value: float,
 ):
     """component(a)[f] += value (a plain read--modify--write: callers guarantee exclusive faces)."""
-    face_store(u, v, w, a, f, face_load(u, v, w, a, f) + value)
+    face_store(u_inout, v_inout, w_inout, a, f, face_load(u_inout, v_inout, w_inout, a, f) + value)
 
 
 @wp.func(inline=True)
@@ -180,9 +185,9 @@ def correct_faces(
     grid: MacGrid,
     idx: wp.vec3i,
     du: wp.vec3,
-    u: wp.array(dtype=float),
-    v: wp.array(dtype=float),
-    w: wp.array(dtype=float),
+    u_inout: wp.array(dtype=float),
+    v_inout: wp.array(dtype=float),
+    w_inout: wp.array(dtype=float),
 ):
     """The six faces of cell ``idx`` after its pressure change: along each axis a, u_lo -= w_lo du_a,
     u_hi += w_hi du_a, then the periodic twins of boundary faces.
@@ -202,20 +207,20 @@ def correct_faces(
         lo[a] = face_flat(grid, a, idx)
         w_lo[a] = face_weight_at(grid, a, idx[a])
         w_hi[a] = face_weight_at(grid, a, idx[a] + 1)
-        old_lo[a] = face_load(u, v, w, a, lo[a])  # every axis has n + 1 faces: lo + stride exists
-        old_hi[a] = face_load(u, v, w, a, lo[a] + grid.face_strides[a, a])
+        old_lo[a] = face_load(u_inout, v_inout, w_inout, a, lo[a])  # every axis has n + 1 faces: lo + stride exists
+        old_hi[a] = face_load(u_inout, v_inout, w_inout, a, lo[a] + grid.face_strides[a, a])
     for a in range(3):
         if w_lo[a] > 0.0:
-            face_store(u, v, w, a, lo[a], old_lo[a] + -w_lo[a] * du[a])
+            face_store(u_inout, v_inout, w_inout, a, lo[a], old_lo[a] + -w_lo[a] * du[a])
         if w_hi[a] > 0.0:
-            face_store(u, v, w, a, lo[a] + grid.face_strides[a, a], old_hi[a] + w_hi[a] * du[a])
+            face_store(u_inout, v_inout, w_inout, a, lo[a] + grid.face_strides[a, a], old_hi[a] + w_hi[a] * du[a])
     for a in range(3):
         n = grid.shape[a]
         stride = grid.face_strides[a, a]
         if w_lo[a] > 0.0 and idx[a] == 0 and grid.bc_type[2 * a] == BC_PERIODIC:
-            add_face(u, v, w, a, lo[a] + n * stride, -w_lo[a] * du[a])
+            add_face(u_inout, v_inout, w_inout, a, lo[a] + n * stride, -w_lo[a] * du[a])
         if w_hi[a] > 0.0 and idx[a] + 1 == n and grid.bc_type[2 * a + 1] == BC_PERIODIC:
-            add_face(u, v, w, a, lo[a] + stride - n * stride, w_hi[a] * du[a])
+            add_face(u_inout, v_inout, w_inout, a, lo[a] + stride - n * stride, w_hi[a] * du[a])
 
 
 @wp.kernel
@@ -239,7 +244,7 @@ def hsmac_begin(
     v_out: wp.array(dtype=float),
     w_out: wp.array(dtype=float),
     dp_step_out: wp.array(dtype=float),
-    residual_bits: wp.array(dtype=wp.int32),
+    residual_bits_inout: wp.array(dtype=wp.int32),
     stats_out: wp.array(dtype=int),
 ):
     """Start a solve: the predicted u* of the free faces into the state, p - p^n = 0, first residual.
@@ -266,7 +271,7 @@ def hsmac_begin(
         r, diagonal, eps_mean = continuity_balance(
             grid, inv_bulk, density, dt_in[0], u_star, v_star, w_star, eps_u, eps_v, eps_w, cell_source[c], 0.0, idx
         )
-        record_residual(residual_norm(r, eps_mean), residual_bits, t, slots)
+        record_residual(residual_norm(r, eps_mean), residual_bits_inout, t, slots)
     if i == 0 and j == 0 and k == 0:
         stats_out[STAT_LAST_ITERATIONS] = 0
 
@@ -288,19 +293,19 @@ def hsmac_cell_jacobi(
     eps_w: wp.array(dtype=float),
     cell_source: wp.array(dtype=float),
     # Out:
-    dp_step: wp.array(dtype=float),
+    dp_step_inout: wp.array(dtype=float),
     dp_out: wp.array(dtype=float),
 ):
     """Jacobi pass 1: dp_c = -omega R_c / (dR_c/dp_c) of every cell from the same velocities (launched
     over the cells, flat index c)."""
     c = wp.tid()
     idx = unravel(c, grid.shape[1], grid.shape[2])
-    dp_cell = dp_step[c]
+    dp_cell = dp_step_inout[c]
     r, diagonal, eps_mean = continuity_balance(
         grid, inv_bulk, density, dt_in[0], u_in, v_in, w_in, eps_u, eps_v, eps_w, cell_source[c], dp_cell, idx
     )
     dp = pressure_correction(r, diagonal, relaxation)
-    dp_step[c] = dp_cell + dp
+    dp_step_inout[c] = dp_cell + dp
     dp_out[c] = dp
 
 
@@ -312,9 +317,9 @@ def jacobi_face(
     idx: wp.vec3i,
     scale: float,
     dp_in: wp.array(dtype=float),
-    u: wp.array(dtype=float),
-    v: wp.array(dtype=float),
-    w: wp.array(dtype=float),
+    u_inout: wp.array(dtype=float),
+    v_inout: wp.array(dtype=float),
+    w_inout: wp.array(dtype=float),
 ):
     """u += dt (dp_lo - dp_hi) / (rho_f dx_a) on the a-face ``idx`` if the pressure moves it."""
     x = idx[a]
@@ -323,7 +328,7 @@ def jacobi_face(
     c = cell_flat(grid, idx)
     dp_lo = cell_at(grid, maps, dp_in, idx, c, a, x - 1, 0.0, 1)
     dp_hi = cell_at(grid, maps, dp_in, idx, c, a, x, 0.0, 1)
-    add_face(u, v, w, a, face_flat(grid, a, idx), scale * grid.inv_spacing[a] * (dp_lo - dp_hi))
+    add_face(u_inout, v_inout, w_inout, a, face_flat(grid, a, idx), scale * grid.inv_spacing[a] * (dp_lo - dp_hi))
 
 
 @wp.kernel
@@ -336,9 +341,9 @@ def hsmac_face_jacobi(
     # State in:
     dp_in: wp.array(dtype=float),
     # Out:
-    u: wp.array(dtype=float),
-    v: wp.array(dtype=float),
-    w: wp.array(dtype=float),
+    u_inout: wp.array(dtype=float),
+    v_inout: wp.array(dtype=float),
+    w_inout: wp.array(dtype=float),
 ):
     """Jacobi pass 2: u += dt (dp_lo - dp_hi) / (rho_f dx_a) on every free face, all three components.
 
@@ -349,11 +354,11 @@ def hsmac_face_jacobi(
     i, j, k = idx[0], idx[1], idx[2]
     scale = dt_in[0] / density
     if j < ny and k < nz:
-        jacobi_face(grid, maps, 0, idx, scale, dp_in, u, v, w)
+        jacobi_face(grid, maps, 0, idx, scale, dp_in, u_inout, v_inout, w_inout)
     if i < nx and k < nz:
-        jacobi_face(grid, maps, 1, idx, scale, dp_in, u, v, w)
+        jacobi_face(grid, maps, 1, idx, scale, dp_in, u_inout, v_inout, w_inout)
     if i < nx and j < ny:
-        jacobi_face(grid, maps, 2, idx, scale, dp_in, u, v, w)
+        jacobi_face(grid, maps, 2, idx, scale, dp_in, u_inout, v_inout, w_inout)
 
 
 @wp.kernel
@@ -371,10 +376,10 @@ def hsmac_cell_red_black(
     eps_w: wp.array(dtype=float),
     cell_source: wp.array(dtype=float),
     # Out:
-    u: wp.array(dtype=float),
-    v: wp.array(dtype=float),
-    w: wp.array(dtype=float),
-    dp_step: wp.array(dtype=float),
+    u_inout: wp.array(dtype=float),
+    v_inout: wp.array(dtype=float),
+    w_inout: wp.array(dtype=float),
+    dp_step_inout: wp.array(dtype=float),
 ):
     """One colour of a red--black sweep: cells with (i + j + k) % 2 == color correct p and their faces.
 
@@ -388,15 +393,15 @@ def hsmac_cell_red_black(
     idx = wp.vec3i(i, j, k)
     dt = dt_in[0]
     c = cell_flat(grid, idx)
-    dp_cell = dp_step[c]
+    dp_cell = dp_step_inout[c]
     r, diagonal, eps_mean = continuity_balance(
-        grid, inv_bulk, density, dt, u, v, w, eps_u, eps_v, eps_w, cell_source[c], dp_cell, idx
+        grid, inv_bulk, density, dt, u_inout, v_inout, w_inout, eps_u, eps_v, eps_w, cell_source[c], dp_cell, idx
     )
     dp = pressure_correction(r, diagonal, relaxation)
-    dp_step[c] = dp_cell + dp
+    dp_step_inout[c] = dp_cell + dp
     scale = dt / density
     du = wp.vec3(scale * grid.inv_spacing[0] * dp, scale * grid.inv_spacing[1] * dp, scale * grid.inv_spacing[2] * dp)
-    correct_faces(grid, idx, du, u, v, w)
+    correct_faces(grid, idx, du, u_inout, v_inout, w_inout)
 
 
 @wp.kernel
@@ -417,7 +422,7 @@ def hsmac_residual(
     cell_source: wp.array(dtype=float),
     dp_step: wp.array(dtype=float),
     # Out:
-    residual_bits: wp.array(dtype=wp.int32),
+    residual_bits_inout: wp.array(dtype=wp.int32),
 ):
     """residual = max_c |R_c| / eps_c (non-finite values count as NONFINITE_RESIDUAL); launched over the
     cells, flat index c."""
@@ -426,7 +431,7 @@ def hsmac_residual(
     r, diagonal, eps_mean = continuity_balance(
         grid, inv_bulk, density, dt_in[0], u_in, v_in, w_in, eps_u, eps_v, eps_w, cell_source[c], dp_step[c], idx
     )
-    record_residual(residual_norm(r, eps_mean), residual_bits, c, slots)
+    record_residual(residual_norm(r, eps_mean), residual_bits_inout, c, slots)
 
 
 @wp.kernel
@@ -437,18 +442,18 @@ def hsmac_check(
     sweeps: int,
     slots: int,
     # Out:
-    residual_bits: wp.array(dtype=wp.int32),
-    stats_out: wp.array(dtype=int),
+    residual_bits_inout: wp.array(dtype=wp.int32),
+    stats_inout: wp.array(dtype=int),
     residuals_out: wp.array(dtype=float),
     condition_out: wp.array(dtype=int),
 ):
     """After ``sweeps`` more sweeps: go on (condition 1) unless converged, out of sweeps or non-finite."""
-    iterations = stats_out[STAT_LAST_ITERATIONS] + sweeps
-    stats_out[STAT_LAST_ITERATIONS] = iterations
+    iterations = stats_inout[STAT_LAST_ITERATIONS] + sweeps
+    stats_inout[STAT_LAST_ITERATIONS] = iterations
     bits = int(0)
     for s in range(slots):
-        bits = wp.max(bits, residual_bits[s * RESIDUAL_SLOT_STRIDE])
-        residual_bits[s * RESIDUAL_SLOT_STRIDE] = 0
+        bits = wp.max(bits, residual_bits_inout[s * RESIDUAL_SLOT_STRIDE])
+        residual_bits_inout[s * RESIDUAL_SLOT_STRIDE] = 0
     r = float(wp.cast(bits, wp.float32))
     residuals_out[RES_LAST] = r
     go = int(1)
@@ -456,14 +461,14 @@ def hsmac_check(
         go = 0
     elif r >= NONFINITE_RESIDUAL:
         go = 0
-        stats_out[STAT_NONFINITE] = stats_out[STAT_NONFINITE] + 1
+        stats_inout[STAT_NONFINITE] = stats_inout[STAT_NONFINITE] + 1
     elif iterations >= max_iterations:
         go = 0
-        stats_out[STAT_NOT_CONVERGED] = stats_out[STAT_NOT_CONVERGED] + 1
+        stats_inout[STAT_NOT_CONVERGED] = stats_inout[STAT_NOT_CONVERGED] + 1
     if go == 0:
-        stats_out[STAT_SOLVES] = stats_out[STAT_SOLVES] + 1
-        stats_out[STAT_TOTAL_ITERATIONS] = stats_out[STAT_TOTAL_ITERATIONS] + iterations
-        stats_out[STAT_MAX_ITERATIONS] = wp.max(stats_out[STAT_MAX_ITERATIONS], iterations)
+        stats_inout[STAT_SOLVES] = stats_inout[STAT_SOLVES] + 1
+        stats_inout[STAT_TOTAL_ITERATIONS] = stats_inout[STAT_TOTAL_ITERATIONS] + iterations
+        stats_inout[STAT_MAX_ITERATIONS] = wp.max(stats_inout[STAT_MAX_ITERATIONS], iterations)
         residuals_out[RES_WORST] = wp.max(residuals_out[RES_WORST], r)
     condition_out[0] = go
 
@@ -479,10 +484,10 @@ def hsmac_finish(
     eps_v: wp.array(dtype=float),
     eps_w: wp.array(dtype=float),
     # Out:
-    p_out: wp.array(dtype=float),
-    eps_u_prev: wp.array(dtype=float),
-    eps_v_prev: wp.array(dtype=float),
-    eps_w_prev: wp.array(dtype=float),
+    p_inout: wp.array(dtype=float),
+    eps_u_prev_out: wp.array(dtype=float),
+    eps_v_prev_out: wp.array(dtype=float),
+    eps_w_prev_out: wp.array(dtype=float),
 ):
     """p^{n+1} = p^n + (accumulated increment of the solve); with ``commit_porosity`` (the end of a fluid
     step) also eps_prev = eps on every face.  Launched over the (n_x + 1)(n_y + 1)(n_z + 1) nodes."""
@@ -491,17 +496,17 @@ def hsmac_finish(
     i, j, k = idx[0], idx[1], idx[2]
     if i < nx and j < ny and k < nz:
         c = cell_flat(grid, idx)
-        p_out[c] = p_out[c] + dp_step[c]
+        p_inout[c] = p_inout[c] + dp_step[c]
     if commit_porosity != 0:
         if j < ny and k < nz:
             f = face_flat(grid, 0, idx)
-            eps_u_prev[f] = eps_u[f]
+            eps_u_prev_out[f] = eps_u[f]
         if i < nx and k < nz:
             f = face_flat(grid, 1, idx)
-            eps_v_prev[f] = eps_v[f]
+            eps_v_prev_out[f] = eps_v[f]
         if i < nx and j < ny:
             f = face_flat(grid, 2, idx)
-            eps_w_prev[f] = eps_w[f]
+            eps_w_prev_out[f] = eps_w[f]
 
 
 # ---------------------------------------------------------------------- launchers

@@ -59,16 +59,16 @@ def integrate_particles(
     particle_fluid_acceleration: wp.array(dtype=wp.vec3),
     particle_porosity: wp.array(dtype=float),
     # Out (updated in place):
-    particle_x: wp.array(dtype=wp.vec3),
-    particle_x_residual: wp.array(dtype=wp.vec3),
-    particle_v: wp.array(dtype=wp.vec3),
-    particle_omega: wp.array(dtype=wp.vec3),
-    particle_exchange_impulse: wp.array(dtype=wp.vec3),
+    particle_x_inout: wp.array(dtype=wp.vec3),
+    particle_x_residual_inout: wp.array(dtype=wp.vec3),
+    particle_v_inout: wp.array(dtype=wp.vec3),
+    particle_omega_inout: wp.array(dtype=wp.vec3),
+    particle_exchange_impulse_inout: wp.array(dtype=wp.vec3),
     rebuild_flag_out: wp.array(dtype=int),
 ):
     i = wp.tid()
     dt = dt_in[0]
-    v = particle_v[i]
+    v = particle_v_inout[i]
     g = gravity + body_acceleration[0]
     if coupled == 0:
         if particle_fixed[i] == 0:
@@ -100,17 +100,17 @@ def integrate_particles(
             v = v + dt * f / (m + m_a + dt * gamma)
         # impulse of drag + added mass on the particle, returned to the fluid at its next step
         j = dt * (gamma * (u_f - v) + m_a * a_f) - m_a * (v - v_old)
-        particle_exchange_impulse[i] = particle_exchange_impulse[i] + j
+        particle_exchange_impulse_inout[i] = particle_exchange_impulse_inout[i] + j
     if particle_fixed[i] == 0:
-        particle_omega[i] = particle_omega[i] + dt * particle_torque[i] * particle_inv_inertia[i]
+        particle_omega_inout[i] = particle_omega_inout[i] + dt * particle_torque[i] * particle_inv_inertia[i]
     else:
         v = particle_prescribed_velocity[i] + table_velocity[0]
-    particle_v[i] = v
-    x_old = particle_x[i]
-    dx = dt * v + particle_x_residual[i]
+    particle_v_inout[i] = v
+    x_old = particle_x_inout[i]
+    dx = dt * v + particle_x_residual_inout[i]
     x = x_old + dx
-    particle_x_residual[i] = dx - (x - x_old)  # what the float32 add rounded away
-    particle_x[i] = x
+    particle_x_residual_inout[i] = dx - (x - x_old)  # what the float32 add rounded away
+    particle_x_inout[i] = x
     flag_rebuild(x, particle_x_ref[i], half_skin, rebuild_flag_out)
 
 
@@ -122,11 +122,11 @@ def advance_clock(
     table_vectors: wp.array(dtype=wp.vec3),
     table_scalars: wp.array(dtype=wp.float64),
     # Out:
-    step_index: wp.array(dtype=wp.int64),
+    step_index_inout: wp.array(dtype=wp.int64),
     sim_time_out: wp.array(dtype=wp.float64),
     body_acceleration_out: wp.array(dtype=wp.vec3),
-    table_velocity_out: wp.array(dtype=wp.vec3),
-    table_travel_out: wp.array(dtype=wp.vec3d),
+    table_velocity_inout: wp.array(dtype=wp.vec3),
+    table_travel_inout: wp.array(dtype=wp.vec3d),
 ):
     """step += 1; t = step dt (float64); a_body(t) = a_0 + A sin(omega t + phi) of the frame; the
     kinematic table velocity V(t) = b_0 t + (B / w)(cos psi - cos(w t + psi)), the integral from 0 of
@@ -136,8 +136,8 @@ def advance_clock(
     accel_vectors = [a_0, A] [m/s^2], accel_scalars = [omega [rad/s], phi [rad]];
     table_vectors = [b_0, B] [m/s^2], table_scalars = [w [rad/s], psi [rad]] (w = 0: no table motion).
     """
-    n = step_index[0] + wp.int64(1)
-    step_index[0] = n
+    n = step_index_inout[0] + wp.int64(1)
+    step_index_inout[0] = n
     t = wp.float64(n) * wp.float64(dt_in[0])
     sim_time_out[0] = t
     s = wp.sin(accel_scalars[0] * t + accel_scalars[1])
@@ -145,10 +145,10 @@ def advance_clock(
     w = table_scalars[0]
     vel = wp.vec3(0.0)
     if w > wp.float64(0.0):
-        table_travel_out[0] = table_travel_out[0] + table_step(dt_in[0], table_velocity_out[0])
+        table_travel_inout[0] = table_travel_inout[0] + table_step(dt_in[0], table_velocity_inout[0])
         c = (wp.cos(table_scalars[1]) - wp.cos(w * t + table_scalars[1])) / w
         vel = float(t) * table_vectors[0] + float(c) * table_vectors[1]
-    table_velocity_out[0] = vel
+    table_velocity_inout[0] = vel
 
 
 def integrate(model, state, neighbors, clock, gravity, coupling=None):

@@ -86,19 +86,19 @@ def bin_particles(
 
 
 @wp.func
-def sort_list(i: int, count: int, capacity: int, neighbor_list_out: wp.array(dtype=int)):
+def sort_list(i: int, count: int, capacity: int, neighbor_list_inout: wp.array(dtype=int)):
     """Insertion sort of particle i's stored partners into increasing index (the lists are short)."""
     n = wp.min(count, capacity)
     base = i * capacity
     for a in range(1, n):
-        key = neighbor_list_out[base + a]
+        key = neighbor_list_inout[base + a]
         b = a - 1
         while b >= 0:
-            if neighbor_list_out[base + b] < key:
+            if neighbor_list_inout[base + b] < key:
                 break
-            neighbor_list_out[base + b + 1] = neighbor_list_out[base + b]
+            neighbor_list_inout[base + b + 1] = neighbor_list_inout[base + b]
             b -= 1
-        neighbor_list_out[base + b + 1] = key
+        neighbor_list_inout[base + b + 1] = key
 
 
 @wp.kernel
@@ -120,7 +120,7 @@ def build_neighbor_list(
     particle_x: wp.array(dtype=wp.vec3),
     # Out:
     neighbor_count_out: wp.array(dtype=int),
-    neighbor_list_out: wp.array(dtype=int),
+    neighbor_list_inout: wp.array(dtype=int),
     particle_x_ref_out: wp.array(dtype=wp.vec3),
     rebuild_flag_out: wp.array(dtype=int),
     overflow_out: wp.array(dtype=int),
@@ -138,7 +138,7 @@ def build_neighbor_list(
         if all_pairs != 0:
             for j in range(particle_count):
                 if j != i and wp.length(particle_x[j] - x_i) < r_i + particle_radius[j]:
-                    count = list_partner(i, j, count, capacity, neighbor_list_out)
+                    count = list_partner(i, j, count, capacity, neighbor_list_inout)
         else:
             home = cell_coords(x_i, inv_cell)
             for dx in range(-1, 2):
@@ -148,8 +148,8 @@ def build_neighbor_list(
                         for k in range(wp.min(cell_count[c], cell_capacity)):
                             j = cell_particles[c * cell_capacity + k]
                             if j != i and wp.length(particle_x[j] - x_i) < r_i + particle_radius[j]:
-                                count = list_partner(i, j, count, capacity, neighbor_list_out)
-            sort_list(i, count, capacity, neighbor_list_out)
+                                count = list_partner(i, j, count, capacity, neighbor_list_inout)
+            sort_list(i, count, capacity, neighbor_list_inout)
     close_list(i, count, capacity, neighbor_count_out, overflow_out)
 
 
@@ -158,11 +158,11 @@ def flag_rebuild(
     x_new: wp.vec3,
     x_ref: wp.vec3,
     half_skin: float,
-    rebuild_flag: wp.array(dtype=int),
+    rebuild_flag_out: wp.array(dtype=int),
 ):
     """Raise the rebuild flag when a particle has moved more than skin/2 since the last build."""
     if wp.length(x_new - x_ref) > half_skin:
-        rebuild_flag[0] = 1
+        rebuild_flag_out[0] = 1
 
 
 def build_neighbors(model, state, neighbors, overflow):

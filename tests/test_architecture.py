@@ -68,3 +68,181 @@ def test_no_import_cycle_among_warpdem_modules():
     for n in sorted(graph):
         if n not in state:
             visit(n, [])
+
+
+# ------------------------------------------------------------------ kernel parameters: _in / _out / _inout
+#: Warp's atomics store into their first argument (their returned old value is a slot, not a read of
+#: the data: an atomic counter or sum is an output)
+ATOMICS = {f"atomic_{op}" for op in ("add", "sub", "max", "min", "cas", "exch", "and", "or", "xor")}
+
+
+def _decorated(fn: ast.FunctionDef) -> bool:
+    for d in fn.decorator_list:
+        t = d.func if isinstance(d, ast.Call) else d
+        if (t.attr if isinstance(t, ast.Attribute) else getattr(t, "id", "")) in ("kernel", "func"):
+            return True
+    return False
+
+
+def _root(node) -> str | None:
+    while isinstance(node, (ast.Subscript, ast.Attribute)):
+        node = node.value
+    return node.id if isinstance(node, ast.Name) else None
+
+
+def _is_array(arg: ast.arg) -> bool:
+    """An array parameter (a struct's arrays are tables built once at set-up; they are not checked)."""
+    return arg.annotation is not None and "array" in ast.unparse(arg.annotation)
+
+
+def _statement_chains(fn: ast.FunctionDef) -> dict[int, tuple]:
+    """Each expression node's place: the chain of (statement list, index) from the body down to the
+    statement that holds it."""
+    owner = {}
+
+    def visit(stmts, chain):
+        for i, st in enumerate(stmts):
+            here = (*chain, (id(stmts), i))
+            for value in (v for _, v in ast.iter_fields(st)):
+                if isinstance(value, list) and value and isinstance(value[0], ast.stmt):
+                    visit(value, here)
+                else:
+                    for sub in value if isinstance(value, list) else [value]:
+                        if isinstance(sub, ast.AST):
+                            owner.update((id(n), here) for n in ast.walk(sub))
+
+    visit(fn.body, ())
+    return owner
+
+
+def _dominates(store: tuple, read: tuple) -> bool:
+    """Whether a store (chain, 1) surely runs before a read (chain, 0): its statement comes earlier in a
+    statement list that holds the read (not inside an ``if`` or a loop the read is outside of)."""
+    s, r = store[0], read[0]
+    k = len(s) - 1
+    if len(r) <= k or r[:k] != s[:k] or r[k][0] != s[k][0]:
+        return False
+    return r[k][1] > s[k][1] or (r[k][1] == s[k][1] and len(r) == len(s) and store[1] < read[1])
+
+
+def parameter_use(sources: list[str]) -> dict[str, dict[str, tuple[bool, bool]]]:
+    """For every ``wp.kernel``/``wp.func`` of the sources and each of its array parameters: (whether it
+    stores into it, whether some read of its data can come before any store), through the ``wp.func``s
+    it calls (to a fixed point).  A store is an assignment to ``a[...]`` (an augmented one reads first)
+    or an atomic on ``a``; a read is any other use of ``a`` but its ``shape``; passing ``a`` to a
+    function stores and reads it where that function's parameter does.  A store covers the reads of
+    later statements of its own statement list (and of the lists inside them)."""
+    fns = {}
+    for src in sources:
+        for node in ast.parse(src).body:
+            if isinstance(node, ast.FunctionDef) and _decorated(node):
+                fns[node.name] = node
+    found = {}  # name -> (params, stores, reads, calls)
+    for name, fn in fns.items():
+        params = [a.arg for a in fn.args.args if _is_array(a)]
+        chain = _statement_chains(fn)
+        stores, reads, calls, skip = [], [], [], set()
+        for node in ast.walk(fn):
+            if isinstance(node, (ast.Assign, ast.AugAssign)):
+                for t in node.targets if isinstance(node, ast.Assign) else [node.target]:
+                    if isinstance(t, ast.Subscript) and _root(t) in params:
+                        stores.append((_root(t), (chain[id(t)], 1)))
+                        skip.add(id(t.value))
+                        if isinstance(node, ast.AugAssign):
+                            reads.append((_root(t), (chain[id(t)], 0)))
+            elif isinstance(node, ast.Attribute) and node.attr == "shape":
+                skip.add(id(node.value))
+            elif isinstance(node, ast.Call):
+                callee = node.func.attr if isinstance(node.func, ast.Attribute) else getattr(node.func, "id", "")
+                args = [(i, a) for i, a in enumerate(node.args)] + [(k.arg, k.value) for k in node.keywords]
+                for key, a in args:
+                    if isinstance(a, ast.Name) and a.id in params:
+                        if callee in ATOMICS and key == 0:
+                            stores.append((a.id, (chain[id(node)], 1)))
+                            skip.add(id(a))
+                        elif callee in fns:
+                            cparams = [c.arg for c in fns[callee].args.args]
+                            target = cparams[key] if isinstance(key, int) else key
+                            calls.append((a.id, callee, target, chain[id(node)]))
+                            skip.add(id(a))
+        for node in ast.walk(fn):
+            if isinstance(node, ast.Name) and node.id in params and id(node) not in skip:
+                reads.append((node.id, (chain[id(node)], 0)))
+        found[name] = (params, stores, reads, calls)
+
+    def use(name):
+        params, stores, reads, calls = found[name]
+        out = {}
+        for p in params:
+            mine = [s for q, s in stores if q == p]
+            early = any(not any(_dominates(s, r) for s in mine) for q, r in reads if q == p)
+            out[p] = (bool(mine), early)
+        return out
+
+    summary = {name: use(name) for name in fns}
+    changed = True
+    while changed:
+        changed = False
+        for name, (_, stores, reads, calls) in found.items():
+            for arg, callee, target, where in calls:
+                stored, early = summary[callee].get(target, (False, False))
+                for flag, events, event in ((stored, stores, (arg, (where, 1))), (early, reads, (arg, (where, 0)))):
+                    if flag and event not in events:
+                        events.append(event)
+            new = use(name)
+            changed |= new != summary[name]
+            summary[name] = new
+    return summary
+
+
+def misnamed_parameters(sources: list[str]) -> list[str]:
+    """Array parameters whose name does not say what the function does with them: ``_out`` stored into
+    (and read, if at all, after that), ``_inout`` read before it is stored into (the result depends on
+    what it held), any other name never stored into."""
+    bad = []
+    for name, params in parameter_use(sources).items():
+        for p, (stored, reads_first) in params.items():
+            want = ("_inout" if reads_first else "_out") if stored else ""
+            have = "_inout" if p.endswith("_inout") else "_out" if p.endswith("_out") else ""
+            if want != have:
+                role = {"_inout": "read before stored", "_out": "stored before any read", "": "only read"}[want]
+                bad.append(f"{name}({p}): {role}, so its name should end in {want or 'neither _out nor _inout'}")
+    return bad
+
+
+def test_kernel_parameter_names_say_what_the_kernel_does():
+    sources = [p.read_text() for p in sorted(ROOT.glob("kernels/*.py"))]
+    bad = misnamed_parameters(sources)
+    assert bad == [], "\n".join(bad)
+
+
+def test_parameter_check_sees_stores_and_reads_through_functions():
+    """The checker itself, on a made-up module: each misnaming it must report, and none else."""
+    src = """
+@wp.func
+def put(a_out: wp.array(dtype=float), i: int, x: float):
+    a_out[i] = x
+
+@wp.func
+def bump(a: wp.array(dtype=float), i: int):
+    a[i] += 1.0
+
+@wp.kernel
+def k(x: wp.array(dtype=float), y_out: wp.array(dtype=float), z_out: wp.array(dtype=float),
+      w: wp.array(dtype=float), n_out: wp.array(dtype=int), s_inout: wp.array(dtype=float),
+      q_out: wp.array(dtype=float)):
+    i = wp.tid()
+    put(y_out, i, x[i])
+    z_out[i] = z_out[i] + 1.0
+    put(w, i, 0.0)
+    wp.atomic_add(n_out, 0, 1)
+    s_inout[i] = float(s_inout.shape[0])
+    bump(q_out, i)
+"""
+    assert sorted(misnamed_parameters([src])) == [
+        "bump(a): read before stored, so its name should end in _inout",
+        "k(q_out): read before stored, so its name should end in _inout",
+        "k(s_inout): stored before any read, so its name should end in _out",
+        "k(w): stored before any read, so its name should end in _out",
+        "k(z_out): read before stored, so its name should end in _inout",
+    ]

@@ -26,10 +26,11 @@ import numpy as np
 import warpdem as wd
 from warpdem import precision
 from warpdem.errors import ConfigError, check_nonnegative, check_positive
+from warpdem.figures import pyplot, save_figure
 from warpdem.files import differences, load_checked_npz, save_checked_npz
 from warpdem.geometry import container_particles, loose_array
 from warpdem.runner import History, run_frames
-from warpdem.scene import param, scene_main, source_digest
+from warpdem.scene import param, scene_entry, source_digest
 from warpdem.usd import UsdWriter, write_particle_frame
 
 DESCRIPTION = "rain the seed case's 49 particles into its 20 mm container of fixed particles (slab; dry or in water)"
@@ -295,10 +296,7 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
 
 def plot(out: Path) -> list[Path]:
     """Kinetic energy and largest speed against time, from ``OUT/history.csv``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     h = np.genfromtxt(out / "history.csv", delimiter=",", names=True)
     fig, ax = plt.subplots(1, 2, figsize=(9, 3.5), constrained_layout=True)
@@ -306,14 +304,10 @@ def plot(out: Path) -> list[Path]:
     ax[0].set(xlabel="time [s]", ylabel="kinetic energy [J]", title="deposition")
     ax[1].semilogy(h["time"], np.maximum(h["max_speed"], 1e-12))
     ax[1].set(xlabel="time [s]", ylabel="largest particle speed [m/s]")
-    path = out / "deposit.png"
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return [path]
+    return [save_figure(fig, out / "deposit.png")]
 
 
-def main(argv=None) -> int:
-    return scene_main(__import__(__name__, fromlist=["run"]), "deposit", argv)
+main = scene_entry(__name__, "deposit")  # python -m warpdem.scenes.deposit
 
 
 if __name__ == "__main__":

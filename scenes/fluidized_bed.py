@@ -73,10 +73,11 @@ import numpy as np
 import warpdem as wd
 from warpdem.coupling import CouplingConfig
 from warpdem.errors import ConfigError, check_positive
+from warpdem.figures import pyplot, save_figure
 from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid
 from warpdem.runner import History, run_frames
-from warpdem.scene import atomic_write_text, param, scene_main
-from warpdem.usd import UsdWriter
+from warpdem.scene import atomic_write_text, param, scene_entry
+from warpdem.usd import UsdWriter, write_frame
 
 DESCRIPTION = "fluidised bed in a 1 x 1 x nz column: rising inflow, pressure-drop plateau and U_mf vs Ergun"
 log = logging.getLogger("warpdem")
@@ -478,17 +479,7 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
     def on_frame(sim, k):
         if usd is None:
             return
-        s, m, f = sim.state(), sim.model, sim.fluid
-        usd.add_particle_frame(k, s.x, m.host.radius, s.v, s.x - m.host.x0, m.host.fixed)
-        usd.add_fluid_frame(
-            k,
-            f.cell_centers(),
-            f.cell_velocity(),
-            f.total_pressure((0.0, 0.0, -p.gravity)),
-            f.pressure(),
-            f.porosity(),
-            cell_size=p.width,
-        )
+        write_frame(usd, sim, k, (0.0, 0.0, -p.gravity), cell_size=p.width)
 
     try:
         r = simulate(p, device, quiet=quiet, on_frame=on_frame)
@@ -542,10 +533,7 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
 
 def plot(out: Path) -> list[Path]:
     """dP against U (Ergun line at eps_mf, buoyant-weight plateau, U_mf) and dP, U against time."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     out = Path(out)
     lv = np.genfromtxt(out / "levels.csv", delimiter=",", names=True)
@@ -571,14 +559,10 @@ def plot(out: Path) -> list[Path]:
     tw = ax[1].twinx()
     tw.step(h["time"], h["superficial_velocity"] * 1e3, "C1", where="post", lw=0.8)
     tw.set_ylabel("U [mm/s]", color="C1")
-    path = out / "fluidized_bed.png"
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return [path]
+    return [save_figure(fig, out / "fluidized_bed.png")]
 
 
-def main(argv=None) -> int:
-    return scene_main(__import__(__name__, fromlist=["run"]), "fluidized_bed", argv)
+main = scene_entry(__name__, "fluidized_bed")  # python -m warpdem.scenes.fluidized_bed
 
 
 if __name__ == "__main__":

@@ -35,9 +35,10 @@ from pathlib import Path
 import numpy as np
 
 from warpdem.errors import ConfigError, check_positive
+from warpdem.figures import pyplot, save_figure
 from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid, stable_time_step
 from warpdem.runner import run_frames
-from warpdem.scene import atomic_write_text, param, scene_main
+from warpdem.scene import atomic_write_text, param, scene_entry
 from warpdem.simulation import fluid_simulation
 
 DESCRIPTION = "lid-driven cavity (2-D slab, fluid only) to steady state, compared with Ghia, Ghia & Shin (1982)"
@@ -177,10 +178,7 @@ def simulate(p: Params, device: str, on_check=None, quiet: bool = True) -> tuple
 
 
 def _plot(path: Path, y, u, x, v, table, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 4.2))
     a.plot(u, y, "-", label="warpdem")
@@ -195,8 +193,7 @@ def _plot(path: Path, y, u, x, v, table, title: str) -> None:
         ax.legend()
     fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def run(p: Params, out: Path, device: str, quiet: bool = False) -> dict:
@@ -234,8 +231,7 @@ def run(p: Params, out: Path, device: str, quiet: bool = False) -> dict:
     return summary
 
 
-def main(argv=None) -> int:
-    return scene_main(__import__(__name__, fromlist=["run"]), "lid_driven_cavity", argv)
+main = scene_entry(__name__, "lid_driven_cavity")  # python -m warpdem.scenes.lid_driven_cavity
 
 
 if __name__ == "__main__":

@@ -26,11 +26,12 @@ import numpy as np
 import warpdem as wd
 from warpdem.coupling import CouplingConfig
 from warpdem.errors import ConfigError, check_positive
+from warpdem.figures import pyplot, save_figure
 from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid
 from warpdem.geometry import loose_array
 from warpdem.pore_pressure import MODELS, PorePressureConfig
 from warpdem.runner import History, run_frames
-from warpdem.scene import atomic_save_npz, param, scene_main
+from warpdem.scene import atomic_save_npz, param, scene_entry
 from warpdem.scenes import deposit
 from warpdem.scenes.seed_shaking import effective_stress
 from warpdem.usd import UsdWriter, write_particle_frame
@@ -216,10 +217,7 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
 
 
 def plot(out: Path) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     h = np.genfromtxt(out / "history.csv", delimiter=",", names=True)
     layers = np.load(out / "layers.npz")
@@ -231,14 +229,10 @@ def plot(out: Path) -> list[Path]:
     ax[0].legend(fontsize=7, ncol=2)
     ax[1].plot(h["time"], h["settlement"] * 1e3)
     ax[1].set(xlabel="time [s]", ylabel="settlement of the surface [mm]")
-    path = out / "column.png"
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return [path]
+    return [save_figure(fig, out / "column.png")]
 
 
-def main(argv=None) -> int:
-    return scene_main(__import__(__name__, fromlist=["run"]), "liquefaction_column", argv)
+main = scene_entry(__name__, "liquefaction_column")  # python -m warpdem.scenes.liquefaction_column
 
 
 if __name__ == "__main__":

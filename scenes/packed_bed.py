@@ -42,9 +42,10 @@ import numpy as np
 import warpdem as wd
 from warpdem.coupling import CouplingConfig
 from warpdem.errors import ConfigError, check_positive
+from warpdem.figures import pyplot, save_figure
 from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid
-from warpdem.scene import atomic_write_text, param, scene_main
-from warpdem.usd import UsdWriter
+from warpdem.scene import atomic_write_text, param, scene_entry
+from warpdem.usd import UsdWriter, write_frame
 
 DESCRIPTION = "water through a column of fixed spheres: pressure drop (Pa, Pa/m) against Ergun (1952)"
 log = logging.getLogger("warpdem")
@@ -197,17 +198,7 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
                     st["pressure_drop"],
                 )
             if usd is not None:
-                s, m, f = sim.state(), sim.model, sim.fluid
-                usd.add_particle_frame(k, s.x, m.host.radius, s.v, s.x - m.host.x0, m.host.fixed)
-                usd.add_fluid_frame(
-                    k,
-                    f.cell_centers(),
-                    f.cell_velocity(),
-                    f.total_pressure((0.0, 0.0, -9.81)),
-                    f.pressure(),
-                    f.porosity(),
-                    cell_size=p.cell,
-                )
+                write_frame(usd, sim, k, (0.0, 0.0, -9.81), cell_size=p.cell)
     finally:
         if usd is not None:
             usd.close()
@@ -234,10 +225,7 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
 
 def plot(out: Path) -> list[Path]:
     """Pressure gradient and drop against U with the Ergun curve, from ``OUT/pressure_drop.csv``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     out = Path(out)
     t = np.atleast_1d(np.genfromtxt(out / "pressure_drop.csv", delimiter=",", names=True))
@@ -260,14 +248,10 @@ def plot(out: Path) -> list[Path]:
     for x in ax:
         x.grid(alpha=0.3, which="both")
         x.legend(fontsize=8)
-    path = out / "packed_bed.png"
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return [path]
+    return [save_figure(fig, out / "packed_bed.png")]
 
 
-def main(argv=None) -> int:
-    return scene_main(__import__(__name__, fromlist=["run"]), "packed_bed", argv)
+main = scene_entry(__name__, "packed_bed")  # python -m warpdem.scenes.packed_bed
 
 
 if __name__ == "__main__":

@@ -46,12 +46,13 @@ import warpdem as wd
 from warpdem import paper_metrics as pm
 from warpdem.coupling import DRAG_LAWS, CouplingConfig
 from warpdem.errors import ConfigError, check_finite, check_nonnegative, check_positive
+from warpdem.figures import pyplot, save_figure
 from warpdem.files import CorruptFile, move_aside
 from warpdem.kernels.porosity import compute_solid_volume
 from warpdem.pore_pressure import MODELS, PorePressureConfig
 from warpdem.precision import cache_root, np_real, real
 from warpdem.runner import FrameRecord, History, run_frames
-from warpdem.scene import atomic_save_npz, param, scene_main
+from warpdem.scene import atomic_save_npz, param, scene_entry
 from warpdem.scenes import deposit
 from warpdem.simulation import check_step_kernel
 from warpdem.usd import UsdWriter
@@ -553,10 +554,7 @@ def _slice(values: np.ndarray, shape) -> np.ndarray:
 
 def plot(out: Path) -> list[Path]:
     """Fig. 1 and Fig. 2 at the figure times, and the histories."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     from matplotlib.collections import PatchCollection
     from matplotlib.patches import Circle
 
@@ -570,9 +568,7 @@ def plot(out: Path) -> list[Path]:
         ax.set(
             xlabel="x [mm]", ylabel="z [mm]", aspect="equal", xlim=(xs[0], xs[-1]), ylim=(zs[0], zs[-1]), title=title
         )
-        fig.savefig(out / name, dpi=130)
-        plt.close(fig)
-        paths.append(out / name)
+        paths.append(save_figure(fig, out / name, dpi=130))
 
     tags = sorted({k[len("p_ex_") :] for k in snap.files if k.startswith("p_ex_")}, key=float)
     mid = snap["centers"][:, 1].reshape(tuple(int(s) for s in shape))[0, int(shape[1]) // 2, 0]
@@ -648,15 +644,11 @@ def plot(out: Path) -> list[Path]:
     ax[2].set(ylabel="particles outside\nthe container")
     ax[3].semilogy(h["time"], np.maximum(h["kinetic_energy"], 1e-16))
     ax[3].set(ylabel="kinetic energy [J]", xlabel="time [s]")
-    path = out / "history.png"
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    paths.append(path)
+    paths.append(save_figure(fig, out / "history.png"))
     return paths
 
 
-def main(argv=None) -> int:
-    return scene_main(__import__(__name__, fromlist=["run"]), "seed_shaking", argv)
+main = scene_entry(__name__, "seed_shaking")  # python -m warpdem.scenes.seed_shaking
 
 
 if __name__ == "__main__":

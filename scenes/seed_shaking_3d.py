@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from warpdem.scene import param, scene_main
+from warpdem.scene import param, scene_entry
 from warpdem.scenes import seed_shaking
 from warpdem.scenes.seed_shaking import (  # noqa: F401 - the scene's entry points
     ENSEMBLE_HISTORY,
@@ -30,8 +30,7 @@ class Params(seed_shaking.Params):
     slab: bool = param(False, "quasi-2-D slab (false: full 3-D)")
 
 
-def main(argv=None) -> int:
-    return scene_main(__import__(__name__, fromlist=["run"]), "seed_shaking_3d", argv)
+main = scene_entry(__name__, "seed_shaking_3d")  # python -m warpdem.scenes.seed_shaking_3d
 
 
 if __name__ == "__main__":

@@ -37,10 +37,11 @@ import numpy as np
 import warpdem as wd
 from warpdem.coupling import CouplingConfig
 from warpdem.errors import ConfigError, check_nonnegative, check_positive
+from warpdem.figures import pyplot, save_figure
 from warpdem.fluid import FluidConfig, FluidGrid
 from warpdem.runner import History, run_frames
-from warpdem.scene import param, scene_main
-from warpdem.usd import UsdWriter
+from warpdem.scene import param, scene_entry
+from warpdem.usd import UsdWriter, write_frame
 
 DESCRIPTION = "a sphere settling from rest in still fluid, against the Schiller-Naumann drag ODE and v_t"
 log = logging.getLogger("warpdem")
@@ -209,17 +210,7 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
         history.add(time=s.time, velocity=-st.v[0, 2], height=st.x[0, 2])
         if usd is None:
             return
-        m, f = s.model, s.fluid
-        usd.add_particle_frame(k, st.x, m.host.radius, st.v, st.x - m.host.x0, m.host.fixed)
-        usd.add_fluid_frame(
-            k,
-            f.cell_centers(),
-            f.cell_velocity(),
-            f.total_pressure((0.0, 0.0, -p.gravity)),
-            f.pressure(),
-            f.porosity(),
-            cell_size=p.cell,
-        )
+        write_frame(usd, s, k, (0.0, 0.0, -p.gravity), cell_size=p.cell)
 
     try:
         stats = run_frames(
@@ -269,10 +260,7 @@ def write_history(out: Path, history: History, p: Params, dt: float) -> None:
 
 def plot(out: Path) -> list[Path]:
     """The sphere's velocity against time with the ODE's, from ``OUT/history.csv``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     out = Path(out)
     h = np.genfromtxt(out / "history.csv", delimiter=",", names=True)
@@ -283,14 +271,10 @@ def plot(out: Path) -> list[Path]:
     ax.set(xlabel="time [ms]", ylabel="settling velocity [mm/s]", title="sphere settling from rest")
     ax.legend()
     ax.grid(alpha=0.3)
-    path = out / "settling_sphere.png"
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return [path]
+    return [save_figure(fig, out / "settling_sphere.png")]
 
 
-def main(argv=None) -> int:
-    return scene_main(__import__(__name__, fromlist=["run"]), "settling_sphere", argv)
+main = scene_entry(__name__, "settling_sphere")  # python -m warpdem.scenes.settling_sphere
 
 
 if __name__ == "__main__":

@@ -39,6 +39,7 @@ import numpy as np
 
 from . import precision
 from .errors import ConfigError
+from .figures import pyplot, save_figure
 from .runner import Interrupted
 from .scene import (
     _coerce,
@@ -334,10 +335,7 @@ def _metrics(module, rows) -> list[str]:
 
 def plot(out: Path, module, rows: list[dict], sweeps) -> list[Path]:
     """histograms.png, history_band.png and sweep_<key>.png (module docstring)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     keys = [k for k, _ in sweeps]
     ok = [row for row in rows if row["status"] == "ok"]
@@ -373,9 +371,7 @@ def plot(out: Path, module, rows: list[dict], sweeps) -> list[Path]:
                     ax.hist(vals, bins=min(30, max(5, len(vals) // 3)), alpha=0.5, color=f"C{c}", label=label(swept))
             ax.set(xlabel=short(m), ylabel="worlds")
         axes[0].legend(fontsize=6)
-        fig.savefig(out / "histograms.png", dpi=120)
-        plt.close(fig)
-        paths.append(out / "histograms.png")
+        paths.append(save_figure(fig, out / "histograms.png"))
     spec = getattr(module, "ENSEMBLE_HISTORY", None)
     if spec is not None:
         filename, columns = spec
@@ -422,9 +418,7 @@ def plot(out: Path, module, rows: list[dict], sweeps) -> list[Path]:
             ax.errorbar(xs, med, yerr=[lo, hi], fmt="o-", capsize=3)
             ax.set(xlabel=key, ylabel=short(m))
         fig.suptitle("median, bars: 10-90 %")
-        fig.savefig(out / f"sweep_{key}.png", dpi=120)
-        plt.close(fig)
-        paths.append(out / f"sweep_{key}.png")
+        paths.append(save_figure(fig, out / f"sweep_{key}.png"))
     return paths
 
 

@@ -294,6 +294,11 @@ def run_in_folder(module, name: str, params, out: Path, device: str, quiet: bool
     return summary
 
 
+def scene_entry(module_name: str, name: str):
+    """A scene module's ``main(argv=None)``: ``main = scene_entry(__name__, "NAME")``."""
+    return lambda argv=None: scene_main(sys.modules[module_name], name, argv)
+
+
 def scene_main(module, name: str, argv: list[str] | None = None) -> int:
     """``python -m warpdem.scenes.NAME``: flags for every parameter plus the common ones."""
     ap = argparse.ArgumentParser(prog=name, description=module.DESCRIPTION)

@@ -208,3 +208,13 @@ def write_particle_frame(writer: UsdWriter, sim, frame: int) -> None:
     s = sim.state()
     m = sim.model
     writer.add_particle_frame(frame, s.x, m.host.radius, s.v, s.x - m.host.x0, m.host.fixed)
+
+
+def write_frame(writer: UsdWriter, sim, frame: int, gravity: tuple, cell_size: float | None = None) -> None:
+    """Convenience: the particles of ``sim`` and its fluid cells (total pressure under ``gravity`` [m/s^2],
+    the solver's pressure, porosity) as frame ``frame``."""
+    write_particle_frame(writer, sim, frame)
+    f = sim.fluid
+    writer.add_fluid_frame(
+        frame, f.cell_centers(), f.cell_velocity(), f.total_pressure(gravity), f.pressure(), f.porosity(), cell_size
+    )

@@ -91,12 +91,12 @@ def main() -> None:
 
     def contacts(k: int) -> None:
         c.cell_force.sum.zero_()
-        eval_contact_forces(m, s, sim.contacts, sim.neighbors, sim.clock.dt, k % 2, c.cell_force)
+        eval_contact_forces(m, s, k % 2, c.cell_force)
 
     timeit("whole step", lambda k: sim._step(k))
-    timeit("1 neighbours (no rebuild)", lambda k: update_neighbors(m, s, sim.neighbors, sim.overflow))
+    timeit("1 neighbours (no rebuild)", lambda k: update_neighbors(m, s))
     timeit("2 contacts + cell force sums", contacts)
-    timeit("3-4 fluid forces + integrate", lambda k: integrate(m, s, sim.neighbors, sim.clock, sim.gravity, c))
+    timeit("3-4 fluid forces + integrate", lambda k: integrate(m, s, sim.gravity, c))
     timeit("5 porosity, gate, exchange", lambda k: c.before_fluid_step(s))
     timeit("  solid volume", lambda k: c._solid_volume(s))
     timeit("  porosity, gate, face porosity", lambda k: c._porosity(c.cell_solid))
@@ -116,7 +116,7 @@ def main() -> None:
             device=dev,
         ),
     )
-    timeit("clock", lambda k: tick(sim.clock))
+    timeit("clock", lambda k: tick(s))
 
 
 if __name__ == "__main__":

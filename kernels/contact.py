@@ -549,14 +549,15 @@ def contact_lane_buffers(particle_count: int, lanes: int, capacity: int, device)
     )
 
 
-def eval_contact_forces(model, state, contacts, neighbors, dt_array, parity: int, cell_force=None):
-    """Launch :data:`eval_contacts` (or, with ``contacts.lanes`` set, :data:`eval_contact_lanes` and
+def eval_contact_forces(model, state, parity: int, cell_force=None):
+    """Launch :data:`eval_contacts` (or, with ``state.contacts.lanes`` set, :data:`eval_contact_lanes` and
     :data:`merge_contact_lanes`); ``parity`` selects the history buffer to read.
 
     ``cell_force`` (optional): an object with ``origin``, ``inv_spacing`` (vec3), ``shape`` (vec3i) and
     a float64 3-D array ``sum``; each contact's normal force is then added to the cell of its
     contact point (the pore-pressure gate).
     """
+    contacts, neighbors = state.contacts, state.neighbors
     src = contacts.buffers[parity]
     dst = contacts.buffers[1 - parity]
     if cell_force is None:
@@ -573,7 +574,7 @@ def eval_contact_forces(model, state, contacts, neighbors, dt_array, parity: int
         model.plane_material,
         model.plane_count,
         model.particle_count,
-        dt_array,
+        state.clock.dt,
         state.particle_x,
         state.particle_x_residual,
         state.particle_v,
@@ -591,13 +592,13 @@ def eval_contact_forces(model, state, contacts, neighbors, dt_array, parity: int
         cell_force.shape,
     ]
     results = [dst.count, dst.partner, dst.xi, state.particle_f, state.particle_torque, state.particle_overlap]
-    lanes = getattr(contacts, "lanes", None)
+    lanes = contacts.lanes
     if lanes is None:
         wp.launch(
             eval_contacts,
             dim=model.particle_count,
             inputs=common,
-            outputs=[cell_force.sum, *results, contacts.overflow],
+            outputs=[cell_force.sum, *results, state.overflow],
             device=model.device,
         )
         return
@@ -612,6 +613,6 @@ def eval_contact_forces(model, state, contacts, neighbors, dt_array, parity: int
         merge_contact_lanes,
         dim=model.particle_count,
         inputs=[model.particle_count, contacts.capacity, lanes.partner, lanes.xi, lanes.sums],
-        outputs=[*results, contacts.overflow],
+        outputs=[*results, state.overflow],
         device=model.device,
     )

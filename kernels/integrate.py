@@ -151,8 +151,9 @@ def advance_clock(
     table_velocity_inout[0] = vel
 
 
-def integrate(model, state, neighbors, clock, gravity, coupling=None):
+def integrate(model, state, gravity, coupling=None):
     """Launch the leapfrog update of every particle (with the fluid forces of ``coupling``, if any)."""
+    neighbors, clock = state.neighbors, state.clock
     c = coupling.kernel_constants() if coupling is not None else (0, 1.0, 0.0, 0.0, 0)
     wp.launch(
         integrate_particles,
@@ -190,8 +191,9 @@ def integrate(model, state, neighbors, clock, gravity, coupling=None):
     )
 
 
-def tick(clock):
-    """Launch the one-thread clock update at the end of a step."""
+def tick(state):
+    """Launch the one-thread update of ``state.clock`` at the end of a step."""
+    clock = state.clock
     wp.launch(
         advance_clock,
         dim=1,

@@ -165,9 +165,10 @@ def flag_rebuild(
         rebuild_flag_out[0] = 1
 
 
-def build_neighbors(model, state, neighbors, overflow):
-    """Rebuild the Verlet list (from all pairs, or binning into the cell list and then the list:
+def build_neighbors(model, state):
+    """Rebuild ``state.neighbors`` (from all pairs, or binning into the cell list and then the list:
     ``neighbors.all_pairs``).  Kernels only: it runs inside a conditional graph node."""
+    neighbors, overflow = state.neighbors, state.overflow
     cells = neighbors.cells
     if not neighbors.all_pairs:
         wp.launch(clear_cells, dim=cells.count.shape[0], outputs=[cells.count], device=model.device)
@@ -200,9 +201,6 @@ def build_neighbors(model, state, neighbors, overflow):
     )
 
 
-def update_neighbors(model, state, neighbors, overflow):
+def update_neighbors(model, state):
     """Rebuild the neighbour list on the device when the displacement check asked for it."""
-    wp.capture_if(
-        neighbors.rebuild_flag,
-        on_true=lambda: build_neighbors(model, state, neighbors, overflow),
-    )
+    wp.capture_if(state.neighbors.rebuild_flag, on_true=lambda: build_neighbors(model, state))

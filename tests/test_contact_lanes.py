@@ -42,7 +42,7 @@ def _evaluate(sim, lanes):
     cell = sim.coupling.cell_force
     cell.sum.zero_()
     sim.overflow.zero_()
-    eval_contact_forces(m, s, c, sim.neighbors, sim.clock.dt, parity, cell)
+    eval_contact_forces(m, s, parity, cell)
     dst = c.buffers[1 - parity]
     out = {
         "count": dst.count.numpy().copy(),
@@ -98,7 +98,7 @@ def test_lanes_report_a_full_history_as_one_thread_does(packing):
     state = sim._host_copy()
     small = _seed_sim(packing)
     small._set_capacity(small.neighbors.capacity, 2)
-    for k, a in small._named_arrays().items():
+    for k, a in small.state_data.arrays().items():
         if k in state and a.shape == state[k].shape:
             a.assign(state[k])
     one = _evaluate(small, 1)

@@ -288,11 +288,11 @@ class Coupling:
             device=dev,
         )
 
-    def set_fixed_particles_move(self, state, clock) -> None:
-        """The table moves the fixed particles (Simulation.set_table_motion): their solid volume is
-        recomputed every fluid step, and the volume the table carries is told from the rest."""
+    def set_fixed_particles_move(self, state) -> None:
+        """The table (``state.clock``) moves the fixed particles (Simulation.set_table_motion): their solid
+        volume is recomputed every fluid step, and the volume the table carries is told from the rest."""
         self.fixed_particles_move = True
-        self.clock = clock
+        self.clock = state.clock
         self.reset(state)
 
     def _carried_volume(self, state) -> None:

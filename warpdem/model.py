@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from types import SimpleNamespace
@@ -195,8 +196,119 @@ class Model:
 
 
 @dataclass
+class Clock:
+    """The step's clock and the prescribed motions (device arrays; advanced by ``kernels.integrate.tick``).
+
+    dt                  (1,) real [s], the DEM step
+    step_index          (1,) int64, steps taken
+    time                (1,) float64 [s]
+    body_acceleration   (1,) vec3 [m/s^2], the frame acceleration on every free particle this step
+    accel_vectors       (2,) vec3, accel_scalars (2,) float64: its sinusoid (a0, amplitude; omega, phase)
+    table_velocity      (1,) vec3 [m/s], the table's velocity, added to the fixed particles' own
+    table_vectors       (2,) vec3, table_scalars (2,) float64: the table's acceleration sinusoid
+    table_travel        (1,) vec3d [m], the table's displacement since t = 0 (float64)
+    """
+
+    dt: wp.array
+    step_index: wp.array
+    time: wp.array
+    body_acceleration: wp.array
+    accel_vectors: wp.array
+    accel_scalars: wp.array
+    table_velocity: wp.array
+    table_vectors: wp.array
+    table_scalars: wp.array
+    table_travel: wp.array
+
+    @classmethod
+    def start(cls, dt: float, device) -> Clock:
+        """t = 0, at rest, no prescribed motion."""
+
+        def zeros(n, dtype):
+            return wp.zeros(n, dtype=dtype, device=device)
+
+        v, d = vec3, wp.float64
+        return cls(
+            wp.array([dt], dtype=real, device=device), zeros(1, wp.int64), zeros(1, d), zeros(1, v),
+            zeros(2, v), zeros(2, d), zeros(1, v), zeros(2, v), zeros(2, d), zeros(1, wp.vec3d),
+        )  # fmt: skip
+
+
+@dataclass
+class CellList:
+    """The hashed cell list of the neighbour search (``kernels/neighbors.py``): ``dim``^3 cells of
+    ``capacity`` slots; ``count`` (cells,) and ``particles`` (cells * capacity,) int."""
+
+    dim: int
+    capacity: int
+    count: wp.array
+    particles: wp.array
+
+
+@dataclass
+class NeighborList:
+    """The Verlet list, rebuilt when a particle has moved half the skin from ``x_ref``.
+
+    all_pairs     True: every pair is tested at a rebuild; False: through ``cells``
+    cell_size     hash-cell edge [m]; skin [m]
+    capacity      neighbour slots per particle (grown on overflow)
+    count         (N,) int, neighbours of each particle; indices (N * capacity,) int, their ids
+    x_ref         (N,) vec3 [m], positions at the last rebuild; rebuild_flag (1,) int, 1: rebuild next step
+    """
+
+    all_pairs: bool
+    cell_size: float
+    skin: float
+    capacity: int
+    count: wp.array
+    indices: wp.array
+    x_ref: wp.array
+    rebuild_flag: wp.array
+    cells: CellList
+
+
+@dataclass
+class ContactBuffers:
+    """One side of the double-buffered contact history: per particle ``count`` (N,) int, and per slot
+    the partner id (N * capacity,) int (-1: none) and the tangential spring ``xi`` vec3 [m]."""
+
+    count: wp.array
+    partner: wp.array
+    xi: wp.array
+
+    @classmethod
+    def empty(cls, particle_count: int, capacity: int, device) -> ContactBuffers:
+        return cls(
+            wp.zeros(particle_count, dtype=int, device=device),
+            wp.full(particle_count * capacity, -1, dtype=int, device=device),
+            wp.zeros(particle_count * capacity, dtype=vec3, device=device),
+        )
+
+
+@dataclass
+class ContactHistory:
+    """The contact history: step k reads ``buffers[k % 2]`` and writes ``buffers[1 - k % 2]``.
+
+    capacity      contact slots per particle (grown on overflow)
+    lanes         scratch of the contact stage with several threads per particle (None: one thread)
+    no_cell_force the stand-in for the per-cell contact-force sums when none are wanted
+    """
+
+    capacity: int
+    buffers: list
+    lanes: object
+    no_cell_force: SimpleNamespace
+
+
+@dataclass
 class State:
-    """Time-varying particle state (device arrays, shape (particle_count,)).
+    """Everything of a run that evolves, on the device: the particles (below), and, set by the
+    :class:`~warpdem.simulation.Simulation`, its :class:`Clock`, :class:`NeighborList` and
+    :class:`ContactHistory`, and the arrays of the fluid, the coupling and the excess pore pressure
+    (``parts``: name -> array, held by their solvers).  :meth:`arrays` names them all: what a
+    checkpoint writes and a snapshot copies.
+
+    Particles (device arrays, shape (particle_count,)):
 
     particle_x        vec3 [m], centre positions (the build's real type: float32 by default)
     particle_x_residual  vec3 [m], the part of x below that resolution (compensated summation; 0 in float64)
@@ -227,6 +339,34 @@ class State:
     particle_pressure_force: wp.array = field(init=False)
     particle_porosity: wp.array = field(init=False)
     particle_exchange_impulse: wp.array = field(init=False)
+    #: (3,) int: the slots a step needed [neighbours, contacts, cell list]; 0 while they fit
+    overflow: wp.array | None = field(default=None, init=False)
+    clock: Clock | None = field(default=None, init=False)
+    neighbors: NeighborList | None = field(default=None, init=False)
+    contacts: ContactHistory | None = field(default=None, init=False)
+    parts: dict = field(default_factory=dict, init=False)
+
+    def arrays(self) -> dict[str, wp.array]:
+        """Every evolving device array of the run, by the name a checkpoint stores it under."""
+        out = {
+            f"particle_{k}": getattr(self, f"particle_{k}")
+            for k in ("x", "x_residual", "v", "omega", "f", "torque", "overlap")
+        }
+        nb, c = self.neighbors, self.clock
+        if nb is not None:
+            out.update(
+                neighbor_count=nb.count,
+                neighbor_indices=nb.indices,
+                neighbor_x_ref=nb.x_ref,
+                neighbor_rebuild_flag=nb.rebuild_flag,
+            )
+        if c is not None:
+            out.update({f"clock_{f.name}": getattr(c, f.name) for f in dataclasses.fields(c) if f.name != "dt"})
+        if self.contacts is not None:
+            for k, b in enumerate(self.contacts.buffers):
+                out.update({f"contact{k}_count": b.count, f"contact{k}_partner": b.partner, f"contact{k}_xi": b.xi})
+        out.update(self.parts)
+        return out
 
     def __post_init__(self) -> None:
         m, dev = self.model, self.model.device
@@ -246,4 +386,4 @@ class State:
         self.particle_exchange_impulse = wp.zeros(n, dtype=vec3, device=dev)
 
 
-__all__ = ["Model", "SceneBuilder", "State"]
+__all__ = ["Clock", "ContactBuffers", "ContactHistory", "Model", "NeighborList", "SceneBuilder", "State"]

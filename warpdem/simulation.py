@@ -17,7 +17,7 @@ from .kernels.contact import contact_lane_buffers, eval_contact_forces
 from .kernels.health import measure
 from .kernels.integrate import integrate, tick
 from .kernels.neighbors import ALL_PAIRS_MAX, CELL_CAPACITY, build_neighbors, update_neighbors
-from .model import Model
+from .model import CellList, Clock, ContactBuffers, ContactHistory, Model, NeighborList
 from .precision import np_real, real, vec3
 from .timestep import TimeStepReport, report_time_step, time_step_report
 
@@ -85,15 +85,6 @@ class Sinusoid:
         t = np.asarray(t, np.float64)[..., None]
         drift = math.cos(phi) / omega * t
         return 0.5 * a0 * t**2 + amp * (drift - (np.sin(omega * t + phi) - math.sin(phi)) / omega**2)
-
-
-class _ContactBuffers:
-    """One side of the double-buffered contact history (per-particle slots)."""
-
-    def __init__(self, particle_count: int, capacity: int, device) -> None:
-        self.count = wp.zeros(particle_count, dtype=int, device=device)
-        self.partner = wp.full(particle_count * capacity, -1, dtype=int, device=device)
-        self.xi = wp.zeros(particle_count * capacity, dtype=vec3, device=device)
 
 
 class Simulation:
@@ -171,20 +162,10 @@ class Simulation:
         n = model.particle_count
         dev = self.device
 
-        self.state_data = model.state()
-        self.clock = SimpleNamespace(
-            dt=wp.array([self.dt], dtype=real, device=dev),
-            step_index=wp.zeros(1, dtype=wp.int64, device=dev),
-            time=wp.zeros(1, dtype=wp.float64, device=dev),
-            body_acceleration=wp.zeros(1, dtype=vec3, device=dev),
-            accel_vectors=wp.zeros(2, dtype=vec3, device=dev),
-            accel_scalars=wp.zeros(2, dtype=wp.float64, device=dev),
-            table_velocity=wp.zeros(1, dtype=vec3, device=dev),
-            table_vectors=wp.zeros(2, dtype=vec3, device=dev),
-            table_scalars=wp.zeros(2, dtype=wp.float64, device=dev),
-            #: the table's displacement since t = 0 [m] (float64): what the fixed particles were moved by
-            table_travel=wp.zeros(1, dtype=wp.vec3d, device=dev),
-        )
+        #: everything that evolves: the particles, the clock, the neighbour list, the contact history and
+        #: (below) the arrays of the fluid, the coupling and the pore pressure (warpdem/model.py)
+        self.state_data = s = model.state()
+        s.clock = Clock.start(self.dt, dev)
 
         skin = 0.2 * model.radius_min if skin is None else check_positive("skin", skin, "m")
         cell = 2.0 * model.radius_max + skin if n else 1.0
@@ -196,31 +177,33 @@ class Simulation:
             neighbor_search = "all_pairs" if n <= ALL_PAIRS_MAX else "cell_list"
         all_pairs = neighbor_search == "all_pairs"
         cells = dim**3 if not all_pairs else 1
-        self.neighbors = SimpleNamespace(
+        capacity = check_positive_int("neighbor_capacity", neighbor_capacity)
+        s.neighbors = NeighborList(
             all_pairs=all_pairs,
             cell_size=cell,
             skin=skin,
-            capacity=check_positive_int("neighbor_capacity", neighbor_capacity),
+            capacity=capacity,
             count=wp.zeros(n, dtype=int, device=dev),
-            indices=None,
+            indices=wp.zeros(n * capacity, dtype=int, device=dev),
             x_ref=wp.zeros(n, dtype=vec3, device=dev),
             rebuild_flag=wp.ones(1, dtype=int, device=dev),
-            # the hashed cell list (kernels/neighbors.py): dim^3 cells of `capacity` slots
-            cells=SimpleNamespace(dim=dim, capacity=CELL_CAPACITY, count=wp.zeros(cells, dtype=int, device=dev)),
+            cells=CellList(
+                dim,
+                CELL_CAPACITY,
+                wp.zeros(cells, dtype=int, device=dev),
+                wp.zeros(cells * CELL_CAPACITY, dtype=int, device=dev),
+            ),
         )
-        self.neighbors.cells.particles = wp.zeros(cells * CELL_CAPACITY, dtype=int, device=dev)
-        self.neighbors.indices = wp.zeros(n * self.neighbors.capacity, dtype=int, device=dev)
-        self.contacts = SimpleNamespace(capacity=check_positive_int("contact_capacity", contact_capacity))
-        self.contacts.buffers = [_ContactBuffers(n, self.contacts.capacity, dev) for _ in range(2)]
-        self.contacts.no_cell_force = SimpleNamespace(
+        capacity = check_positive_int("contact_capacity", contact_capacity)
+        no_cell_force = SimpleNamespace(
             origin=vec3(0.0),
             inv_spacing=vec3(1.0),
             shape=wp.vec3i(1, 1, 1),
             sum=wp.zeros((1, 1, 1), dtype=wp.float64, device=dev),
         )
-        #: [0] neighbour slots needed, [1] contact slots needed, [2] cell slots needed (0 while they fit)
-        self.overflow = wp.zeros(3, dtype=int, device=dev)
-        self.contacts.overflow = self.overflow
+        s.overflow = wp.zeros(3, dtype=int, device=dev)
+        buffers = [ContactBuffers.empty(n, capacity, dev) for _ in range(2)]
+        s.contacts = ContactHistory(capacity, buffers, None, no_cell_force)
 
         self.fluid = None
         self.coupling = None
@@ -251,6 +234,11 @@ class Simulation:
                     self.dt * self.fluid_substeps,
                     self.pore_pressure,
                 )
+            s.parts.update({f"fluid_{k}": a for k, a in enumerate(self.fluid.state_arrays())})
+            if self.coupling is not None:
+                for name in ("exchange_impulse", "fluid_velocity", "fluid_acceleration", "pressure_force", "porosity"):
+                    s.parts[f"particle_{name}"] = getattr(s, f"particle_{name}")
+                s.parts.update(self.coupling.state_arrays())
         #: steps after which the pattern of launches repeats (contact-buffer parity, fluid interval)
         self._period = math.lcm(2, self.fluid_substeps)
         self.block_dim = check_step_kernel(step_kernel, block_dim)
@@ -313,12 +301,12 @@ class Simulation:
     def _check_initial_overlap(self, limit: float) -> None:
         """Evaluate contacts once (no time advance) and refuse a start with overlaps above ``limit``."""
         m, s = self.model, self.state_data
-        build_neighbors(m, s, self.neighbors, self.overflow)
+        build_neighbors(m, s)
         cell_force = None
         if self.coupling is not None:
             cell_force = self.coupling.cell_force
             cell_force.sum.zero_()
-        eval_contact_forces(m, s, self.contacts, self.neighbors, self.clock.dt, 0, cell_force)
+        eval_contact_forces(m, s, 0, cell_force)
         need = self.overflow.numpy().copy()
         if need.any():
             self._grow(*need.tolist())
@@ -342,22 +330,22 @@ class Simulation:
         m, s, coupling = self.model, self.state_data, self.coupling
         if m.particle_count:
             parity = step % 2  # which contact-history buffer is read
-            update_neighbors(m, s, self.neighbors, self.overflow)  # 1 neighbours (when the skin demands)
+            update_neighbors(m, s)  # 1 neighbours (when the skin demands)
             last_of_interval = (step + 1) % self.fluid_substeps == 0
             cell_force = None
             if coupling is not None and last_of_interval:
                 cell_force = coupling.cell_force  # per-cell contact-force sums (the pore-pressure gate)
                 cell_force.sum.zero_()
-            eval_contact_forces(m, s, self.contacts, self.neighbors, self.clock.dt, parity, cell_force)  # 2 contacts
-            integrate(m, s, self.neighbors, self.clock, self.gravity, coupling)  # 3 fluid forces + 4 integrate
+            eval_contact_forces(m, s, parity, cell_force)  # 2 contacts
+            integrate(m, s, self.gravity, coupling)  # 3 fluid forces + 4 integrate
         if self.fluid is not None and (step + 1) % self.fluid_substeps == 0:
             if coupling is not None:
                 coupling.before_fluid_step(s)  # 5 porosity, gate, volume source, momentum exchange
                 self.pore_pressure.generate(coupling)  # 5 excess pore pressure (the paper's -K_w G d(eps))
-            self.fluid.step(self.clock)  # 6-7 fluid predictor and HSMAC, over N dt
+            self.fluid.step(s.clock)  # 6-7 fluid predictor and HSMAC, over N dt
             if coupling is not None:
                 coupling.after_fluid_step(s)  # the fluid state the particles see in the next interval
-        tick(self.clock)  # time and a(t) for the next step
+        tick(s)  # time and a(t) for the next step
 
     def launch_steps(self, count: int, first: int) -> None:
         """The launches of steps ``first .. first + count - 1``, nothing else: what a captured graph, the
@@ -475,7 +463,7 @@ class Simulation:
         new_position = np.empty(n, np.int64)
         new_position[order] = np.arange(n)
         model = [a for name, a in vars(self.model).items() if name.startswith("particle_") and isinstance(a, wp.array)]
-        state = [a for name, a in self._named_arrays().items() if name.startswith("particle_")]
+        state = [a for name, a in self.state_data.arrays().items() if name.startswith("particle_")]
         for a in [*model, *state, self.neighbors.x_ref]:
             a.assign(a.numpy()[order])
         cap = self.contacts.capacity
@@ -516,11 +504,11 @@ class Simulation:
         """
         m, s = self.model, self.state_data
         if self.neighbors.rebuild_flag.numpy()[0]:
-            build_neighbors(m, s, self.neighbors, self.overflow)
+            build_neighbors(m, s)
             need = self.overflow.numpy().copy()
             if need[0] or need[2]:  # the list would be incomplete: grow and rebuild
                 self._grow(int(need[0]), 0, int(need[2]))
-                build_neighbors(m, s, self.neighbors, self.overflow)
+                build_neighbors(m, s)
         overlap = wp.empty(m.particle_count, dtype=real, device=self.device)
         finite = wp.empty(m.particle_count, dtype=int, device=self.device)
         measure(m, s, self.neighbors, overlap, finite)
@@ -563,7 +551,7 @@ class Simulation:
             cap_old, new = self.contacts.capacity, contact_capacity
             keep = min(cap_old, new)
             self.contacts.capacity = new
-            self.contacts.buffers = [_ContactBuffers(n, new, dev) for _ in range(2)]
+            self.contacts.buffers = [ContactBuffers.empty(n, new, dev) for _ in range(2)]
             self.contacts.lanes = contact_lane_buffers(n, self.contact_lanes, new, dev)
             for buf, (count, partner, xi) in zip(self.contacts.buffers, old, strict=True):
                 p = np.full((n, new), -1, np.int32)
@@ -577,41 +565,6 @@ class Simulation:
         self._graphs.clear()
         self.layout_version += 1
 
-    def _named_arrays(self) -> dict[str, wp.array]:
-        """Every device array that makes up the state of the run (what a checkpoint holds)."""
-        s, nb, c = self.state_data, self.neighbors, self.clock
-        arrays = {
-            "particle_x": s.particle_x,
-            "particle_x_residual": s.particle_x_residual,
-            "particle_v": s.particle_v,
-            "particle_omega": s.particle_omega,
-            "particle_f": s.particle_f,
-            "particle_torque": s.particle_torque,
-            "particle_overlap": s.particle_overlap,
-            "neighbor_count": nb.count,
-            "neighbor_indices": nb.indices,
-            "neighbor_x_ref": nb.x_ref,
-            "neighbor_rebuild_flag": nb.rebuild_flag,
-            "clock_step_index": c.step_index,
-            "clock_time": c.time,
-            "clock_body_acceleration": c.body_acceleration,
-            "clock_accel_vectors": c.accel_vectors,
-            "clock_accel_scalars": c.accel_scalars,
-            "clock_table_velocity": c.table_velocity,
-            "clock_table_vectors": c.table_vectors,
-            "clock_table_scalars": c.table_scalars,
-            "clock_table_travel": c.table_travel,
-        }
-        for k, b in enumerate(self.contacts.buffers):
-            arrays.update({f"contact{k}_count": b.count, f"contact{k}_partner": b.partner, f"contact{k}_xi": b.xi})
-        if self.fluid is not None:
-            arrays.update({f"fluid_{k}": a for k, a in enumerate(self.fluid.state_arrays())})
-        if self.coupling is not None:
-            for name in ("exchange_impulse", "fluid_velocity", "fluid_acceleration", "pressure_force", "porosity"):
-                arrays[f"particle_{name}"] = getattr(s, f"particle_{name}")
-            arrays.update(self.coupling.state_arrays())
-        return arrays
-
     def _snapshot(self) -> tuple[int, dict[str, wp.array]]:
         """Device copies of what the next steps read before writing (for repeating a call on overflow).
 
@@ -621,7 +574,7 @@ class Simulation:
         read = f"contact{self._steps % 2}_"
         skip = ("neighbor_count", "neighbor_indices", f"contact{1 - self._steps % 2}_")
         saved, pairs = {}, []
-        for k, a in self._named_arrays().items():
+        for k, a in self.state_data.arrays().items():
             if k.startswith(read) or not k.startswith(skip):
                 buf = self._snapshot_buffers.get(k)
                 if buf is None or buf.shape != a.shape or buf.dtype != a.dtype:  # made once, reused by every call
@@ -657,12 +610,12 @@ class Simulation:
             wp.launch(copy_words, dim=(len(pairs), lanes), inputs=[table, words, lanes], device=self.device)
 
     def _host_copy(self) -> dict[str, np.ndarray]:
-        return {k: a.numpy().copy() for k, a in self._named_arrays().items()}
+        return {k: a.numpy().copy() for k, a in self.state_data.arrays().items()}
 
     def _restore(self, snapshot) -> None:
         steps, saved = snapshot
         self._steps = steps
-        arrays = self._named_arrays()
+        arrays = self.state_data.arrays()
         self._copy_arrays([(arrays[name], src) for name, src in saved.items()])
         self.neighbors.rebuild_flag.fill_(1)  # the neighbour list is rebuilt from the restored positions
 
@@ -769,7 +722,7 @@ class Simulation:
             position[self._order] = np.arange(len(order))
             self._permute(position[order])
         self._last_reorder = int(data.get("meta_last_reorder", 0))
-        for name, dst in self._named_arrays().items():
+        for name, dst in self.state_data.arrays().items():
             src = data.get(f"state_{name}")
             if src is None or src.shape != tuple(dst.shape) + tuple(getattr(dst.dtype, "_shape_", ())):
                 raise ConfigError(f"checkpoint {path}: array {name} is missing or has another shape")
@@ -802,7 +755,27 @@ class Simulation:
         self.clock.table_vectors.assign(np.array([a0, amp], np_real))
         self.clock.table_scalars.assign(np.array([omega, phi], np.float64))
         if self.coupling is not None:  # the fixed particles' solid volume now changes every step
-            self.coupling.set_fixed_particles_move(self.state_data, self.clock)
+            self.coupling.set_fixed_particles_move(self.state_data)
+
+    @property
+    def overflow(self) -> wp.array:
+        """The state's overflow counters (``state_data.overflow``)."""
+        return self.state_data.overflow
+
+    @property
+    def clock(self) -> Clock:
+        """The state's clock (``state_data.clock``)."""
+        return self.state_data.clock
+
+    @property
+    def neighbors(self) -> NeighborList:
+        """The state's neighbour list (``state_data.neighbors``)."""
+        return self.state_data.neighbors
+
+    @property
+    def contacts(self) -> ContactHistory:
+        """The state's contact history (``state_data.contacts``)."""
+        return self.state_data.contacts
 
     @property
     def requested_step_kernel(self) -> str:

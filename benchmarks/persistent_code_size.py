@@ -6,8 +6,7 @@ H200 what cold code costs inside such a kernel (~190 ns per 3 kB, ~62 ns per kB)
 count bounds the step's instruction-fetch share without a GPU:
 
 * the generated kernel of the seed slab (or the 3-D case) for sm_<arch>: its size (.text of the
-  cubin), registers, stack frame and spills (``ptxas -v``), for each ``--contact-lanes`` value and
-  with the twins inlined or called (``--twins-noinline``);
+  cubin), registers, stack frame and spills (``ptxas -v``), for each ``--contact-lanes`` value;
 * each recorded operation of one step (in order, a device-side loop's body once) with the size of
   its kernel compiled alone for the same arch (the graph path's kernel: the twin inlined in the
   persistent kernel is the same body, so about the same size).
@@ -16,7 +15,7 @@ Warp's NVRTC writes PTX (no GPU needed) and the CUDA toolkit's ``ptxas`` assembl
 ``fluid_throughput.py --ptxas``.
 
     python benchmarks/persistent_code_size.py
-    python benchmarks/persistent_code_size.py --contact-lanes 1 3 --twins-noinline
+    python benchmarks/persistent_code_size.py --contact-lanes 1 3
 """
 
 from __future__ import annotations
@@ -93,7 +92,6 @@ def main() -> None:
     ap.add_argument("--arch", type=int, default=90, help="sm_ARCH (90: H100 and H200)")
     ap.add_argument("--block-dim", type=int, default=256)
     ap.add_argument("--contact-lanes", type=int, nargs="+", default=[1])
-    ap.add_argument("--twins-noinline", action="store_true", help="also the build with each twin compiled once")
     ap.add_argument("--ns-per-kb", type=float, default=62.0, help="cold-code cost inside the kernel [ns/kB]")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
@@ -110,33 +108,30 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         kernels = []
-        variants = [None] + [False] * args.twins_noinline
         for lanes in args.contact_lanes:
-            for inline in variants:
-                p = module.Params(
-                    fluid_substeps=args.substeps, step_kernel="graph", block_dim=args.block_dim, contact_lanes=lanes
-                )
-                data, _ = seed_shaking.settled_packing(p, tmp, "cpu", quiet=True)
-                sim, _table = seed_shaking.shaking_simulation(p, data, "cpu")
-                sim.step(2 * sim.graph_steps)  # neighbour lists and histories of a running case
-                plan = PersistentSteps(  # built on the CPU, written as for CUDA (struct arguments read at use)
-                    sim.launch_steps, sim.step_period, "cpu", args.block_dim, twin_inline=inline, struct_at_use=True
-                )
-                folder = tmp / f"k{len(kernels)}"
-                folder.mkdir()
-                cubin = folder / "kernel.cubin"
-                report = resources(run_ptxas(ptxas, plan.module, args.arch, folder, cubin))
-                size = next(v for k, v in text_sections(cubin).items() if k.startswith("persistent_steps_"))
-                res = next(v for k, v in report.items() if k.startswith("persistent_steps_"))
-                twins = "called" if inline is False else "inlined"
-                row = {"contact_lanes": lanes, "twins": twins, "bytes": size, **res}
-                kernels.append(row)
-                if inline is None and lanes == args.contact_lanes[0]:
-                    steps = record(sim.launch_steps, sim.step_period)
-        print(f"\n{'lanes':>5} {'twins':>8} {'kB':>7} {'regs':>5} {'stack B':>8} {'spill st':>8} {'spill ld':>8}")
+            p = module.Params(
+                fluid_substeps=args.substeps, step_kernel="graph", block_dim=args.block_dim, contact_lanes=lanes
+            )
+            data, _ = seed_shaking.settled_packing(p, tmp, "cpu", quiet=True)
+            sim, _table = seed_shaking.shaking_simulation(p, data, "cpu")
+            sim.step(2 * sim.graph_steps)  # neighbour lists and histories of a running case
+            plan = PersistentSteps(  # built on the CPU, written as for CUDA (struct arguments read at use)
+                sim.launch_steps, sim.step_period, "cpu", args.block_dim, struct_at_use=True
+            )
+            folder = tmp / f"k{len(kernels)}"
+            folder.mkdir()
+            cubin = folder / "kernel.cubin"
+            report = resources(run_ptxas(ptxas, plan.module, args.arch, folder, cubin))
+            size = next(v for k, v in text_sections(cubin).items() if k.startswith("persistent_steps_"))
+            res = next(v for k, v in report.items() if k.startswith("persistent_steps_"))
+            row = {"contact_lanes": lanes, "bytes": size, **res}
+            kernels.append(row)
+            if lanes == args.contact_lanes[0]:
+                steps = record(sim.launch_steps, sim.step_period)
+        print(f"\n{'lanes':>5} {'kB':>7} {'regs':>5} {'stack B':>8} {'spill st':>8} {'spill ld':>8}")
         for r in kernels:
             print(
-                f"{r['contact_lanes']:>5} {r['twins']:>8} {r['bytes'] / 1024:>7.1f}"
+                f"{r['contact_lanes']:>5} {r['bytes'] / 1024:>7.1f}"
                 f" {r.get('registers', 0):>5} "
                 f"{r.get('stack', 0):>8} {r.get('spill_st', 0):>8} {r.get('spill_ld', 0):>8}"
             )

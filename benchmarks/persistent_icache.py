@@ -8,10 +8,10 @@ every step fetches it again from L2.
 The toy: a step of K one-thread operations, each ``STORES`` independent multiply-and-store pairs
 (~0.1 kB of code per pair, no chain of dependent loads).
 - "distinct": K different kernels, each inlined once: K times the code, run once per step;
-- "one, inlined": one kernel launched K times, each launch inlined (the same amount of code);
-- "one, called": one kernel launched K times, its twin not inlined (one copy, called K times).
-If "distinct" and "one, inlined" cost the same per operation and "one, called" much less, the
-instruction fetch is what a big step waits on.
+- "one, inlined": one kernel launched K times, each launch inlined (the same amount of code).
+If both cost the same per operation, a big step does not wait on fetching its distinct code.  (A
+third variant, the twin compiled once and called K times, was measured with a switch that the
+persistent kernel no longer has: docs/notes/results.md.)
 
     python benchmarks/persistent_icache.py --device cuda:0
 """
@@ -61,18 +61,17 @@ def main() -> None:
         out = wp.zeros(STORES, dtype=float, device=dev)
         print(f"device: {dev} ({wp.get_device(dev).name}), block {args.block_dim}, {k} operations per step")
         variants = (
-            ("distinct", kernels, None),
-            ("one, inlined", [kernels[0]] * k, None),
-            ("one, called", [kernels[0]] * k, False),
+            ("distinct", kernels),
+            ("one, inlined", [kernels[0]] * k),
         )
-        for name, ks, inline in variants:
+        for name, ks in variants:
 
             def fn(count, first, ks=ks):
                 for _ in range(count):
                     for kernel in ks:
                         wp.launch(kernel, dim=1, inputs=[1.5, out], device=dev)
 
-            plan = PersistentSteps(fn, 1, dev, args.block_dim, twin_inline=inline)
+            plan = PersistentSteps(fn, 1, dev, args.block_dim)
             per_op = seconds_per_step(plan, dev, args.steps) / k
             print(f"{name:14s} {per_op * 1e9:8.1f} ns per operation")
 

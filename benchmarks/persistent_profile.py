@@ -13,7 +13,6 @@ processor's time-stamp counter and the kernel runs with one lane.
 from __future__ import annotations
 
 import argparse
-import ast
 import json
 import tempfile
 import time
@@ -36,10 +35,6 @@ def main() -> None:
     ap.add_argument("--block-dim", type=int, default=256)
     ap.add_argument("--contact-lanes", type=int, default=1, help="threads per particle in the contact stage")
     ap.add_argument("--steps", type=int, default=2000, help="steps of the profiled launch")
-    ap.add_argument("--fast-math", action="store_true", help="compile the kernel with Warp's fast_math")
-    ap.add_argument("--max-unroll", type=int, default=None, help="Warp's max_unroll in the kernel")
-    ap.add_argument("--option", action="append", default=[], help="another module option, KEY=VALUE (Python literal)")
-    ap.add_argument("--twins-noinline", action="store_true", help="each recorded kernel's twin compiled once, called")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     select_precision(args.precision, command_line=True)
@@ -56,21 +51,7 @@ def main() -> None:
         data, _ = seed_shaking.settled_packing(p, Path(tmp), dev, quiet=True)
     sim, _table = seed_shaking.shaking_simulation(p, data, dev)
     sim.step(2 * sim.graph_steps)  # the neighbour lists and histories of a running case
-    options = {"fast_math": True} if args.fast_math else {}
-    if args.max_unroll is not None:
-        options["max_unroll"] = args.max_unroll
-    for item in args.option:
-        key, _, value = item.partition("=")
-        options[key] = ast.literal_eval(value)
-    plan = PersistentSteps(
-        sim.launch_steps,
-        sim.step_period,
-        sim.device,
-        args.block_dim,
-        profile_steps=args.steps,
-        module_options=options,
-        twin_inline=False if args.twins_noinline else None,
-    )
+    plan = PersistentSteps(sim.launch_steps, sim.step_period, sim.device, args.block_dim, profile_steps=args.steps)
     phase = sim.step_count % sim.step_period
     plan.launch(phase, 2)  # compiles
     wp.synchronize_device(dev)
@@ -86,8 +67,7 @@ def main() -> None:
     per_step = sum(c * n for _, c, n in rows) / args.steps
     print(
         f"device: {dev} ({wp.get_device(dev).name}), case {args.case}, {precision.PRECISION}, N = {args.substeps}, "
-        f"block {args.block_dim}, contact lanes {sim.contact_lanes}, {args.steps} steps, options {options}"
-        + (", twins not inlined" if args.twins_noinline else "")
+        f"block {args.block_dim}, contact lanes {sim.contact_lanes}, {args.steps} steps"
     )
     print(
         f"wall {1e6 * wall / args.steps:.2f} us/step; clock {hz / 1e9:.3f} GHz; "

@@ -130,7 +130,7 @@ def test_a_step_that_reads_back_to_the_host_is_refused():
         PersistentSteps(launch_steps, 1, "cpu", 1)
 
 
-def _seed_sims(tmp_path, monkeypatch, fluid_substeps, block_dim, contact_lanes=1, persistent_options=None):
+def _seed_sims(tmp_path, monkeypatch, fluid_substeps, block_dim, contact_lanes=1):
     monkeypatch.setenv("WARPDEM_CACHE", str(tmp_path / "cache"))
     p = seed_shaking.Params(particle_count=12, max_duration=0.02, settle_speed=1.0, fluid_substeps=fluid_substeps)
     data, _ = seed_shaking.settled_packing(p, tmp_path, "cpu", quiet=True)
@@ -141,8 +141,6 @@ def _seed_sims(tmp_path, monkeypatch, fluid_substeps, block_dim, contact_lanes=1
         )
         sim, _ = seed_shaking.shaking_simulation(q, data, "cpu")
         assert sim.step_kernel == kind
-        if kind == "persistent":
-            sim.persistent_options = persistent_options or {}
         sims.append(sim)
     return sims
 

@@ -93,8 +93,7 @@ class Batch:
         groups: dict = {}
         for s in sims:
             if s not in alone:
-                options = repr(sorted(s.persistent_options.items()))
-                key = (str(s.device), s.step_period, s.block_dim, s.step_count % s.step_period, options)
+                key = (str(s.device), s.step_period, s.block_dim, s.step_count % s.step_period)
                 groups.setdefault(key, []).append(s)
         for group in groups.values():
             if len(group) == 1:
@@ -134,7 +133,6 @@ class Batch:
                     first.step_period,
                     first.device,
                     first.block_dim,
-                    **first.persistent_options,
                 )
             except UnsupportedStep as exc:
                 raise SimulationError(f"these worlds cannot be batched: {exc}") from None

@@ -243,9 +243,6 @@ class Simulation:
         self._period = math.lcm(2, self.fluid_substeps)
         self.block_dim = check_step_kernel(step_kernel, block_dim)
         self._requested_step_kernel = step_kernel
-        #: more keyword arguments of warpdem.persistent.PersistentSteps, read when the persistent kernel is
-        #: built (before the first step): benchmarks, e.g. {"twin_inline": False}
-        self.persistent_options: dict = {}
         if isinstance(run_steps, bool) or not isinstance(run_steps, (int, np.integer)) or run_steps < 0:
             raise ConfigError(f"run_steps = {run_steps!r} must be an integer >= 0 (steps; 0: not said)")
         if step_kernel == "auto":
@@ -367,9 +364,7 @@ class Simulation:
                 try:
                     plan = self._graphs.get("persistent")
                     if plan is None:
-                        plan = PersistentSteps(
-                            self.launch_steps, self._period, self.device, self.block_dim, **self.persistent_options
-                        )
+                        plan = PersistentSteps(self.launch_steps, self._period, self.device, self.block_dim)
                         self._graphs["persistent"] = plan
                     plan.launch(phase, chunk)  # refused before it runs if the block is too large
                 except UnsupportedStep as exc:

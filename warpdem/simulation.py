@@ -752,25 +752,11 @@ class Simulation:
         if self.coupling is not None:  # the fixed particles' solid volume now changes every step
             self.coupling.set_fixed_particles_move(self.state_data)
 
-    @property
-    def overflow(self) -> wp.array:
-        """The state's overflow counters (``state_data.overflow``)."""
-        return self.state_data.overflow
-
-    @property
-    def clock(self) -> Clock:
-        """The state's clock (``state_data.clock``)."""
-        return self.state_data.clock
-
-    @property
-    def neighbors(self) -> NeighborList:
-        """The state's neighbour list (``state_data.neighbors``)."""
-        return self.state_data.neighbors
-
-    @property
-    def contacts(self) -> ContactHistory:
-        """The state's contact history (``state_data.contacts``)."""
-        return self.state_data.contacts
+    #: the state's records, reached from the simulation too (they live in ``state_data``)
+    overflow = property(lambda self: self.state_data.overflow, doc="State.overflow: slots a step needed")
+    clock = property(lambda self: self.state_data.clock, doc="State.clock (model.Clock)")
+    neighbors = property(lambda self: self.state_data.neighbors, doc="State.neighbors (model.NeighborList)")
+    contacts = property(lambda self: self.state_data.contacts, doc="State.contacts (model.ContactHistory)")
 
     @property
     def requested_step_kernel(self) -> str:

@@ -8,16 +8,15 @@ ROOT = Path(__file__).resolve().parents[1]
 SOURCES = sorted([*ROOT.glob("warpdem/*.py"), *ROOT.glob("kernels/*.py"), *ROOT.glob("scenes/*.py")])
 
 #: the accesses of a private name through something other than ``self``/``cls`` that are not another
-#: object's: a class's own members reached through an alias of itself, and Warp's type internals that
-#: the persistent step kernel reads (its rewrite on explicit stages, without them, is still to come)
+#: object's: a class's own members reached through an alias of itself, and the three attributes of
+#: Warp's vector and matrix types that the persistent step kernel reads to spell a type (length, shape,
+#: scalar type: Warp's public API has no accessor for them)
 OWN_OR_WARP = {
     ("persistent.py", "rec._add"),  # rec = self, inside the recorder's own __enter__
     ("persistent.py", "rec._nested"),
-    ("persistent.py", "wp._src"),  # Warp's Struct and Function types
     ("persistent.py", "t._length_"),  # a Warp vector type's length
     ("persistent.py", "t._shape_"),
     ("persistent.py", "t._wp_scalar_type_"),
-    ("persistent.py", "gen.structs[k]._cls"),  # a Warp struct instance's type
     ("pore_pressure.py", "PorePressure._check_type"),  # the class's own static helper
 }
 

@@ -290,7 +290,8 @@ class _Generator:
         self.types: dict[str, str] = {}  # type expression -> alias
         self.imports: list[str] = []
         self.structs: list = []  # instances, deduplicated by identity
-        self.struct_types: list[str] = []
+        self.struct_classes: list = []  # their Warp struct types
+        self.struct_types: list[str] = []  # the aliases of those in the generated text
         self.kernel_aliases: dict = {}
         self.P: list[int] = []
         self.I: list[int] = []
@@ -299,7 +300,7 @@ class _Generator:
 
     # ---- names
     def type_alias(self, t) -> str:
-        if isinstance(t, wp._src.codegen.Struct):
+        if wp.types.type_is_struct(t):
             expr = f"{t.cls.__module__}:{t.cls.__qualname__}"
             if expr not in self.types:
                 alias = self.types[expr] = f"_T{len(self.types)}"
@@ -380,10 +381,11 @@ class _StepWriter:
         return f"_a@@_{u}"
 
     def scalar(self, value, t) -> str:
-        if isinstance(t, wp._src.codegen.Struct):
+        if wp.types.type_is_struct(t):
             k = next((k for k, s in enumerate(self.gen.structs) if s is value), None)
             if k is None:
                 self.gen.structs.append(value)
+                self.gen.struct_classes.append(t)
                 self.gen.struct_types.append(self.gen.type_alias(t))
                 k = len(self.gen.structs) - 1
             # on CUDA read where it is used: copied whole into a local at the kernel's top, a struct held
@@ -446,7 +448,7 @@ class _StepWriter:
         for param, value in zip(params, op.args, strict=True):
             if isinstance(param.type, wp.array):
                 args.append(self.array(depth, value, param.type.dtype, param.type.ndim))
-            elif wp._src.types.is_array(param.type):
+            elif wp.types.is_array(param.type):
                 raise UnsupportedStep(f"kernel {kernel.key}: parameter {param.label} of type {param.type}")
             else:
                 args.append(self.scalar(value, param.type))
@@ -715,7 +717,7 @@ class PersistentSteps:
         self.I = wp.array(np.concatenate([np.array(p.I, np.int32) for p in plans]), dtype=wp.int32, device=dev)
         self.F = wp.array(np.concatenate([np.array(p.F, np.float64) for p in plans]), dtype=wp.float64, device=dev)
         self.structs = [
-            wp.array([p.gen.structs[k] for p in plans], dtype=gen.structs[k]._cls, device=dev)
+            wp.array([p.gen.structs[k] for p in plans], dtype=gen.struct_classes[k], device=dev)
             for k in range(len(gen.struct_types))
         ]
         self._keep = [p.gen.keep for p in plans]

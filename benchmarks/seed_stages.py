@@ -55,7 +55,7 @@ def main() -> None:
     sim, _table = seed_shaking.shaking_simulation(p, data, dev)
     sim.step(2 * sim.graph_steps)
     m, s, c, f = sim.model, sim.state_data, sim.coupling, sim.fluid
-    snapshot = sim._snapshot()
+    sim.begin_call()  # the snapshot every stage's timing goes back to (Simulation.rewind)
     name = wp.get_device(dev).name
     print(
         f"device: {dev} ({name}); {m.particle_count} particles, grid {tuple(c.grid.shape)}; {precision.PRECISION}; "
@@ -86,20 +86,20 @@ def main() -> None:
             replay()
             wp.synchronize_device(dev)
             best = min(best, (time.perf_counter() - t0) / args.repeat)
-        sim._restore(snapshot)
+        sim.rewind()
         print(f"{name:34s} {best * 1e6:8.2f} us")
 
     def contacts(k: int) -> None:
         c.cell_force.sum.zero_()
         eval_contact_forces(m, s, k % 2, c.cell_force)
 
-    timeit("whole step", lambda k: sim._step(k))
+    timeit("whole step", lambda k: sim.launch_steps(1, k))
     timeit("1 neighbours (no rebuild)", lambda k: update_neighbors(m, s))
     timeit("2 contacts + cell force sums", contacts)
     timeit("3-4 fluid forces + integrate", lambda k: integrate(m, s, sim.gravity, c))
     timeit("5 porosity, gate, exchange", lambda k: c.before_fluid_step(s))
-    timeit("  solid volume", lambda k: c._solid_volume(s))
-    timeit("  porosity, gate, face porosity", lambda k: c._porosity(c.cell_solid))
+    timeit("  solid volume", lambda k: c.update_solid_volume(s))
+    timeit("  porosity, gate, face porosity", lambda k: c.update_porosity(c.cell_solid))
     timeit("5 excess pore pressure (paper)", lambda k: sim.pore_pressure.generate(c))
     timeit("6 predictor", lambda k: predict(f, f.face_porosity_prev))
     timeit("7 HSMAC", lambda k: hsmac_solve(f, commit_porosity=True))
@@ -109,7 +109,7 @@ def main() -> None:
         "  pads",
         lambda k: wp.launch(
             pad_fields,
-            dim=c._pad_total,
+            dim=c.pad_total,
             inputs=[f.mac_grid, c.pad_maps, *flat(f.face_velocity), flat(f.cell_p)]
             + [flat(sim.pore_pressure.cell_p_ex), flat(f.cell_porosity)],
             outputs=[*flat(c.velocity_pad), *flat(c.pressure_gradient_pad), flat(c.porosity_pad)],

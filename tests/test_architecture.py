@@ -5,7 +5,8 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SOURCES = sorted([*ROOT.glob("warpdem/*.py"), *ROOT.glob("kernels/*.py"), *ROOT.glob("scenes/*.py")])
+#: the project's code (the tests may look inside what they test)
+SOURCES = sorted(p for d in ("warpdem", "kernels", "scenes", "benchmarks") for p in ROOT.glob(f"{d}/*.py"))
 
 #: the accesses of a private name through something other than ``self``/``cls`` that are not another
 #: object's: a class's own members reached through an alias of itself, and the three attributes of

@@ -160,13 +160,13 @@ class Coupling:
     def reset(self, state) -> None:
         """Porosity, fluid samples and no source from the particles' current positions (a new start)."""
         fluid = self.fluid
-        if not self.fixed_particles_move:  # (else _solid_volume recomputes it)
+        if not self.fixed_particles_move:  # (else update_solid_volume recomputes it)
             self._static_volume(state)
-        self._solid_volume(state)
+        self.update_solid_volume(state)
         wp.copy(self.cell_solid_prev, self.cell_solid)
         if self.clock is not None:
             wp.copy(self.table_travel_prev, self.clock.table_travel)
-        self._porosity(carried=self.cell_solid)
+        self.update_porosity(carried=self.cell_solid)
         for a in range(3):
             wp.copy(fluid.face_porosity_prev[a], fluid.face_porosity[a])
         fluid.cell_source.zero_()
@@ -203,7 +203,7 @@ class Coupling:
         maps.index = wp.zeros(total, dtype=vec5i, device=dev)
         maps.weight = wp.zeros(total, dtype=vec5, device=dev)
         wp.launch(build_pad_maps, dim=total, inputs=[self.fluid.mac_grid, maps], device=dev)
-        self._pad_total, self._face_pad_total = total, int(starts[2])
+        self.pad_total, self._face_pad_total = total, int(starts[2])
         return maps
 
     def sample(self, state, first: bool = False) -> None:
@@ -212,7 +212,7 @@ class Coupling:
         flat = f.flat_view
         wp.launch(
             pad_fields,
-            dim=self._pad_total,
+            dim=self.pad_total,
             inputs=[
                 f.mac_grid,
                 self.pad_maps,
@@ -249,7 +249,7 @@ class Coupling:
         )
 
     # ------------------------------------------------------------------ stage 5
-    def _porosity(self, carried) -> None:
+    def update_porosity(self, carried) -> None:
         """Porosity of cells and faces, gate and volume source from ``cell_solid`` and ``carried`` (the
         last step's solids carried by the table: ``cell_carried``, or ``cell_solid`` while no table
         moves); the solid volume and contact-force sums become the "last" ones; the faces' momentum
@@ -297,7 +297,7 @@ class Coupling:
 
     def _carried_volume(self, state) -> None:
         """cell_carried: the fixed particles' volume at the last fluid step (``cell_solid_static``, which
-        ``_solid_volume`` updates after this) plus the free particles moved back by the table's
+        ``update_solid_volume`` updates after this) plus the free particles moved back by the table's
         displacement over the interval."""
         c = self.clock
         wp.launch(
@@ -323,7 +323,7 @@ class Coupling:
             self.grid, self.model, state, self.cell_solid_static, periodic=self.periodic, select=SELECT_STATIC
         )
 
-    def _solid_volume(self, state) -> None:
+    def update_solid_volume(self, state) -> None:
         """cell_solid at the current positions: the fixed particles' base (recomputed first while the
         table moves them) plus the other particles."""
         if self.fixed_particles_move:
@@ -344,9 +344,9 @@ class Coupling:
         f, m = self.fluid, self.model
         if self.fixed_particles_move:
             self._carried_volume(state)
-        self._solid_volume(state)
+        self.update_solid_volume(state)
         carried = self.cell_carried if self.fixed_particles_move else self.cell_solid
-        self._porosity(carried)  # (and the faces' momentum sources cleared)
+        self.update_porosity(carried)  # (and the faces' momentum sources cleared)
         wp.launch(
             scatter_exchange,
             dim=m.particle_count,

@@ -27,6 +27,7 @@ from pathlib import Path
 import warp as wp
 from persistent_op_cost import seconds_per_step
 
+from warpdem import ops
 from warpdem.persistent import PersistentSteps
 
 STORES = 96
@@ -69,7 +70,7 @@ def main() -> None:
             def fn(count, first, ks=ks):
                 for _ in range(count):
                     for kernel in ks:
-                        wp.launch(kernel, dim=1, inputs=[1.5, out], device=dev)
+                        ops.launch(kernel, dim=1, inputs=[1.5, out], device=dev)
 
             plan = PersistentSteps(fn, 1, dev, args.block_dim)
             per_op = seconds_per_step(plan, dev, args.steps) / k

@@ -20,6 +20,7 @@ import time
 
 import warp as wp
 
+from warpdem import ops
 from warpdem.persistent import PersistentSteps
 
 
@@ -73,8 +74,8 @@ def hop_cost(dev, block_dim: int, steps: int, written: bool) -> float:
         def fn(count, first, hops=hops):
             for _ in range(count):
                 if written:
-                    wp.launch(rewrite, dim=RING, inputs=[ring], device=dev)
-                wp.launch(chase, dim=1, inputs=[ring, hops, out], device=dev)
+                    ops.launch(rewrite, dim=RING, inputs=[ring], device=dev)
+                ops.launch(chase, dim=1, inputs=[ring, hops, out], device=dev)
 
         per_step[hops] = seconds_per_step(PersistentSteps(fn, 1, dev, block_dim), dev, steps)
     return (per_step[RING + 1] - per_step[1]) / RING * 1e9
@@ -93,12 +94,12 @@ def main() -> None:
 
     def one_thread(count, first):
         for _ in range(count * k):
-            wp.launch(bump, dim=1, inputs=[a], device=dev)
+            ops.launch(bump, dim=1, inputs=[a], device=dev)
 
     def many_threads(count, first):
         for _ in range(count * k // 2):
-            wp.launch(shift, dim=n, inputs=[a, b], device=dev)
-            wp.launch(shift, dim=n, inputs=[b, a], device=dev)
+            ops.launch(shift, dim=n, inputs=[a, b], device=dev)
+            ops.launch(shift, dim=n, inputs=[b, a], device=dev)
 
     print(f"device: {dev} ({wp.get_device(dev).name}), block {args.block_dim}, {k} operations per step")
     for name, fn in (("1-thread operation", one_thread), (f"{n}-thread operation", many_threads)):

@@ -33,6 +33,8 @@ Equations (sources):
 
 import warp as wp
 
+from warpdem import ops
+
 
 @wp.struct
 class ContactResult:
@@ -594,7 +596,7 @@ def eval_contact_forces(model, state, parity: int, cell_force=None):
     results = [dst.count, dst.partner, dst.xi, state.particle_f, state.particle_torque, state.particle_overlap]
     lanes = contacts.lanes
     if lanes is None:
-        wp.launch(
+        ops.launch(
             eval_contacts,
             dim=model.particle_count,
             inputs=common,
@@ -602,14 +604,14 @@ def eval_contact_forces(model, state, parity: int, cell_force=None):
             device=model.device,
         )
         return
-    wp.launch(
+    ops.launch(
         eval_contact_lanes,
         dim=model.particle_count * lanes.lanes,
         inputs=[*common, state.particle_overlap],
         outputs=[cell_force.sum, lanes.partner, lanes.xi, lanes.sums],
         device=model.device,
     )
-    wp.launch(
+    ops.launch(
         merge_contact_lanes,
         dim=model.particle_count,
         inputs=[model.particle_count, contacts.capacity, lanes.partner, lanes.xi, lanes.sums],

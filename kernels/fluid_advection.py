@@ -48,6 +48,8 @@ Both write u* of every free face into ``velocity_star``; the per-face arithmetic
 import numpy as np
 import warp as wp
 
+from warpdem import ops
+
 from .fluid_bc import (
     GhostMaps,
     MacGrid,
@@ -422,7 +424,7 @@ def predict(solver, eps_old) -> None:
     outputs = [*flat(s.velocity_star), s.max_speed_bits]
     if s.predict_box is not None:
         box = s.predict_box
-        wp.launch(
+        ops.launch(
             predict_interior,
             dim=(3 * box[0], box[1], box[2]),
             inputs=[s.mac_grid, s.ghost_maps, box[0], s.scheme_id, *common],
@@ -430,7 +432,7 @@ def predict(solver, eps_old) -> None:
             device=s.device,
         )
     if s.predict_faces.shape[0] > 0:
-        wp.launch(
+        ops.launch(
             predict_listed,
             dim=s.predict_faces.shape[0],
             inputs=[s.mac_grid, s.ghost_maps, s.predict_faces, s.scheme_id, *common],

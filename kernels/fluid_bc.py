@@ -36,6 +36,8 @@ velocity boundary faces keep their prescribed normal velocity.
 
 import warp as wp
 
+from warpdem import ops
+
 BC_VELOCITY = wp.constant(0)
 BC_FREE_SLIP = wp.constant(1)
 BC_PRESSURE = wp.constant(2)
@@ -323,7 +325,7 @@ def make_ghost_maps(grid: MacGrid, device) -> GhostMaps:
     maps.cell_coord = wp.zeros(3 * maps.span, dtype=int, device=device)
     maps.cell_scale = wp.zeros(3 * maps.span, dtype=float, device=device)
     maps.cell_offset = wp.zeros(3 * maps.span, dtype=float, device=device)
-    wp.launch(build_ghost_maps, dim=9 * maps.span, inputs=[grid, maps], device=device)
+    ops.launch(build_ghost_maps, dim=9 * maps.span, inputs=[grid, maps], device=device)
     return maps
 
 

@@ -8,6 +8,8 @@ frames to decide whether the run may go on.
 
 import warp as wp
 
+from warpdem import ops
+
 
 @wp.kernel
 def measure_state(
@@ -53,7 +55,7 @@ def measure_state(
 
 
 def measure(model, state, neighbors, overlap_out, finite_out) -> None:
-    wp.launch(
+    ops.launch(
         measure_state,
         dim=model.particle_count,
         inputs=[

@@ -53,6 +53,8 @@ at run time per axis.
 
 import warp as wp
 
+from warpdem import ops
+
 from .fluid_bc import (
     BC_PERIODIC,
     GhostMaps,
@@ -528,7 +530,7 @@ def _sweep(solver) -> None:
     if s.red_black:
         nx, ny, nz = s.cell_p.shape
         for color in (0, 1):
-            wp.launch(
+            ops.launch(
                 hsmac_cell_red_black,
                 dim=((nx + 1) // 2) * ny * nz,
                 inputs=[s.mac_grid, color, s.relaxation, c.density, c.inverse_bulk_modulus, s.dt]
@@ -537,14 +539,14 @@ def _sweep(solver) -> None:
                 device=dev,
             )
         return
-    wp.launch(
+    ops.launch(
         hsmac_cell_jacobi,
         dim=_cells(s),
         inputs=[s.mac_grid, s.relaxation, c.density, c.inverse_bulk_modulus, s.dt, *vel, *eps, flat(s.cell_source)],
         outputs=[flat(s.dp_step), flat(s.dp_sweep)],
         device=dev,
     )
-    wp.launch(
+    ops.launch(
         hsmac_face_jacobi,
         dim=_nodes(s),
         inputs=[s.mac_grid, s.ghost_maps, c.density, s.dt, flat(s.dp_sweep)],
@@ -555,7 +557,7 @@ def _sweep(solver) -> None:
 
 def _check(solver, sweeps: int) -> None:
     s = solver
-    wp.launch(
+    ops.launch(
         hsmac_check,
         dim=1,
         inputs=[s.tolerance, s.config.max_iterations, sweeps, s.residual_slots],
@@ -567,7 +569,7 @@ def _check(solver, sweeps: int) -> None:
 def measure_residual(solver) -> None:
     """max_c |R_c| / eps_c of the current state into ``solver.residual_scratch`` (float bits, per slot)."""
     s, c, flat = solver, solver.config, solver.flat_view
-    wp.launch(
+    ops.launch(
         hsmac_residual,
         dim=_cells(s),
         inputs=[s.mac_grid, s.residual_slots, c.density, c.inverse_bulk_modulus, s.dt, *flat(s.face_velocity)]
@@ -589,7 +591,7 @@ def hsmac_solve(solver, commit_porosity: bool = False) -> None:
     max_iterations (checked every k sweeps on the device); then p += p - p^n and, with
     ``commit_porosity``, face_porosity_prev = face_porosity."""
     s, c, flat = solver, solver.config, solver.flat_view
-    wp.launch(
+    ops.launch(
         hsmac_begin,
         dim=_nodes(s),
         inputs=[s.mac_grid, s.residual_slots, c.density, c.inverse_bulk_modulus, s.dt, *flat(s.velocity_star)]
@@ -598,8 +600,8 @@ def hsmac_solve(solver, commit_porosity: bool = False) -> None:
         device=s.device,
     )
     _check(s, 0)
-    wp.capture_while(s.hsmac_condition, lambda: _block(s))
-    wp.launch(
+    ops.capture_while(s.hsmac_condition, lambda: _block(s))
+    ops.launch(
         hsmac_finish,
         dim=_nodes(s),
         inputs=[s.mac_grid, int(commit_porosity), flat(s.dp_step), *flat(s.face_porosity)],

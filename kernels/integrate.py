@@ -27,6 +27,8 @@ next step, so changing time never requires re-capturing a graph.
 
 import warp as wp
 
+from warpdem import ops
+
 from .coupling import drag_gamma, table_step
 from .neighbors import flag_rebuild
 
@@ -155,7 +157,7 @@ def integrate(model, state, gravity, coupling=None):
     """Launch the leapfrog update of every particle (with the fluid forces of ``coupling``, if any)."""
     neighbors, clock = state.neighbors, state.clock
     c = coupling.kernel_constants() if coupling is not None else (0, 1.0, 0.0, 0.0, 0)
-    wp.launch(
+    ops.launch(
         integrate_particles,
         dim=model.particle_count,
         inputs=[
@@ -194,7 +196,7 @@ def integrate(model, state, gravity, coupling=None):
 def tick(state):
     """Launch the one-thread update of ``state.clock`` at the end of a step."""
     clock = state.clock
-    wp.launch(
+    ops.launch(
         advance_clock,
         dim=1,
         inputs=[clock.dt, clock.accel_vectors, clock.accel_scalars, clock.table_vectors, clock.table_scalars],

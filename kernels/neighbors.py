@@ -21,6 +21,8 @@ through ``overflow_out[2]`` and the host grows the cells and repeats the call, a
 
 import warp as wp
 
+from warpdem import ops
+
 #: Simulation(neighbor_search="auto") builds the list from all pairs up to this many particles
 ALL_PAIRS_MAX = 2048
 #: initial particles per cell of the cell list (grown on overflow)
@@ -171,15 +173,15 @@ def build_neighbors(model, state):
     neighbors, overflow = state.neighbors, state.overflow
     cells = neighbors.cells
     if not neighbors.all_pairs:
-        wp.launch(clear_cells, dim=cells.count.shape[0], outputs=[cells.count], device=model.device)
-        wp.launch(
+        ops.launch(clear_cells, dim=cells.count.shape[0], outputs=[cells.count], device=model.device)
+        ops.launch(
             bin_particles,
             dim=model.particle_count,
             inputs=[state.particle_x, 1.0 / neighbors.cell_size, cells.dim, cells.capacity],
             outputs=[cells.count, cells.particles, overflow],
             device=model.device,
         )
-    wp.launch(
+    ops.launch(
         build_neighbor_list,
         dim=model.particle_count,
         inputs=[
@@ -203,4 +205,4 @@ def build_neighbors(model, state):
 
 def update_neighbors(model, state):
     """Rebuild the neighbour list on the device when the displacement check asked for it."""
-    wp.capture_if(state.neighbors.rebuild_flag, on_true=lambda: build_neighbors(model, state))
+    ops.capture_if(state.neighbors.rebuild_flag, on_true=lambda: build_neighbors(model, state))

@@ -35,6 +35,8 @@ Pa the porosity noise is far below a pascal.
 
 import warp as wp
 
+from warpdem import ops
+
 SELECT_ALL = wp.constant(0)  # every particle
 SELECT_STATIC = wp.constant(1)  # fixed particles with no prescribed velocity (their volume never changes)
 SELECT_MOVING = wp.constant(2)  # all the others
@@ -156,10 +158,10 @@ def compute_solid_volume(
     volume wraps round instead of folding into the boundary cells; with ``shift`` (a device array of
     one ``wp.vec3d`` [m]) every particle counts as if it sat at x - shift."""
     if base is None:
-        cell_solid.zero_()
+        ops.zero(cell_solid)
     else:
-        wp.copy(cell_solid, base)
-    wp.launch(
+        ops.copy(cell_solid, base)
+    ops.launch(
         accumulate_solid_volume,
         dim=model.particle_count,
         inputs=[

@@ -9,12 +9,10 @@ ROOT = Path(__file__).resolve().parents[1]
 SOURCES = sorted(p for d in ("warpdem", "kernels", "scenes", "benchmarks") for p in ROOT.glob(f"{d}/*.py"))
 
 #: the accesses of a private name through something other than ``self``/``cls`` that are not another
-#: object's: a class's own members reached through an alias of itself, and the three attributes of
+#: object's: a class's own static helper reached through the class, and the three attributes of
 #: Warp's vector and matrix types that the persistent step kernel reads to spell a type (length, shape,
 #: scalar type: Warp's public API has no accessor for them)
 OWN_OR_WARP = {
-    ("persistent.py", "rec._add"),  # rec = self, inside the recorder's own __enter__
-    ("persistent.py", "rec._nested"),
     ("persistent.py", "t._length_"),  # a Warp vector type's length
     ("persistent.py", "t._shape_"),
     ("persistent.py", "t._wp_scalar_type_"),
@@ -245,4 +243,38 @@ def k(x: wp.array(dtype=float), y_out: wp.array(dtype=float), z_out: wp.array(dt
         "k(s_inout): stored before any read, so its name should end in _out",
         "k(w): stored before any read, so its name should end in _out",
         "k(z_out): read before stored, so its name should end in _inout",
+    ]
+
+
+# ------------------------------------------------------------------ the step's operations go through warpdem.ops
+#: the modules a step runs through: what the persistent kernel records (warpdem/ops.py)
+STEP_MODULES = [
+    *sorted(ROOT.glob("kernels/*.py")),
+    *(ROOT / "warpdem" / f"{n}.py" for n in ("simulation", "fluid", "coupling", "pore_pressure")),
+]
+WARP_OPERATIONS = {"launch", "launch_tiled", "copy", "capture_if", "capture_while"}
+
+
+def direct_warp_operations(source: str) -> list[str]:
+    """Calls of Warp's launch-like functions (``wp.launch(...)`` ...) and of ``.zero_()``/``.fill_()``."""
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute):
+            f = node.func
+            if isinstance(f.value, ast.Name) and f.value.id == "wp" and f.attr in WARP_OPERATIONS:
+                found.append(f"line {node.lineno}: wp.{f.attr}")
+            elif f.attr in ("zero_", "fill_"):
+                found.append(f"line {node.lineno}: .{f.attr}")
+    return found
+
+
+def test_the_step_launches_through_warpdem_ops():
+    """A step's launches, copies, fills and device-side branches go through warpdem.ops (what the persistent
+    kernel records); one made directly through Warp would run during the recording instead."""
+    found = {p.name: direct_warp_operations(p.read_text()) for p in STEP_MODULES}
+    assert {k: v for k, v in found.items() if v} == {}
+    assert direct_warp_operations("wp.launch(k, dim=1)\na.zero_()\nb.fill_(1)\nops.launch(k, 1)") == [
+        "line 1: wp.launch",
+        "line 2: .zero_",
+        "line 3: .fill_",
     ]

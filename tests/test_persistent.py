@@ -11,6 +11,7 @@ import warp as wp
 from conftest import assert_same_state
 
 import warpdem as wd
+from warpdem import ops
 from warpdem.errors import ConfigError
 from warpdem.persistent import PersistentSteps, UnsupportedStep, _twin
 from warpdem.scenes import seed_shaking
@@ -61,10 +62,10 @@ def test_barrier_between_stages_and_device_loop(lanes, monkeypatch):
 
     def launch_steps(count, first):
         for k in range(first, first + count):
-            wp.launch(_write_index, dim=n, inputs=[a, 10 * k])
-            wp.launch(_read_neighbour, dim=n, inputs=[a, b])
-        wp.launch(_grid_index, dim=(3, 7), inputs=[g])
-        wp.capture_while(flag, lambda: wp.launch(_count_down, dim=1, inputs=[flag, counter]))
+            ops.launch(_write_index, dim=n, inputs=[a, 10 * k])
+            ops.launch(_read_neighbour, dim=n, inputs=[a, b])
+        ops.launch(_grid_index, dim=(3, 7), inputs=[g])
+        ops.capture_while(flag, lambda: ops.launch(_count_down, dim=1, inputs=[flag, counter]))
 
     plan = PersistentSteps(launch_steps, 1, "cpu", lanes)
     assert plan.source_variants == 1
@@ -81,9 +82,9 @@ def test_steps_of_another_structure_get_their_own_code():
 
     def launch_steps(count, first):
         for k in range(first, first + count):
-            wp.launch(_write_index, dim=8, inputs=[a, k])
+            ops.launch(_write_index, dim=8, inputs=[a, k])
             if k % 2:
-                wp.launch(_read_neighbour, dim=8, inputs=[a, b])
+                ops.launch(_read_neighbour, dim=8, inputs=[a, b])
 
     plan = PersistentSteps(launch_steps, 4, "cpu", 1)
     assert plan.source_variants == 2
@@ -101,9 +102,9 @@ def test_profiling_build_stamps_every_operation_and_changes_no_result():
 
     def launch_steps(count, first):
         for k in range(first, first + count):
-            wp.launch(_write_index, dim=n, inputs=[a, k])
-            wp.capture_if(flag, lambda: wp.launch(_write_index, dim=n, inputs=[b, 100]))
-            wp.launch(_read_neighbour, dim=n, inputs=[a, b])
+            ops.launch(_write_index, dim=n, inputs=[a, k])
+            ops.capture_if(flag, lambda: ops.launch(_write_index, dim=n, inputs=[b, 100]))
+            ops.launch(_read_neighbour, dim=n, inputs=[a, b])
 
     plan = PersistentSteps(launch_steps, 2, "cpu", 1, profile_steps=5)
     assert plan.source_variants == 1  # the two phases differ in a value only
@@ -117,17 +118,6 @@ def test_profiling_build_stamps_every_operation_and_changes_no_result():
     assert all(c > 0 for _l, c, r in rows if r)  # the processor's time-stamp counter advances
     with pytest.raises(ValueError, match="at most 5 steps"):
         plan.launch(0, 6)
-
-
-def test_a_step_that_reads_back_to_the_host_is_refused():
-    a = wp.zeros(4, dtype=int)
-
-    def launch_steps(count, first):
-        wp.launch(_write_index, dim=4, inputs=[a, 0])
-        a.numpy()
-
-    with pytest.raises(UnsupportedStep, match="array.numpy"):
-        PersistentSteps(launch_steps, 1, "cpu", 1)
 
 
 def _seed_sims(tmp_path, monkeypatch, fluid_substeps, block_dim, contact_lanes=1):

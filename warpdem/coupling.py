@@ -16,6 +16,7 @@ from types import SimpleNamespace
 import numpy as np
 import warp as wp
 
+from . import ops
 from .errors import ConfigError, SimulationError, check_nonnegative, check_open_range
 from .kernels.coupling import (
     DRAG_DI_FELICE,
@@ -163,13 +164,13 @@ class Coupling:
         if not self.fixed_particles_move:  # (else update_solid_volume recomputes it)
             self._static_volume(state)
         self.update_solid_volume(state)
-        wp.copy(self.cell_solid_prev, self.cell_solid)
+        ops.copy(self.cell_solid_prev, self.cell_solid)
         if self.clock is not None:
-            wp.copy(self.table_travel_prev, self.clock.table_travel)
+            ops.copy(self.table_travel_prev, self.clock.table_travel)
         self.update_porosity(carried=self.cell_solid)
         for a in range(3):
-            wp.copy(fluid.face_porosity_prev[a], fluid.face_porosity[a])
-        fluid.cell_source.zero_()
+            ops.copy(fluid.face_porosity_prev[a], fluid.face_porosity[a])
+        ops.zero(fluid.cell_source)
         self.sample(state, first=True)
         self.check()
 
@@ -202,7 +203,7 @@ class Coupling:
         total = int(starts[-1])
         maps.index = wp.zeros(total, dtype=vec5i, device=dev)
         maps.weight = wp.zeros(total, dtype=vec5, device=dev)
-        wp.launch(build_pad_maps, dim=total, inputs=[self.fluid.mac_grid, maps], device=dev)
+        ops.launch(build_pad_maps, dim=total, inputs=[self.fluid.mac_grid, maps], device=dev)
         self.pad_total, self._face_pad_total = total, int(starts[2])
         return maps
 
@@ -210,7 +211,7 @@ class Coupling:
         """After a fluid step: the fluid velocity, acceleration, porosity and pressure force at each particle."""
         f, m = self.fluid, self.model
         flat = f.flat_view
-        wp.launch(
+        ops.launch(
             pad_fields,
             dim=self.pad_total,
             inputs=[
@@ -224,7 +225,7 @@ class Coupling:
             outputs=[*flat(self.velocity_pad), *flat(self.pressure_gradient_pad), flat(self.porosity_pad)],
             device=m.device,
         )
-        wp.launch(
+        ops.launch(
             sample_fluid,
             dim=m.particle_count,
             inputs=[
@@ -256,7 +257,7 @@ class Coupling:
         sources are cleared."""
         f, dev = self.fluid, self.model.device
         mode = {"full": SOURCE_FULL, "gated": SOURCE_GATED, "none": SOURCE_NONE}[self.config.volume_source]
-        wp.launch(
+        ops.launch(
             porosity_from_solid,
             dim=tuple(self.grid.shape),
             inputs=[
@@ -280,7 +281,7 @@ class Coupling:
             device=dev,
         )
         nx, ny, nz = self.grid.shape
-        wp.launch(
+        ops.launch(
             face_porosity_from_cells,
             dim=(nx + 1) * (ny + 1) * (nz + 1),
             inputs=[f.mac_grid, f.flat_view(f.cell_porosity)],
@@ -300,7 +301,7 @@ class Coupling:
         ``update_solid_volume`` updates after this) plus the free particles moved back by the table's
         displacement over the interval."""
         c = self.clock
-        wp.launch(
+        ops.launch(
             table_shift,
             dim=1,
             inputs=[c.dt, c.table_velocity, c.table_travel],
@@ -347,14 +348,14 @@ class Coupling:
         self.update_solid_volume(state)
         carried = self.cell_carried if self.fixed_particles_move else self.cell_solid
         self.update_porosity(carried)  # (and the faces' momentum sources cleared)
-        wp.launch(
+        ops.launch(
             scatter_exchange,
             dim=m.particle_count,
             inputs=[f.mac_grid, self.origin, f.config.density, self.interval_dt, state.particle_x],
             outputs=[state.particle_exchange_impulse, *f.flat_view(self.source_pad)],
             device=m.device,
         )
-        wp.launch(
+        ops.launch(
             fold_exchange,
             dim=self._face_pad_total,
             inputs=[self.pad_maps],
@@ -385,7 +386,7 @@ class Coupling:
         if count:
             eps = 1.0 - self.cell_solid.numpy() / self.cell_volume
             i = np.unravel_index(int(np.argmin(eps)), eps.shape)
-            self.low_porosity.zero_()
+            ops.zero(self.low_porosity)
             raise SimulationError(
                 f"porosity {eps[i]:.4g} in cell {tuple(int(v) for v in i)} is below "
                 f"CouplingConfig.porosity_floor = {self.config.porosity_floor}: the packing is denser than "

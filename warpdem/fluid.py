@@ -42,6 +42,7 @@ from types import MappingProxyType
 import numpy as np
 import warp as wp
 
+from . import ops
 from .errors import (
     ConfigError,
     SimulationError,
@@ -842,9 +843,9 @@ class FluidSolver:
         return float(dt_sub * sum(speed[a] / g.spacing[a] for a in range(3) if g.shape[a] > 1))
 
     def reset_stats(self) -> None:
-        self.solver_stats.zero_()
-        self.solver_residuals.zero_()
-        self.max_speed.zero_()
+        ops.zero(self.solver_stats)
+        ops.zero(self.solver_residuals)
+        ops.zero(self.max_speed)
 
     def check(self, sim=None) -> dict:
         """Read the device-side flags (host sync); returns :meth:`stats`.

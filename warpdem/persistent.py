@@ -9,10 +9,10 @@ launch boundary was.  No launch, no host round-trip, no graph node inside the st
 
 How -- the physics stays written once.  Nothing here knows what a step does:
 
-1. *Record.*  ``Simulation.launch_steps`` is run for one period of steps with ``wp.launch``,
-   ``wp.copy``, ``array.zero_``/``fill_``, ``wp.capture_if`` and ``wp.capture_while`` intercepted
-   (nothing runs).  That gives the step's operations with their arguments; both branches of a
-   conditional and the body of a device-side loop are recorded too.
+1. *Record.*  ``Simulation.launch_steps`` is run for one period of steps inside
+   :func:`warpdem.ops.recording`: the step launches, copies, zeroes, fills and branches through
+   :mod:`warpdem.ops`, which then appends each operation with its arguments instead of running it
+   (both branches of a conditional and the body of a device-side loop included).
 2. *Twin functions.*  Each recorded kernel gets a ``wp.func`` twin generated from its own source:
    the same body, with ``wp.tid()`` replaced by index parameters (``<cache>/persistent/``).
 3. *One kernel.*  A generated kernel walks the recorded operations: a launch of dimension n becomes
@@ -45,6 +45,7 @@ import numpy as np
 import warp as wp
 
 from .errors import SimulationError
+from .ops import Copy, Fill, If, Launch, While, Zero, recording
 from .precision import cache_root, write_generated
 
 log = logging.getLogger("warpdem")
@@ -55,112 +56,14 @@ class UnsupportedStep(SimulationError):
 
 
 # ---------------------------------------------------------------------------- 1. recording
-class _Launch:
-    def __init__(self, kernel, dim, args):
-        self.kernel, self.dim, self.args = kernel, dim, args
-
-
-class _Zero:
-    def __init__(self, array):
-        self.array = array
-
-
-class _Fill:
-    def __init__(self, array, value):
-        self.array, self.value = array, value
-
-
-class _Copy:
-    def __init__(self, dest, src, dest_offset, src_offset, count):
-        self.dest, self.src, self.dest_offset, self.src_offset, self.count = dest, src, dest_offset, src_offset, count
-
-
-class _If:
-    def __init__(self, condition, on_true, on_false):
-        self.condition, self.on_true, self.on_false = condition, on_true, on_false
-
-
-class _While:
-    def __init__(self, condition, body):
-        self.condition, self.body = condition, body
-
-
-class _Recorder:
-    """Intercepts Warp's launch-like calls (nothing runs) and collects them as operations."""
-
-    def __init__(self) -> None:
-        self.stack: list[list] = [[]]
-
-    def _add(self, op) -> None:
-        self.stack[-1].append(op)
-
-    def _nested(self, fn) -> list:
-        self.stack.append([])
-        try:
-            if fn is not None:
-                if not callable(fn):
-                    raise UnsupportedStep("a conditional node with a pre-captured graph body")
-                fn()
-        finally:
-            ops = self.stack.pop()
-        return ops
-
-    def __enter__(self):
-        rec = self
-        self._saved = {
-            name: getattr(wp, name)
-            for name in ("launch", "launch_tiled", "copy", "capture_if", "capture_while", "synchronize")
-        }
-        self._saved_methods = {name: getattr(wp.array, name) for name in ("zero_", "fill_", "assign", "numpy")}
-
-        def launch(kernel, dim, inputs=(), outputs=(), *args, **kwargs):
-            if kwargs.get("adjoint"):
-                raise UnsupportedStep(f"adjoint launch of {kernel.key}")
-            if kwargs.get("block_dim") or kwargs.get("max_blocks"):
-                raise UnsupportedStep(f"launch of {kernel.key} with a block size of its own")
-            dims = (int(dim),) if np.isscalar(dim) else tuple(int(d) for d in dim)
-            rec._add(_Launch(kernel, dims, [*inputs, *outputs]))
-
-        def copy(dest, src, dest_offset=0, src_offset=0, count=0, stream=None):
-            rec._add(_Copy(dest, src, int(dest_offset), int(src_offset), int(count) or int(src.size)))
-
-        def capture_if(condition, on_true=None, on_false=None, stream=None, **kwargs):
-            if kwargs:
-                raise UnsupportedStep(f"wp.capture_if with arguments {sorted(kwargs)}")
-            rec._add(_If(condition, rec._nested(on_true), rec._nested(on_false)))
-
-        def capture_while(condition, while_body, stream=None, **kwargs):
-            if kwargs:
-                raise UnsupportedStep(f"wp.capture_while with arguments {sorted(kwargs)}")
-            rec._add(_While(condition, rec._nested(while_body)))
-
-        def refuse(name):
-            def f(*a, **k):
-                raise UnsupportedStep(f"the step calls {name}, which the persistent kernel cannot replay")
-
-            return f
-
-        wp.launch, wp.copy, wp.capture_if, wp.capture_while = launch, copy, capture_if, capture_while
-        wp.launch_tiled, wp.synchronize = refuse("wp.launch_tiled"), refuse("wp.synchronize")
-        wp.array.zero_ = lambda a: rec._add(_Zero(a))
-        wp.array.fill_ = lambda a, value: rec._add(_Fill(a, value))
-        wp.array.assign, wp.array.numpy = refuse("array.assign"), refuse("array.numpy")
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for name, f in self._saved.items():
-            setattr(wp, name, f)
-        for name, f in self._saved_methods.items():
-            setattr(wp.array, name, f)
-
-
 def record(launch_steps, count: int) -> list[list]:
-    """The operations of steps 0 .. count - 1, one list per step (``launch_steps(count, first)`` launches)."""
+    """The operations of steps 0 .. count - 1, one list per step (``launch_steps(count, first)`` launches
+    through :mod:`warpdem.ops`, which records instead of running inside :func:`warpdem.ops.recording`)."""
     steps = []
     for k in range(count):
-        with _Recorder() as rec:
+        with recording() as recorded:
             launch_steps(1, k)
-        steps.append(rec.stack[0])
+        steps.append(recorded)
     return steps
 
 
@@ -414,7 +317,7 @@ class _StepWriter:
     def ops(self, depth: int, ops: list) -> None:
         """Conditionals and loops in place; every other operation between two barriers."""
         for op in ops:
-            if isinstance(op, (_Launch, _Zero, _Fill, _Copy)):
+            if isinstance(op, (Launch, Zero, Fill, Copy)):
                 self.operation(depth, op)
             else:
                 getattr(self, "op_" + type(op).__name__.lstrip("_").lower())(depth, op)
@@ -436,7 +339,7 @@ class _StepWriter:
 
     # Each part_*: (label, index count expression, body(depth, index expression) emitting one index's work);
     # the tables' entries of the operation are taken (and its arrays' lines emitted) when it is called.
-    def part_launch(self, depth: int, op: _Launch):
+    def part_launch(self, depth: int, op: Launch):
         kernel = op.kernel
         if kernel not in self.gen.twins:
             raise UnsupportedStep(f"kernel {kernel.key} has no twin")
@@ -483,18 +386,18 @@ class _StepWriter:
         alias = self.gen.type_alias(dtype)
         return f"{alias}()" if getattr(dtype, "_wp_generic_type_str_", None) else f"{alias}(0)"
 
-    def part_zero(self, depth: int, op: _Zero):
+    def part_zero(self, depth: int, op: Zero):
         self.emit(depth, "# zero_()")
         a, zero = self._flat(depth, op.array), self._zero_of(op.array.dtype)
         return "zero_()", self.i(op.array.size), lambda d, x: self.emit(d, f"{a}[{x}] = {zero}")
 
-    def part_fill(self, depth: int, op: _Fill):
+    def part_fill(self, depth: int, op: Fill):
         self.emit(depth, "# fill_()")
         a, u = self._flat(depth, op.array), self.fresh()
         self.emit(depth, f"_v@@_{u} = {self.scalar(op.value, op.array.dtype)}")
         return "fill_()", self.i(op.array.size), lambda d, x: self.emit(d, f"{a}[{x}] = _v@@_{u}")
 
-    def part_copy(self, depth: int, op: _Copy):
+    def part_copy(self, depth: int, op: Copy):
         if op.dest.dtype is not op.src.dtype and op.dest.dtype != op.src.dtype:
             raise UnsupportedStep("wp.copy between arrays of different types")
         if op.dest_offset + op.count > op.dest.size or op.src_offset + op.count > op.src.size:
@@ -510,7 +413,7 @@ class _StepWriter:
         a, u = self._flat(depth, condition), self.fresh()
         return a, f"_c@@_{u}"
 
-    def op_if(self, depth: int, op: _If) -> None:
+    def op_if(self, depth: int, op: If) -> None:
         self.emit(depth, "# wp.capture_if")
         a, c = self._flag(depth, op.condition)
         self.emit(depth, f"{c} = {a}[0]")
@@ -523,7 +426,7 @@ class _StepWriter:
             self.emit(depth + 1, "pass")
             self.ops(depth + 1, op.on_false)
 
-    def op_while(self, depth: int, op: _While) -> None:
+    def op_while(self, depth: int, op: While) -> None:
         self.emit(depth, "# wp.capture_while")
         a, c = self._flag(depth, op.condition)
         self.emit(depth, f"{c} = {a}[0]")
@@ -536,12 +439,12 @@ class _StepWriter:
 
 def _kernels(ops: list, out: dict) -> dict:
     for op in ops:
-        if isinstance(op, _Launch):
+        if isinstance(op, Launch):
             out.setdefault(op.kernel, None)
-        elif isinstance(op, _If):
+        elif isinstance(op, If):
             _kernels(op.on_true, out)
             _kernels(op.on_false, out)
-        elif isinstance(op, _While):
+        elif isinstance(op, While):
             _kernels(op.body, out)
     return out
 

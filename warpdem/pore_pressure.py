@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from . import ops
 from .errors import ConfigError
 from .kernels.pore_pressure import generate_excess_pressure
 from .precision import real
@@ -112,7 +113,7 @@ class PorePressure:
         """Stage 5, after the porosity and the gate: the paper's p_ex of this interval (nothing else)."""
         if not self.separate:
             return
-        wp.launch(
+        ops.launch(
             generate_excess_pressure,
             dim=self.cell_p_ex.shape,
             inputs=[wp.float64(self.config.bulk_modulus), coupling.cell_gate, coupling.cell_delta_porosity],

@@ -12,6 +12,7 @@ from types import SimpleNamespace
 import numpy as np
 import warp as wp
 
+from . import ops
 from .errors import ConfigError, SimulationError, check_positive, check_positive_int, check_vec3
 from .kernels.contact import contact_lane_buffers, eval_contact_forces
 from .kernels.health import measure
@@ -302,18 +303,18 @@ class Simulation:
         cell_force = None
         if self.coupling is not None:
             cell_force = self.coupling.cell_force
-            cell_force.sum.zero_()
+            ops.zero(cell_force.sum)
         eval_contact_forces(m, s, 0, cell_force)
         need = self.overflow.numpy().copy()
         if need.any():
             self._grow(*need.tolist())
             return self._check_initial_overlap(limit)
         if cell_force is not None:  # the initial contact forces are the gate's first reference
-            wp.copy(self.coupling.cell_force_prev, cell_force.sum)
+            ops.copy(self.coupling.cell_force_prev, cell_force.sum)
         overlap = s.particle_overlap.numpy().copy()  # numpy() is a view on the CPU
-        s.particle_overlap.zero_()
-        self.contacts.buffers[1].count.zero_()
-        self.neighbors.rebuild_flag.fill_(1)
+        ops.zero(s.particle_overlap)
+        ops.zero(self.contacts.buffers[1].count)
+        ops.fill(self.neighbors.rebuild_flag, 1)
         i = int(np.argmax(overlap))
         if overlap[i] > limit:
             raise ConfigError(
@@ -332,7 +333,7 @@ class Simulation:
             cell_force = None
             if coupling is not None and last_of_interval:
                 cell_force = coupling.cell_force  # per-cell contact-force sums (the pore-pressure gate)
-                cell_force.sum.zero_()
+                ops.zero(cell_force.sum)
             eval_contact_forces(m, s, parity, cell_force)  # 2 contacts
             integrate(m, s, self.gravity, coupling)  # 3 fluid forces + 4 integrate
         if self.fluid is not None and (step + 1) % self.fluid_substeps == 0:
@@ -467,7 +468,7 @@ class Simulation:
             b.partner.assign(self._renumber(b.partner.numpy().reshape(n, cap)[order], new_position).reshape(-1))
             b.xi.assign(b.xi.numpy().reshape(n, cap, 3)[order].reshape(-1, 3))
         self._order = self._order[order]
-        self.neighbors.rebuild_flag.fill_(1)
+        ops.fill(self.neighbors.rebuild_flag, 1)
         self._last_snapshot = None  # a snapshot holds the old memory order: no rewind across a reorder
 
     def _renumber(self, partner: np.ndarray, mapping: np.ndarray) -> np.ndarray:
@@ -508,7 +509,7 @@ class Simulation:
         finite = wp.empty(m.particle_count, dtype=int, device=self.device)
         measure(m, s, self.neighbors, overlap, finite)
         peak = self._to_ids(s.particle_overlap.numpy())
-        s.particle_overlap.zero_()
+        ops.zero(s.particle_overlap)
         return SimpleNamespace(overlap=self._to_ids(overlap.numpy()), peak=peak, finite=self._to_ids(finite.numpy()))
 
     def rewind(self) -> None:
@@ -532,12 +533,12 @@ class Simulation:
             log.info("particle slots per cell: %d -> %d", cells.capacity, cell_capacity)
             cells.capacity = cell_capacity
             cells.particles = wp.zeros(cells.count.shape[0] * cell_capacity, dtype=int, device=dev)
-            self.neighbors.rebuild_flag.fill_(1)
+            ops.fill(self.neighbors.rebuild_flag, 1)
         if neighbor_capacity != self.neighbors.capacity:
             log.info("neighbour slots per particle: %d -> %d", self.neighbors.capacity, neighbor_capacity)
             self.neighbors.capacity = neighbor_capacity
             self.neighbors.indices = wp.zeros(n * neighbor_capacity, dtype=int, device=dev)
-            self.neighbors.rebuild_flag.fill_(1)
+            ops.fill(self.neighbors.rebuild_flag, 1)
         if contact_capacity != self.contacts.capacity:
             log.info("contact slots per particle: %d -> %d", self.contacts.capacity, contact_capacity)
             old = [
@@ -556,7 +557,7 @@ class Simulation:
                 buf.count.assign(np.minimum(count, new))
                 buf.partner.assign(p.reshape(-1))
                 buf.xi.assign(x.reshape(-1, 3))
-        self.overflow.zero_()
+        ops.zero(self.overflow)
         self._graphs.clear()
         self.layout_version += 1
 
@@ -580,7 +581,7 @@ class Simulation:
         return self._steps, saved
 
     def _copy_arrays(self, pairs: list) -> None:
-        """wp.copy(dst, src) for every (dst, src) of ``pairs`` (same sizes), in one launch
+        """ops.copy(dst, src) for every (dst, src) of ``pairs`` (same sizes), in one launch
         (kernels/spans.py): a table of addresses made once per set of arrays."""
         from .kernels.spans import copy_words
 
@@ -590,7 +591,7 @@ class Simulation:
         if plan is None:
             if any(d.capacity % 4 or d.capacity != s.capacity or not d.is_contiguous for d, s in pairs):
                 for d, s in pairs:
-                    wp.copy(d, s)
+                    ops.copy(d, s)
                 return
             words = np.array([d.capacity // 4 for d, _s in pairs], np.int32)
             table = np.array([[s.ptr, d.ptr] for d, s in pairs], np.uint64).reshape(-1)
@@ -602,7 +603,7 @@ class Simulation:
             self._copy_plans[key] = plan
         table, words, lanes = plan
         if pairs:
-            wp.launch(copy_words, dim=(len(pairs), lanes), inputs=[table, words, lanes], device=self.device)
+            ops.launch(copy_words, dim=(len(pairs), lanes), inputs=[table, words, lanes], device=self.device)
 
     def _host_copy(self) -> dict[str, np.ndarray]:
         return {k: a.numpy().copy() for k, a in self.state_data.arrays().items()}
@@ -612,7 +613,7 @@ class Simulation:
         self._steps = steps
         arrays = self.state_data.arrays()
         self._copy_arrays([(arrays[name], src) for name, src in saved.items()])
-        self.neighbors.rebuild_flag.fill_(1)  # the neighbour list is rebuilt from the restored positions
+        ops.fill(self.neighbors.rebuild_flag, 1)  # the neighbour list is rebuilt from the restored positions
 
     # ------------------------------------------------------------------ particle state transfer
     def particle_state(self) -> dict[str, np.ndarray]:
@@ -654,7 +655,7 @@ class Simulation:
             (b.xi, "contact_xi"),
         ):
             dst.assign(data[key])
-        self.neighbors.rebuild_flag.fill_(1)
+        ops.fill(self.neighbors.rebuild_flag, 1)
         if self.coupling is not None:
             self.coupling.reset(s)
         self._check_initial_overlap(self.max_initial_overlap)  # and the gate's first contact-force sums

@@ -1,5 +1,6 @@
-"""The code's shape: no module reaches into another object's private members, and there is no import
-cycle among warpdem's modules.  Reference: the source itself (read with ast)."""
+"""The code's shape: no module reaches into another object's private members; no import cycle among
+warpdem's modules; every kernel parameter's name says whether the kernel stores into it; the step's
+operations go through warpdem.ops.  Reference: the source itself (read with ast)."""
 
 import ast
 from pathlib import Path

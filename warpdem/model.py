@@ -227,11 +227,18 @@ class Clock:
         def zeros(n, dtype):
             return wp.zeros(n, dtype=dtype, device=device)
 
-        v, d = vec3, wp.float64
         return cls(
-            wp.array([dt], dtype=real, device=device), zeros(1, wp.int64), zeros(1, d), zeros(1, v),
-            zeros(2, v), zeros(2, d), zeros(1, v), zeros(2, v), zeros(2, d), zeros(1, wp.vec3d),
-        )  # fmt: skip
+            dt=wp.array([dt], dtype=real, device=device),
+            step_index=zeros(1, wp.int64),
+            time=zeros(1, wp.float64),
+            body_acceleration=zeros(1, vec3),
+            accel_vectors=zeros(2, vec3),
+            accel_scalars=zeros(2, wp.float64),
+            table_velocity=zeros(1, vec3),
+            table_vectors=zeros(2, vec3),
+            table_scalars=zeros(2, wp.float64),
+            table_travel=zeros(1, wp.vec3d),
+        )
 
 
 @dataclass

@@ -73,6 +73,8 @@ def _nested(fn) -> list:
     stack.append([])
     try:
         if fn is not None:
+            if not callable(fn):
+                raise TypeError("a recorded conditional or loop needs a callable body, not a captured graph")
             fn()
     finally:
         ops = stack.pop()

@@ -656,15 +656,12 @@ class FluidSolver:
             last = sub == self.substeps - 1
             hsmac_solve(self, commit_porosity=last)  # 7 HSMAC (at the end: face_porosity_prev = face_porosity)
 
-    def state_arrays(self) -> list[wp.array]:
-        """Device arrays that make up the fluid state (snapshot / restore / checkpoint)."""
-        return [
-            *self.face_velocity,
-            self.cell_p,
-            self.cell_porosity,
-            *self.face_porosity,
-            *self.face_porosity_prev,
-        ]
+    def state_arrays(self) -> dict[str, wp.array]:
+        """Device arrays that make up the fluid state, by the names a checkpoint stores them under."""
+        faces = {"face_velocity": self.face_velocity, "face_porosity": self.face_porosity}
+        faces["face_porosity_prev"] = self.face_porosity_prev
+        out = {f"fluid_{name}_{'uvw'[a]}": arrays[a] for name, arrays in faces.items() for a in range(3)}
+        return {**out, "fluid_cell_p": self.cell_p, "fluid_cell_porosity": self.cell_porosity}
 
     # ------------------------------------------------------------------ host set-up
     def _impose_boundary_velocity(self, arrays: list[np.ndarray]) -> None:

@@ -26,7 +26,7 @@ log = logging.getLogger("warpdem")
 
 _UIDS = itertools.count()
 #: format version of Simulation.save_checkpoint files (bumped whenever what they hold changes)
-CHECKPOINT_FORMAT = 2
+CHECKPOINT_FORMAT = 3
 #: Simulation(step_kernel=...): how a stretch of steps is launched
 STEP_KERNELS = ("auto", "graph", "persistent")
 #: Simulation(run_steps=...): from this many steps on, step_kernel="auto" takes the persistent kernel on
@@ -235,7 +235,7 @@ class Simulation:
                     self.dt * self.fluid_substeps,
                     self.pore_pressure,
                 )
-            s.parts.update({f"fluid_{k}": a for k, a in enumerate(self.fluid.state_arrays())})
+            s.parts.update(self.fluid.state_arrays())
             if self.coupling is not None:
                 for name in ("exchange_impulse", "fluid_velocity", "fluid_acceleration", "pressure_force", "porosity"):
                     s.parts[f"particle_{name}"] = getattr(s, f"particle_{name}")

@@ -14,8 +14,8 @@ trees=("new=$PWD")
 [ -n "${OLD:-}" ] && trees+=("old=$OLD")
 place_packing() {  # the packing under the cache name the checkout in $1 looks it up by
   [ -n "${SEED_PACKING:-}" ] || return 0
-  key=$(PYTHONPATH=$1:${PYTHONPATH:-} python3 -c "from warpdem.scenes import seed_shaking as s; print(s.prepare_key(s.Params()))")
-  mkdir -p "$(dirname "$key")" && cp -n "$SEED_PACKING" "$key" && echo "packing for $1: $key"
+  key=$(cd "$1" && PYTHONPATH=$1:${PYTHONPATH:-} python3 -c "from warpdem.scenes import seed_shaking as s; print(s.prepare_key(s.Params()))")
+  mkdir -p "$(dirname "$key")" && cp -n "$(realpath "$SEED_PACKING")" "$key" && echo "packing for $1: $key"
 }
 for t in "${trees[@]}"; do place_packing "${t#*=}"; done
 DEVICE=${DEVICE:-cuda:0}

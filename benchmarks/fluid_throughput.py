@@ -78,9 +78,9 @@ def make_solver(n: int, device: str, sweep: str) -> FluidSolver:
 
 def predictor_pass(solver: FluidSolver) -> None:
     """The predictor into u* and u* into the state (held faces of the lid box are 0 in both)."""
-    predict(solver, solver.face_porosity_prev)
+    predict(solver, solver.state, solver.state.face_porosity_prev)
     for axis in range(3):
-        wp.copy(solver.face_velocity[axis], solver.velocity_star[axis])
+        wp.copy(solver.state.face_velocity[axis], solver.velocity_star[axis])
 
 
 def time_per_call(device: str, fn, reps: int, replays: int, trials: int = 7) -> float:
@@ -148,11 +148,11 @@ def bench(n: int, device: str, bandwidth: float, cuda: bool) -> dict:
     solver = make_solver(n, device, "red_black")
     t = time_per_call(device, lambda: predictor_pass(solver), reps, replays)
     row["predictor"] = {"seconds": t, "cell_updates_per_s": cells / t}
-    t = time_per_call(device, lambda: hsmac_sweep(solver), reps * 5, replays)
+    t = time_per_call(device, lambda: hsmac_sweep(solver, solver.state), reps * 5, replays)
     row["red_black"] = {"seconds": t, "sweeps_per_s": 1.0 / t, "cell_updates_per_s": cells / t}
     del solver
     solver = make_solver(n, device, "jacobi")
-    t = time_per_call(device, lambda: hsmac_sweep(solver), reps * 5, replays)
+    t = time_per_call(device, lambda: hsmac_sweep(solver, solver.state), reps * 5, replays)
     row["jacobi"] = {"seconds": t, "sweeps_per_s": 1.0 / t, "cell_updates_per_s": cells / t}
     for key, per_cell in BYTES_PER_CELL.items():
         moved = per_cell * cells * wp.types.type_size_in_bytes(precision.real) / 4  # the table counts float32

@@ -99,10 +99,10 @@ def main() -> None:
     timeit("3-4 fluid forces + integrate", lambda k: integrate(m, s, sim.gravity, c))
     timeit("5 porosity, gate, exchange", lambda k: c.before_fluid_step(s))
     timeit("  solid volume", lambda k: c.update_solid_volume(s))
-    timeit("  porosity, gate, face porosity", lambda k: c.update_porosity(c.cell_solid))
-    timeit("5 excess pore pressure (paper)", lambda k: sim.pore_pressure.generate(c))
-    timeit("6 predictor", lambda k: predict(f, f.face_porosity_prev))
-    timeit("7 HSMAC", lambda k: hsmac_solve(f, commit_porosity=True))
+    timeit("  porosity, gate, face porosity", lambda k: c.update_porosity(s, s.coupling.cell_solid))
+    timeit("5 excess pore pressure (paper)", lambda k: sim.pore_pressure.generate(s))
+    timeit("6 predictor", lambda k: predict(f, s.fluid, s.fluid.face_porosity_prev))
+    timeit("7 HSMAC", lambda k: hsmac_solve(f, s.fluid, commit_porosity=True))
     timeit("fluid sample (pads + kernel)", lambda k: c.sample(s))
     flat = f.flat_view
     timeit(
@@ -110,8 +110,8 @@ def main() -> None:
         lambda k: wp.launch(
             pad_fields,
             dim=c.pad_total,
-            inputs=[f.mac_grid, c.pad_maps, *flat(f.face_velocity), flat(f.cell_p)]
-            + [flat(sim.pore_pressure.cell_p_ex), flat(f.cell_porosity)],
+            inputs=[f.mac_grid, c.pad_maps, *flat(s.fluid.face_velocity), flat(s.fluid.cell_p)]
+            + [flat(s.cell_p_ex), flat(s.fluid.cell_porosity)],
             outputs=[*flat(c.velocity_pad), *flat(c.pressure_gradient_pad), flat(c.porosity_pad)],
             device=dev,
         ),

@@ -401,11 +401,13 @@ def interior_face_count(shape) -> int:
     return total
 
 
-def predict(solver, eps_old) -> None:
-    """Launch the predictor of every free face into ``solver.velocity_star`` (held faces untouched).
+def predict(solver, state, eps_old) -> None:
+    """Launch the predictor of every free face of ``state`` into ``solver.velocity_star`` (held faces
+    untouched).
 
-    ``solver`` is a :class:`warpdem.fluid.FluidSolver`; ``eps_old`` the (u, v, w) face porosities
-    at the start of the step.  The kernels take flat views of the arrays (``solver.flat_view``).
+    ``solver`` is a :class:`warpdem.fluid.FluidSolver`, ``state`` a :class:`warpdem.model.FluidState`;
+    ``eps_old`` the (u, v, w) face porosities at the start of the step.  The kernels take flat views
+    of the arrays (``solver.flat_view``).
     """
     s = solver
     flat = s.flat_view
@@ -414,11 +416,11 @@ def predict(solver, eps_old) -> None:
         s.config.density,
         wp.vec3(*s.config.body_force),
         s.dt,
-        *flat(s.face_velocity),
+        *flat(state.face_velocity),
         *flat(eps_old),
-        *flat(s.face_porosity),
+        *flat(state.face_porosity),
         *flat(s.face_source),
-        flat(s.cell_p),
+        flat(state.cell_p),
         s.max_speed,
     ]
     outputs = [*flat(s.velocity_star), s.max_speed_bits]

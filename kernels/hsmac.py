@@ -512,23 +512,24 @@ def hsmac_finish(
 
 
 # ---------------------------------------------------------------------- launchers
-# ``solver`` is a :class:`warpdem.fluid.FluidSolver`; the kernels take flat views (``solver.flat_view``).
+# ``solver`` is a :class:`warpdem.fluid.FluidSolver`, ``state`` the :class:`warpdem.model.FluidState` it
+# advances; the kernels take flat views (``solver.flat_view``).
 def _cells(solver) -> int:
-    nx, ny, nz = solver.cell_p.shape
+    nx, ny, nz = solver.cell_shape
     return nx * ny * nz
 
 
 def _nodes(solver) -> int:
-    nx, ny, nz = solver.cell_p.shape
+    nx, ny, nz = solver.cell_shape
     return (nx + 1) * (ny + 1) * (nz + 1)
 
 
-def _sweep(solver) -> None:
+def _sweep(solver, state) -> None:
     """One HSMAC sweep over every cell (2 launches: red then black, or the Jacobi cell and face passes)."""
     s, c, dev, flat = solver, solver.config, solver.device, solver.flat_view
-    vel, eps = flat(s.face_velocity), flat(s.face_porosity)
+    vel, eps = flat(state.face_velocity), flat(state.face_porosity)
     if s.red_black:
-        nx, ny, nz = s.cell_p.shape
+        nx, ny, nz = s.cell_shape
         for color in (0, 1):
             ops.launch(
                 hsmac_cell_red_black,
@@ -566,28 +567,28 @@ def _check(solver, sweeps: int) -> None:
     )
 
 
-def measure_residual(solver) -> None:
-    """max_c |R_c| / eps_c of the current state into ``solver.residual_scratch`` (float bits, per slot)."""
+def measure_residual(solver, state) -> None:
+    """max_c |R_c| / eps_c of ``state`` into ``solver.residual_scratch`` (float bits, per slot)."""
     s, c, flat = solver, solver.config, solver.flat_view
     ops.launch(
         hsmac_residual,
         dim=_cells(s),
-        inputs=[s.mac_grid, s.residual_slots, c.density, c.inverse_bulk_modulus, s.dt, *flat(s.face_velocity)]
-        + [*flat(s.face_porosity), flat(s.cell_source), flat(s.dp_step)],
+        inputs=[s.mac_grid, s.residual_slots, c.density, c.inverse_bulk_modulus, s.dt, *flat(state.face_velocity)]
+        + [*flat(state.face_porosity), flat(s.cell_source), flat(s.dp_step)],
         outputs=[s.residual_scratch],
         device=s.device,
     )
 
 
-def _block(solver) -> None:
+def _block(solver, state) -> None:
     for _ in range(solver.config.check_interval):
-        _sweep(solver)
-    measure_residual(solver)
+        _sweep(solver, state)
+    measure_residual(solver, state)
     _check(solver, solver.config.check_interval)
 
 
-def hsmac_solve(solver, commit_porosity: bool = False) -> None:
-    """Take u* (``solver.velocity_star``) and sweep until max_c |R_c| / eps_c <= tolerance or
+def hsmac_solve(solver, state, commit_porosity: bool = False) -> None:
+    """Take u* (``solver.velocity_star``) into ``state`` and sweep until max_c |R_c| / eps_c <= tolerance or
     max_iterations (checked every k sweeps on the device); then p += p - p^n and, with
     ``commit_porosity``, face_porosity_prev = face_porosity."""
     s, c, flat = solver, solver.config, solver.flat_view
@@ -595,21 +596,21 @@ def hsmac_solve(solver, commit_porosity: bool = False) -> None:
         hsmac_begin,
         dim=_nodes(s),
         inputs=[s.mac_grid, s.residual_slots, c.density, c.inverse_bulk_modulus, s.dt, *flat(s.velocity_star)]
-        + [*flat(s.face_porosity), flat(s.cell_source)],
-        outputs=[*flat(s.face_velocity), flat(s.dp_step), s.residual_scratch, s.solver_stats],
+        + [*flat(state.face_porosity), flat(s.cell_source)],
+        outputs=[*flat(state.face_velocity), flat(s.dp_step), s.residual_scratch, s.solver_stats],
         device=s.device,
     )
     _check(s, 0)
-    ops.capture_while(s.hsmac_condition, lambda: _block(s))
+    ops.capture_while(s.hsmac_condition, lambda: _block(s, state))
     ops.launch(
         hsmac_finish,
         dim=_nodes(s),
-        inputs=[s.mac_grid, int(commit_porosity), flat(s.dp_step), *flat(s.face_porosity)],
-        outputs=[flat(s.cell_p), *flat(s.face_porosity_prev)],
+        inputs=[s.mac_grid, int(commit_porosity), flat(s.dp_step), *flat(state.face_porosity)],
+        outputs=[flat(state.cell_p), *flat(state.face_porosity_prev)],
         device=s.device,
     )
 
 
-def hsmac_sweep(solver) -> None:
+def hsmac_sweep(solver, state) -> None:
     """One sweep on its own (benchmarks)."""
-    _sweep(solver)
+    _sweep(solver, state)

@@ -444,7 +444,7 @@ def run(
         eps = fluid.porosity().reshape(-1)
         force = s.coupling.cell_force.sum.numpy().reshape(-1).copy()
         outside = outside_beads(p, s.time, st.x[free], lo, hi)
-        u = fluid.face_velocities()[0] * fluid.face_porosity[0].numpy()
+        u = fluid.face_velocities()[0] * s.state_data.fluid.face_porosity[0].numpy()
         flow = float(u[flow_faces].mean())  # superficial velocity across the container [m/s]
         history.add(
             time=s.time,
@@ -466,7 +466,9 @@ def run(
         )
         if usd is not None:
             usd.add_particle_frame(k, st.x, model.host.radius, st.v, st.x - x0, model.host.fixed)
-            total = fluid.total_pressure((0, 0, -p.gravity)).reshape(-1) + s.pore_pressure.cell_p_ex.numpy().reshape(-1)
+            total = fluid.total_pressure((0, 0, -p.gravity)).reshape(-1)
+            if s.state_data.cell_p_ex is not None:  # the paper's p_ex, beside the fluid's relative pressure
+                total = total + s.state_data.cell_p_ex.numpy().reshape(-1)
             usd.add_fluid_frame(k, centers, vel, total, p_ex, eps, cell_size=min(grid.spacing))
         if k in figure_frames:
             tag = f"{figure_frames[k]:.3f}"

@@ -44,10 +44,11 @@ class FluidReference:
         def f64(arrays):
             return [a.numpy().astype(np.float64) for a in arrays]
 
-        self.u = f64(solver.face_velocity)
-        self.eps, self.eps_prev = f64(solver.face_porosity), f64(solver.face_porosity_prev)
+        st = solver.state
+        self.u = f64(st.face_velocity)
+        self.eps, self.eps_prev = f64(st.face_porosity), f64(st.face_porosity_prev)
         self.source = f64(solver.face_source)
-        self.p, self.s = f64([solver.cell_p])[0], f64([solver.cell_source])[0]
+        self.p, self.s = f64([st.cell_p])[0], f64([solver.cell_source])[0]
         self.dp_step = np.zeros(self.n)
         self.iterations: list[int] = []
 

@@ -148,7 +148,7 @@ def test_closed_box_sources_balance_with_a_sphere_on_the_boundary(device):
     sim.step(20)
     stats = sim.fluid.stats()
     assert stats["not_converged"] == 0 and stats["solves"] == 20
-    assert sim.coupling.cell_solid.numpy().sum() == pytest.approx(math.pi / 6 * 1e-9, rel=1e-6)
+    assert sim.state_data.coupling.cell_solid.numpy().sum() == pytest.approx(math.pi / 6 * 1e-9, rel=1e-6)
 
 
 @pytest.mark.parametrize("gradient_force", [True, False])

@@ -81,7 +81,7 @@ def make_solver(device, case: str, sweep: str = "red_black", advection: str = "t
     faces = [rng.uniform(0.3, 1.0, s) for s in f.face_shapes]
     f.set_porosity(cell=rng.uniform(0.3, 1.0, shape), faces=faces)
     for a in range(3):
-        f.face_porosity_prev[a].assign(rng.uniform(0.3, 1.0, f.face_shapes[a]).astype(np.float32))
+        f.state.face_porosity_prev[a].assign(rng.uniform(0.3, 1.0, f.face_shapes[a]).astype(np.float32))
         f.face_source[a].assign(rng.uniform(-0.5, 0.5, f.face_shapes[a]).astype(np.float32))
     f.set_pressure(rng.uniform(-3.0, 3.0, shape))
     f.set_volume_source(rng.uniform(-0.2, 0.2, shape))
@@ -107,7 +107,7 @@ def test_predictor_matches_reference(device, case, advection, use_interior):
     ref = FluidReference(f)
     for a in range(3):
         f.velocity_star[a].fill_(float("nan"))
-    predict(f, f.face_porosity_prev)
+    predict(f, f.state, f.state.face_porosity_prev)
     want, speed = ref.predict(ref.eps_prev)
     for a in range(3):
         got = f.velocity_star[a].numpy()
@@ -131,12 +131,12 @@ def test_sweep_and_residual_match_reference(device, case, sweep):
     f.dp_step.assign(dp)
     ref = FluidReference(f)
     ref.dp_step = dp.astype(np.float64)
-    hsmac_sweep(f)
+    hsmac_sweep(f, f.state)
     ref.sweep()
     for a, b in zip(f.face_velocities(), ref.u, strict=True):
         assert_close(a, b, np.abs(b).max(), 1e-5)
     assert_close(f.dp_step.numpy(), ref.dp_step, np.abs(ref.dp_step).max(), 1e-5)
-    measure_residual(f)
+    measure_residual(f, f.state)
     got = f.residual_scratch.numpy().view(np.float32).max()
     want = ref.residual()
     assert want > 0.0
@@ -158,7 +158,7 @@ def test_step_matches_reference(device, case, sweep):
     for a, b in zip(f.face_velocities(), ref.u, strict=True):
         assert_close(a, b, np.abs(b).max(), 1e-3)
     assert_close(f.pressure(), ref.p, np.abs(ref.p).max(), 1e-3)
-    for a, b in zip(f.face_porosity_prev, ref.eps_prev, strict=True):
+    for a, b in zip(f.state.face_porosity_prev, ref.eps_prev, strict=True):
         np.testing.assert_array_equal(a.numpy(), b.astype(np.float32))
     stats = f.stats()
     assert stats["solves"] == len(ref.iterations) == 6

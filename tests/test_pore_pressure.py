@@ -222,12 +222,12 @@ def test_a_wall_moved_by_the_table_displaces_water_whatever_the_gate(device):
     for mode in ("gated", "full"):
         sim = moving_wall_box(device, mode)
         sim.step(2000)  # 20 ms: the wall moves by 0.39 mm
-        c = sim.coupling
+        c = sim.state_data.coupling
         v_before = c.cell_solid.numpy()[1, 0, 0]
         sim.step(1)  # one more fluid step: the solid volume's rate over it
         v_after = c.cell_solid.numpy()[1, 0, 0]
         u = sim.fluid.face_velocities()[0][1, 0, 0]
-        eps = float(sim.fluid.face_porosity[0].numpy()[1, 0, 0])
+        eps = float(sim.state_data.fluid.face_porosity[0].numpy()[1, 0, 0])
         runs[mode] = (u, eps, (v_after - v_before) / sim.dt, sim.fluid.pressure())
     (u, eps, rate, p), (u_full, _, _, p_full) = runs["gated"], runs["full"]
     assert u == u_full and np.array_equal(p, p_full)
@@ -273,7 +273,8 @@ def test_a_packing_carried_by_the_table_displaces_water_whatever_the_gate(device
     x0 = np.array([4e-3, 4e-3, 12e-3, 12e-3])
     for mode in ("gated", "full"):
         sim = carried_packing_box(device, mode)
-        s, c = sim.state_data, sim.coupling
+        s = sim.state_data
+        c = s.coupling
         for _ in range(80):  # 8 ms in fluid intervals of 10 steps: the table moves by 0.64 mm
             v_before = c.cell_solid.numpy()[2:, 0, :].copy()
             for _ in range(10):
@@ -342,7 +343,7 @@ def test_paper_a_bead_pressed_into_a_wall_generates_k_w_times_its_compaction(dev
     (the rule of docs/model.md): once P stops, the next step's p_ex is 0 in both cells."""
     sim = piston_box(device, 1e-6)
     sim.step(300)
-    assert sim.coupling.cell_gate.numpy()[1, 0, 0] == 1  # the premise: cell 1's skeleton is being loaded
+    assert sim.state_data.coupling.cell_gate.numpy()[1, 0, 0] == 1  # the premise: cell 1's skeleton is being loaded
     p = sim.excess_pressure()
     expected = piston_cap_rate(sim)
     assert expected > 500.0
@@ -381,7 +382,7 @@ def test_paper_a_bead_crossing_a_face_without_contacts_generates_none(device):
     for _ in range(8):
         sim.step(1000)
         peak = max(peak, float(np.abs(sim.excess_pressure()).max()))
-        moved = max(moved, float(np.abs(sim.coupling.cell_delta_porosity.numpy()).max()))
+        moved = max(moved, float(np.abs(sim.state_data.coupling.cell_delta_porosity.numpy()).max()))
     assert sim.state().x[0, 0] > 4.5e-3  # its centre crossed the face at 4 mm
     assert moved > 1e-6  # and changed the porosity of both cells (K_w times it: ~16 kPa a step)
     assert peak == 0.0
@@ -424,7 +425,7 @@ def test_a_sealed_shuffle_keeps_the_conservative_mean_and_ratchets_the_gated_one
         expected, moved = 0.0, 0.0
         for _ in range(3000):
             sim.step(1)
-            c = sim.coupling
+            c = sim.state_data.coupling
             d_eps = c.cell_delta_porosity.numpy()
             expected -= K_W / 2.0 * float(np.sum(c.cell_gate.numpy() * d_eps))
             moved = max(moved, float(np.abs(d_eps).max()))

@@ -160,10 +160,10 @@ def test_static_base_plus_moving_particles_equals_the_full_sum(device, table_mot
     if table_motion:
         sim.set_table_motion(wd.Sinusoid(amplitude=20.0, frequency=5.0, direction=(1, 0, 0), phase=np.pi / 2))
     sim.step(1000)
-    c = sim.coupling
+    c = sim.state_data.coupling
     sim.step(1)  # the last step is a fluid step: cell_solid is at the current positions
     full = wp.zeros(grid.shape, dtype=wp.float64, device=device)
-    compute_solid_volume(grid, sim.model, sim.state_data, full, periodic=c.periodic)
+    compute_solid_volume(grid, sim.model, sim.state_data, full, periodic=sim.coupling.periodic)
     np.testing.assert_allclose(c.cell_solid.numpy(), full.numpy(), rtol=1e-12, atol=0.0)
     moved = np.abs(sim.state().x[: len(wall), 0] - wall[:, 0]).max()
     if table_motion:

@@ -38,6 +38,7 @@ from .kernels.coupling import (
     vec5i,
 )
 from .kernels.porosity import SELECT_MOVING, SELECT_STATIC, compute_solid_volume
+from .model import CouplingState
 from .precision import real, vec3
 
 DRAG_LAWS = {"ergun_wen_yu": DRAG_ERGUN_WEN_YU, "di_felice": DRAG_DI_FELICE, "none": DRAG_NONE}
@@ -82,36 +83,29 @@ class CouplingConfig:
 
 
 class Coupling:
-    """Buffers and launchers of the coupling stages for one :class:`~warpdem.simulation.Simulation`.
+    """Launchers of the coupling stages of one :class:`~warpdem.simulation.Simulation`, over its State:
+    the evolving arrays are ``state.coupling`` (:class:`~warpdem.model.CouplingState`, made here), the
+    fluid's ``state.fluid`` and the pore pressure's ``state.cell_p_ex``.
 
-    Device arrays:
-        cell_solid, cell_solid_prev   float64 (nx, ny, nz) [m^3], solid volume now / at the last fluid step
-        cell_solid_static             float64 (nx, ny, nz) [m^3], the part of cell_solid from fixed particles
-                                      without a prescribed velocity (a container): added once while they stay
-                                      put, recomputed every fluid step while the table moves them (until
-                                      then it holds their volume at the last fluid step)
+    Its own device arrays (scratch of one fluid step, and a counter):
         cell_carried                  float64 (nx, ny, nz) [m^3], while the table moves: the last fluid step's
                                       solids carried rigidly by the table to where it is now (the water the
                                       table's motion displaces is a volume source whatever the gate, the gate
                                       sorts the rest: kernels.coupling.porosity_from_solid)
-        table_shift, table_travel_prev  (1,) vec3d [m]: the table's displacement over the last fluid interval,
-                                      and its travel at the last fluid step
-        cell_delta_porosity           float64 (nx, ny, nz) [-], eps change over the last fluid interval relative
-                                      to the table (the whole change while no table moves the fixed particles)
-        cell_gate                     int (nx, ny, nz), the pore-pressure gate: 1 where the cell's contact-force
-                                      sum rose since the last fluid step (the "gated" volume source's cells)
-        cell_force.sum, cell_force_prev  float64 (nx, ny, nz) [N], sum of the normal forces of the contacts
-                                      whose contact point lies in the cell (each contact once, wall
-                                      contacts included), at the last step of this / the previous interval
+        table_shift                   (1,) vec3d [m]: the table's displacement over the last fluid interval
+        velocity_pad, pressure_gradient_pad, porosity_pad, source_pad: the fields with a ghost layer
+        cell_force                    the grid of the per-cell contact-force sums the contact stage adds to
+                                      (``sum`` is ``state.coupling.cell_force``)
+        zero_p_ex                     (nx, ny, nz) zeros: the p_ex the particles feel beside ``cell_p`` in
+                                      the models without a separate one (``state.cell_p_ex`` is None)
         interval_dt                   (1,) the fluid interval N dt [s]
         low_porosity                  (1,) int, cells found below the floor since the last check
     """
 
-    def __init__(self, config: CouplingConfig, fluid, model, state, gravity, interval_dt: float, pore_pressure) -> None:
+    def __init__(self, config: CouplingConfig, fluid, model, state, gravity, interval_dt: float) -> None:
         if not isinstance(config, CouplingConfig):
             raise ConfigError(f"coupling must be a warpdem.CouplingConfig, got {type(config).__name__}")
         self.config, self.fluid, self.model = config, fluid, model
-        self.pore_pressure = pore_pressure  # warpdem.pore_pressure.PorePressure
         dev = model.device
         grid = fluid.grid
         self.grid = grid
@@ -121,17 +115,11 @@ class Coupling:
         self.cell_volume = float(np.prod(grid.spacing))
         #: axes whose solid volume wraps round (periodic fluid boundaries)
         self.periodic = tuple(int(fluid.config.boundary(f"{a}-").kind == "periodic") for a in "xyz")
-        self.cell_solid = wp.zeros(shape, dtype=wp.float64, device=dev)
-        #: solid volume of the fixed particles without a prescribed velocity (static unless the table moves them)
-        self.cell_solid_static = wp.zeros(shape, dtype=wp.float64, device=dev)
-        self.fixed_particles_move = False
-        self.clock = None  # (the Simulation's clock, once a table moves the fixed particles)
+        state.coupling = CouplingState.start(shape, dev)
+        self.fixed_particles_move = False  # (set_fixed_particles_move: a table moves them)
         self.cell_carried = wp.zeros(shape, dtype=wp.float64, device=dev)
         self.table_shift = wp.zeros(1, dtype=wp.vec3d, device=dev)
-        self.table_travel_prev = wp.zeros(1, dtype=wp.vec3d, device=dev)
-        self.cell_solid_prev = wp.zeros(shape, dtype=wp.float64, device=dev)
-        self.cell_delta_porosity = wp.zeros(shape, dtype=wp.float64, device=dev)
-        self.cell_gate = wp.ones(shape, dtype=int, device=dev)
+        self.zero_p_ex = wp.zeros(shape, dtype=real, device=dev) if state.cell_p_ex is None else None
         self.interval_dt = wp.array([interval_dt], dtype=real, device=dev)
         self.low_porosity = wp.zeros(1, dtype=int, device=dev)
         inert = [fluid.inert_axis(a) for a in range(3)]  # a single pad layer along these (pad_dims)
@@ -152,27 +140,26 @@ class Coupling:
             origin=self.origin,
             inv_spacing=vec3(*[1.0 / h for h in grid.spacing]),
             shape=wp.vec3i(*grid.shape),
-            sum=wp.zeros(shape, dtype=wp.float64, device=dev),
+            sum=state.coupling.cell_force,
         )
-        self.cell_force_prev = wp.zeros(shape, dtype=wp.float64, device=dev)
         self._check_grid_covers_particles()
         self.reset(state)
 
     def reset(self, state) -> None:
         """Porosity, fluid samples and no source from the particles' current positions (a new start)."""
-        fluid = self.fluid
+        c, f = state.coupling, state.fluid
         if not self.fixed_particles_move:  # (else update_solid_volume recomputes it)
             self._static_volume(state)
         self.update_solid_volume(state)
-        ops.copy(self.cell_solid_prev, self.cell_solid)
-        if self.clock is not None:
-            ops.copy(self.table_travel_prev, self.clock.table_travel)
-        self.update_porosity(carried=self.cell_solid)
+        ops.copy(c.cell_solid_prev, c.cell_solid)
+        if self.fixed_particles_move:
+            ops.copy(c.table_travel_prev, state.clock.table_travel)
+        self.update_porosity(state, carried=c.cell_solid)
         for a in range(3):
-            ops.copy(fluid.face_porosity_prev[a], fluid.face_porosity[a])
-        ops.zero(fluid.cell_source)
+            ops.copy(f.face_porosity_prev[a], f.face_porosity[a])
+        ops.zero(self.fluid.cell_source)
         self.sample(state, first=True)
-        self.check()
+        self.check(state)
 
     def _check_grid_covers_particles(self) -> None:
         x = self.model.host.x0[self.model.host.fixed == 0]
@@ -209,18 +196,19 @@ class Coupling:
 
     def sample(self, state, first: bool = False) -> None:
         """After a fluid step: the fluid velocity, acceleration, porosity and pressure force at each particle."""
-        f, m = self.fluid, self.model
+        f, m, fs = self.fluid, self.model, state.fluid
         flat = f.flat_view
+        p_ex = self.zero_p_ex if state.cell_p_ex is None else state.cell_p_ex
         ops.launch(
             pad_fields,
             dim=self.pad_total,
             inputs=[
                 f.mac_grid,
                 self.pad_maps,
-                *flat(f.face_velocity),
-                flat(f.cell_p),
-                flat(self.pore_pressure.cell_p_ex),
-                flat(f.cell_porosity),
+                *flat(fs.face_velocity),
+                flat(fs.cell_p),
+                flat(p_ex),
+                flat(fs.cell_porosity),
             ],
             outputs=[*flat(self.velocity_pad), *flat(self.pressure_gradient_pad), flat(self.porosity_pad)],
             device=m.device,
@@ -250,12 +238,12 @@ class Coupling:
         )
 
     # ------------------------------------------------------------------ stage 5
-    def update_porosity(self, carried) -> None:
+    def update_porosity(self, state, carried) -> None:
         """Porosity of cells and faces, gate and volume source from ``cell_solid`` and ``carried`` (the
         last step's solids carried by the table: ``cell_carried``, or ``cell_solid`` while no table
         moves); the solid volume and contact-force sums become the "last" ones; the faces' momentum
         sources are cleared."""
-        f, dev = self.fluid, self.model.device
+        f, dev, c, fs = self.fluid, self.model.device, state.coupling, state.fluid
         mode = {"full": SOURCE_FULL, "gated": SOURCE_GATED, "none": SOURCE_NONE}[self.config.volume_source]
         ops.launch(
             porosity_from_solid,
@@ -265,17 +253,17 @@ class Coupling:
                 self.config.porosity_floor,
                 self.interval_dt,
                 mode,
-                self.cell_solid,
+                c.cell_solid,
                 carried,
-                self.cell_force.sum,
+                c.cell_force,
             ],
             outputs=[
-                self.cell_solid_prev,
-                self.cell_force_prev,
-                self.cell_gate,
-                f.cell_porosity,
+                c.cell_solid_prev,
+                c.cell_force_prev,
+                c.cell_gate,
+                fs.cell_porosity,
                 f.cell_source,
-                self.cell_delta_porosity,
+                c.cell_delta_porosity,
                 self.low_porosity,
             ],
             device=dev,
@@ -284,8 +272,8 @@ class Coupling:
         ops.launch(
             face_porosity_from_cells,
             dim=(nx + 1) * (ny + 1) * (nz + 1),
-            inputs=[f.mac_grid, f.flat_view(f.cell_porosity)],
-            outputs=[*f.flat_view(f.face_porosity), *f.flat_view(f.face_source)],
+            inputs=[f.mac_grid, f.flat_view(fs.cell_porosity)],
+            outputs=[*f.flat_view(fs.face_porosity), *f.flat_view(f.face_source)],
             device=dev,
         )
 
@@ -293,19 +281,18 @@ class Coupling:
         """The table (``state.clock``) moves the fixed particles (Simulation.set_table_motion): their solid
         volume is recomputed every fluid step, and the volume the table carries is told from the rest."""
         self.fixed_particles_move = True
-        self.clock = state.clock
         self.reset(state)
 
     def _carried_volume(self, state) -> None:
         """cell_carried: the fixed particles' volume at the last fluid step (``cell_solid_static``, which
         ``update_solid_volume`` updates after this) plus the free particles moved back by the table's
         displacement over the interval."""
-        c = self.clock
+        c = state.clock
         ops.launch(
             table_shift,
             dim=1,
             inputs=[c.dt, c.table_velocity, c.table_travel],
-            outputs=[self.table_travel_prev, self.table_shift],
+            outputs=[state.coupling.table_travel_prev, self.table_shift],
             device=self.model.device,
         )
         compute_solid_volume(
@@ -315,13 +302,13 @@ class Coupling:
             self.cell_carried,
             periodic=self.periodic,
             select=SELECT_MOVING,
-            base=self.cell_solid_static,
+            base=state.coupling.cell_solid_static,
             shift=self.table_shift,
         )
 
     def _static_volume(self, state) -> None:
         compute_solid_volume(
-            self.grid, self.model, state, self.cell_solid_static, periodic=self.periodic, select=SELECT_STATIC
+            self.grid, self.model, state, state.coupling.cell_solid_static, periodic=self.periodic, select=SELECT_STATIC
         )
 
     def update_solid_volume(self, state) -> None:
@@ -333,10 +320,10 @@ class Coupling:
             self.grid,
             self.model,
             state,
-            self.cell_solid,
+            state.coupling.cell_solid,
             periodic=self.periodic,
             select=SELECT_MOVING,
-            base=self.cell_solid_static,
+            base=state.coupling.cell_solid_static,
         )
 
     def before_fluid_step(self, state) -> None:
@@ -346,8 +333,8 @@ class Coupling:
         if self.fixed_particles_move:
             self._carried_volume(state)
         self.update_solid_volume(state)
-        carried = self.cell_carried if self.fixed_particles_move else self.cell_solid
-        self.update_porosity(carried)  # (and the faces' momentum sources cleared)
+        carried = self.cell_carried if self.fixed_particles_move else state.coupling.cell_solid
+        self.update_porosity(state, carried)  # (and the faces' momentum sources cleared)
         ops.launch(
             scatter_exchange,
             dim=m.particle_count,
@@ -366,25 +353,12 @@ class Coupling:
     def after_fluid_step(self, state) -> None:
         self.sample(state)
 
-    def state_arrays(self) -> dict[str, wp.array]:
-        return {
-            "coupling_cell_solid": self.cell_solid,
-            "coupling_cell_solid_prev": self.cell_solid_prev,
-            "coupling_cell_solid_static": self.cell_solid_static,
-            "coupling_table_travel_prev": self.table_travel_prev,
-            "coupling_cell_delta_porosity": self.cell_delta_porosity,
-            "coupling_cell_gate": self.cell_gate,
-            "coupling_cell_force": self.cell_force.sum,
-            "coupling_cell_force_prev": self.cell_force_prev,
-            **self.pore_pressure.state_arrays(),
-        }
-
     # ------------------------------------------------------------------ host checks and output
-    def check(self) -> None:
+    def check(self, state) -> None:
         """Raise when some cell's porosity fell below the floor since the last check (frames only)."""
         count = int(self.low_porosity.numpy()[0])
         if count:
-            eps = 1.0 - self.cell_solid.numpy() / self.cell_volume
+            eps = 1.0 - state.coupling.cell_solid.numpy() / self.cell_volume
             i = np.unravel_index(int(np.argmin(eps)), eps.shape)
             ops.zero(self.low_porosity)
             raise SimulationError(
@@ -395,7 +369,7 @@ class Coupling:
 
     def solid_velocity(self, state) -> np.ndarray:
         """Volume-weighted mean particle velocity per cell (nx, ny, nz, 3) [m/s] (host, for output)."""
-        vol = self.cell_solid.numpy().copy()
+        vol = state.coupling.cell_solid.numpy().copy()
         v = state.particle_v.numpy()
         tmp = wp.zeros(tuple(self.grid.shape), dtype=wp.float64, device=self.model.device)
         out = np.zeros((*self.grid.shape, 3))

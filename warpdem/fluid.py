@@ -24,10 +24,10 @@ One fluid step (:meth:`FluidSolver.step`) = explicit predictor
 (:mod:`warpdem.kernels.hsmac`), launches only, graph-capturable.  Boundary
 conditions and ghost cells: :mod:`warpdem.kernels.fluid_bc`.
 
-Array layout (device arrays, float32, shapes with n = (nx, ny, nz) cells):
-    face_u (nx+1, ny, nz), face_v (nx, ny+1, nz), face_w (nx, ny, nz+1)   [m/s]
+Array layout (device arrays, the build's real type, shapes with n = (nx, ny, nz) cells):
+    face_velocity u (nx+1, ny, nz), v (nx, ny+1, nz), w (nx, ny, nz+1)    [m/s]
     cell_p, cell_porosity, cell_source  (nx, ny, nz)                      [Pa], [-], [1/s]
-Index (i, j, k) of ``face_u`` is the face at x = x0 + i dx between cells i-1
+Index (i, j, k) of the u faces is the face at x = x0 + i dx between cells i-1
 and i, at the cell centres y = y0 + (j + 1/2) dy, z = z0 + (k + 1/2) dz.
 """
 
@@ -87,6 +87,7 @@ from .kernels.hsmac import (
     STAT_TOTAL_ITERATIONS,
     hsmac_solve,
 )
+from .model import FluidState
 from .precision import np_real, real, vec3
 
 log = logging.getLogger("warpdem")
@@ -407,22 +408,18 @@ def stable_time_step(grid: FluidGrid, config: FluidConfig) -> float:
 class FluidSolver:
     """Advances the fluid of a :class:`FluidGrid` (device arrays, launches only in :meth:`step`).
 
-    Device arrays (float32; ``[axis]`` lists hold the u, v, w faces):
-        face_velocity[a]        interstitial velocity of component a on its faces [m/s]
-                                (face_u, face_v, face_w are the same arrays)
-        cell_p                  pressure relative to the frame-hydrostatic pressure [Pa]
-                                (the excess pore pressure p_ex, docs/model.md)
-        cell_porosity           eps per cell [-] (default 1; written by the coupling stage; output
-                                only: the fluid equations use the face porosities)
-        face_porosity[a]        eps per face [-] (default 1; written by the coupling stage)
-        face_porosity_prev[a]   eps per face at the start of the step (copied at the end of a step)
-        face_source[a]          coupling momentum source S per face [m/s^2] (default 0)
-        cell_source             volume source s per cell [1/s] (default 0)
+    The evolving arrays (velocities, pressure, porosities) are a :class:`~warpdem.model.FluidState`,
+    :attr:`state`; the host set-up and read-back methods act on it.  The solver's own device arrays
+    (the build's real type; ``[axis]`` lists hold the u, v, w faces):
+        face_source[a]          coupling momentum source S per face [m/s^2] (default 0; set by the
+                                coupling before each fluid step)
+        cell_source             volume source s per cell [1/s] (default 0; likewise)
         dt                      (1,) the fluid (sub)step [s]
         solver_stats            (6,) int: last sweeps, total sweeps, solves, not converged,
                                 non-finite, most sweeps of one solve
         solver_residuals        (2,) float: last final residual, worst final residual [1/s]
         max_speed               (3,) largest |u_a| of free faces seen by the predictor [m/s]
+        velocity_star[a], dp_step, dp_sweep, residual_scratch, hsmac_condition: the step's scratch
     """
 
     def __init__(self, grid: FluidGrid, config: FluidConfig | None = None, device=None, dt: float | None = None):
@@ -449,15 +446,8 @@ class FluidSolver:
         def zeros(shape):
             return wp.zeros(shape, dtype=real, device=dev)
 
-        def ones(shape):
-            return wp.ones(shape, dtype=real, device=dev)
-
-        self.face_velocity = [zeros(s) for s in shapes]
-        self.face_u, self.face_v, self.face_w = self.face_velocity
-        self.cell_p = zeros(self.cell_shape)
-        self.cell_porosity = ones(self.cell_shape)
-        self.face_porosity = [ones(s) for s in shapes]
-        self.face_porosity_prev = [ones(s) for s in shapes]
+        #: the fluid's evolving arrays (a Simulation's State holds this record as ``State.fluid``)
+        self.state = FluidState.start(self.cell_shape, dev)
         self.face_source = [zeros(s) for s in shapes]
         self.cell_source = zeros(self.cell_shape)
         self.dt = wp.zeros(1, dtype=real, device=dev)
@@ -641,27 +631,22 @@ class FluidSolver:
         return report
 
     # ------------------------------------------------------------------ the step
-    def step(self, clock=None) -> None:
-        """One fluid step (predictor + HSMAC per substep): launches only, graph-capturable.
+    def step(self, state: FluidState | None = None, clock=None) -> None:
+        """One fluid step of ``state`` (default: :attr:`state`), predictor + HSMAC per substep:
+        launches only, graph-capturable.
 
         ``clock`` (the Simulation's) is only remembered for :meth:`total_pressure`:
         gravity and the frame acceleration never enter the relative-pressure equations.
         """
         if self.substeps < 1:
             raise SimulationError("FluidSolver.set_dt must be called before step()")
+        state = self.state if state is None else state
         self._clock = clock
         for sub in range(self.substeps):
-            eps_old = self.face_porosity_prev if sub == 0 else self.face_porosity
-            predict(self, eps_old)  # 6 predictor: u* of every free face
+            eps_old = state.face_porosity_prev if sub == 0 else state.face_porosity
+            predict(self, state, eps_old)  # 6 predictor: u* of every free face
             last = sub == self.substeps - 1
-            hsmac_solve(self, commit_porosity=last)  # 7 HSMAC (at the end: face_porosity_prev = face_porosity)
-
-    def state_arrays(self) -> dict[str, wp.array]:
-        """Device arrays that make up the fluid state, by the names a checkpoint stores them under."""
-        faces = {"face_velocity": self.face_velocity, "face_porosity": self.face_porosity}
-        faces["face_porosity_prev"] = self.face_porosity_prev
-        out = {f"fluid_{name}_{'uvw'[a]}": arrays[a] for name, arrays in faces.items() for a in range(3)}
-        return {**out, "fluid_cell_p": self.cell_p, "fluid_cell_porosity": self.cell_porosity}
+            hsmac_solve(self, state, commit_porosity=last)  # 7 HSMAC (at the end: face_porosity_prev = face_porosity)
 
     # ------------------------------------------------------------------ host set-up
     def _impose_boundary_velocity(self, arrays: list[np.ndarray]) -> None:
@@ -689,7 +674,7 @@ class FluidSolver:
                 raise ConfigError(f"set_velocity: component {'uvw'[axis]} has non-finite values")
             arrays.append(a)
         self._impose_boundary_velocity(arrays)
-        for dst, a in zip(self.face_velocity, arrays, strict=True):
+        for dst, a in zip(self.state.face_velocity, arrays, strict=True):
             dst.assign(a.astype(np_real))
 
     def set_pressure(self, p) -> None:
@@ -697,7 +682,7 @@ class FluidSolver:
         a = np.broadcast_to(np.asarray(p, np.float64), self.cell_shape)
         if not np.all(np.isfinite(a)):
             raise ConfigError("set_pressure: non-finite values")
-        self.cell_p.assign(a.astype(np_real))
+        self.state.cell_p.assign(a.astype(np_real))
 
     def set_volume_source(self, s) -> None:
         """Set the per-cell volume source s [1/s] (broadcast to (nx, ny, nz))."""
@@ -722,10 +707,10 @@ class FluidSolver:
         faces = [np.broadcast_to(np.asarray(f, np.float64), s) for f, s in zip(faces, self.face_shapes, strict=True)]
         for axis, f in enumerate(faces):
             self._check_porosity(f"face {'uvw'[axis]}", f)
-        self.cell_porosity.assign(cell.astype(np_real))
+        self.state.cell_porosity.assign(cell.astype(np_real))
         for axis in range(3):
-            self.face_porosity[axis].assign(faces[axis].astype(np_real))
-            self.face_porosity_prev[axis].assign(faces[axis].astype(np_real))
+            self.state.face_porosity[axis].assign(faces[axis].astype(np_real))
+            self.state.face_porosity_prev[axis].assign(faces[axis].astype(np_real))
 
     @staticmethod
     def _check_porosity(name: str, a: np.ndarray) -> None:
@@ -744,7 +729,7 @@ class FluidSolver:
     # ------------------------------------------------------------------ host read-back
     def face_velocities(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Host copies (float64) of the interstitial face velocities u, v, w [m/s] (face shapes)."""
-        return tuple(a.numpy().astype(np.float64) for a in self.face_velocity)
+        return tuple(a.numpy().astype(np.float64) for a in self.state.face_velocity)
 
     def cell_velocity(self) -> np.ndarray:
         """(nx, ny, nz, 3) interstitial velocity at cell centres (mean of the two faces) [m/s]."""
@@ -753,11 +738,11 @@ class FluidSolver:
 
     def pressure(self) -> np.ndarray:
         """(nx, ny, nz) pressure relative to the frame-hydrostatic pressure [Pa] (p_ex)."""
-        return self.cell_p.numpy().astype(np.float64)
+        return self.state.cell_p.numpy().astype(np.float64)
 
     def porosity(self) -> np.ndarray:
         """(nx, ny, nz) cell porosity [-]."""
-        return self.cell_porosity.numpy().astype(np.float64)
+        return self.state.cell_porosity.numpy().astype(np.float64)
 
     def hydrostatic_reference(self) -> np.ndarray:
         """x_ref [m]: FluidConfig.hydrostatic_reference, or the centre of the top (z+) face."""
@@ -785,7 +770,7 @@ class FluidSolver:
     def divergence(self) -> np.ndarray:
         """(nx, ny, nz) D(eps u) = sum_a d(eps_a u_a)/dx_a per cell [1/s] (host, float64)."""
         div = np.zeros(self.cell_shape)
-        for axis, (vel, eps) in enumerate(zip(self.face_velocity, self.face_porosity, strict=True)):
+        for axis, (vel, eps) in enumerate(zip(self.state.face_velocity, self.state.face_porosity, strict=True)):
             q = vel.numpy().astype(np.float64) * eps.numpy().astype(np.float64)
             div += np.diff(q, axis=axis) / self.grid.spacing[axis]
         return div
@@ -793,7 +778,7 @@ class FluidSolver:
     def boundary_flux(self) -> float:
         """Net outward volume flux through the six domain faces, sum of eps u . n A [m^3/s] (host)."""
         total = 0.0
-        for axis, (vel, eps) in enumerate(zip(self.face_velocity, self.face_porosity, strict=True)):
+        for axis, (vel, eps) in enumerate(zip(self.state.face_velocity, self.state.face_porosity, strict=True)):
             q = np.moveaxis(vel.numpy().astype(np.float64) * eps.numpy().astype(np.float64), axis, 0)
             total += (q[-1].sum() - q[0].sum()) * self.grid.face_area(axis)
         return float(total)

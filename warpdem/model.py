@@ -308,12 +308,102 @@ class ContactHistory:
 
 
 @dataclass
+class FluidState:
+    """The fluid's evolving arrays (advanced by :class:`~warpdem.fluid.FluidSolver`; the build's real
+    type; the ``[a]`` lists hold the u, v, w faces, shapes (nx+1, ny, nz), (nx, ny+1, nz), (nx, ny, nz+1)).
+
+    face_velocity[a]       interstitial velocity of component a on its faces [m/s]
+    cell_p                 (nx, ny, nz) pressure relative to the frame-hydrostatic pressure [Pa] (the
+                           excess pore pressure p_ex of the models without a separate one, docs/model.md)
+    face_porosity[a]       eps per face [-] (1 without particles; written by the coupling)
+    face_porosity_prev[a]  eps per face at the start of the fluid step (copied at its end)
+    cell_porosity          (nx, ny, nz) eps per cell [-] (written by the coupling; output only: the
+                           fluid equations use the face porosities)
+    """
+
+    face_velocity: list
+    cell_p: wp.array
+    face_porosity: list
+    face_porosity_prev: list
+    cell_porosity: wp.array
+
+    @classmethod
+    def start(cls, cell_shape: tuple[int, int, int], device) -> FluidState:
+        """At rest, p = 0, eps = 1."""
+        nx, ny, nz = cell_shape
+        faces = [(nx + 1, ny, nz), (nx, ny + 1, nz), (nx, ny, nz + 1)]
+        return cls(
+            face_velocity=[wp.zeros(f, dtype=real, device=device) for f in faces],
+            cell_p=wp.zeros(cell_shape, dtype=real, device=device),
+            face_porosity=[wp.ones(f, dtype=real, device=device) for f in faces],
+            face_porosity_prev=[wp.ones(f, dtype=real, device=device) for f in faces],
+            cell_porosity=wp.ones(cell_shape, dtype=real, device=device),
+        )
+
+    def arrays(self) -> dict[str, wp.array]:
+        """By the names a checkpoint stores them under (``fluid_face_velocity_u``, ..., ``fluid_cell_p``)."""
+        faces = {n: getattr(self, n) for n in ("face_velocity", "face_porosity", "face_porosity_prev")}
+        out = {f"fluid_{name}_{'uvw'[a]}": arrays[a] for name, arrays in faces.items() for a in range(3)}
+        return {**out, "fluid_cell_p": self.cell_p, "fluid_cell_porosity": self.cell_porosity}
+
+
+@dataclass
+class CouplingState:
+    """The coupling's evolving arrays (:class:`~warpdem.coupling.Coupling`), per fluid cell, shape
+    (nx, ny, nz), float64 but for the gate.
+
+    cell_solid, cell_solid_prev  solid volume now / at the last fluid step [m^3]
+    cell_solid_static      the part of cell_solid from the fixed particles without a prescribed velocity
+                           (a container) [m^3]: added once while they stay put, recomputed every fluid step
+                           while the table moves them (until then their volume at the last fluid step)
+    table_travel_prev      (1,) vec3d [m], the table's travel at the last fluid step
+    cell_delta_porosity    eps change over the last fluid interval relative to the table [-] (the whole
+                           change while no table moves the fixed particles)
+    cell_gate              int, the pore-pressure gate: 1 where the cell's contact-force sum rose since
+                           the last fluid step
+    cell_force, cell_force_prev  sum of the normal forces of the contacts whose contact point lies in the
+                           cell (each contact once, wall contacts included) [N], at the last step of this /
+                           the previous fluid interval
+    """
+
+    cell_solid: wp.array
+    cell_solid_prev: wp.array
+    cell_solid_static: wp.array
+    table_travel_prev: wp.array
+    cell_delta_porosity: wp.array
+    cell_gate: wp.array
+    cell_force: wp.array
+    cell_force_prev: wp.array
+
+    @classmethod
+    def start(cls, cell_shape: tuple[int, int, int], device) -> CouplingState:
+        """Zero volumes and forces, the gate open."""
+
+        def zeros():
+            return wp.zeros(cell_shape, dtype=wp.float64, device=device)
+
+        return cls(
+            cell_solid=zeros(),
+            cell_solid_prev=zeros(),
+            cell_solid_static=zeros(),
+            table_travel_prev=wp.zeros(1, dtype=wp.vec3d, device=device),
+            cell_delta_porosity=zeros(),
+            cell_gate=wp.ones(cell_shape, dtype=int, device=device),
+            cell_force=zeros(),
+            cell_force_prev=zeros(),
+        )
+
+    def arrays(self) -> dict[str, wp.array]:
+        """By the names a checkpoint stores them under (``coupling_cell_solid``, ...)."""
+        return {f"coupling_{f.name}": getattr(self, f.name) for f in dataclasses.fields(self)}
+
+
+@dataclass
 class State:
     """Everything of a run that evolves, on the device: the particles (below), and, set by the
-    :class:`~warpdem.simulation.Simulation`, its :class:`Clock`, :class:`NeighborList` and
-    :class:`ContactHistory`, and the arrays of the fluid, the coupling and the excess pore pressure
-    (``parts``: name -> array, held by their solvers).  :meth:`arrays` names them all: what a
-    checkpoint writes and a snapshot copies.
+    :class:`~warpdem.simulation.Simulation`, its :class:`Clock`, :class:`NeighborList`,
+    :class:`ContactHistory`, :class:`FluidState`, :class:`CouplingState` and the separate excess pore
+    pressure ``cell_p_ex``.  :meth:`arrays` names them all: what a checkpoint writes and a snapshot copies.
 
     Particles (device arrays, shape (particle_count,)):
 
@@ -331,6 +421,11 @@ class State:
     particle_pressure_force      vec3 [N], -V_p grad p of the relative pressure (buoyancy is added per step)
     particle_porosity            float [-], porosity at the centre
     particle_exchange_impulse    vec3 [N s], drag + added-mass impulse since the last fluid step
+
+    Pore pressure (warpdem/pore_pressure.py):
+    cell_p_ex         (nx, ny, nz) real [Pa], the paper's separate excess pore pressure of the current
+                      fluid interval (None in the other models, where p_ex is the fluid's ``cell_p``);
+                      the particles feel the gradient of cell_p + cell_p_ex
     """
 
     model: Model
@@ -351,7 +446,9 @@ class State:
     clock: Clock | None = field(default=None, init=False)
     neighbors: NeighborList | None = field(default=None, init=False)
     contacts: ContactHistory | None = field(default=None, init=False)
-    parts: dict = field(default_factory=dict, init=False)
+    fluid: FluidState | None = field(default=None, init=False)
+    coupling: CouplingState | None = field(default=None, init=False)
+    cell_p_ex: wp.array | None = field(default=None, init=False)
 
     def arrays(self) -> dict[str, wp.array]:
         """Every evolving device array of the run, by the name a checkpoint stores it under."""
@@ -372,7 +469,14 @@ class State:
         if self.contacts is not None:
             for k, b in enumerate(self.contacts.buffers):
                 out.update({f"contact{k}_count": b.count, f"contact{k}_partner": b.partner, f"contact{k}_xi": b.xi})
-        out.update(self.parts)
+        if self.fluid is not None:
+            out.update(self.fluid.arrays())
+        if self.coupling is not None:
+            for k in ("exchange_impulse", "fluid_velocity", "fluid_acceleration", "pressure_force", "porosity"):
+                out[f"particle_{k}"] = getattr(self, f"particle_{k}")
+            out.update(self.coupling.arrays())
+            if self.cell_p_ex is not None:
+                out["pore_pressure_cell_p_ex"] = self.cell_p_ex
         return out
 
     def __post_init__(self) -> None:
@@ -393,4 +497,14 @@ class State:
         self.particle_exchange_impulse = wp.zeros(n, dtype=vec3, device=dev)
 
 
-__all__ = ["Clock", "ContactBuffers", "ContactHistory", "Model", "NeighborList", "SceneBuilder", "State"]
+__all__ = [
+    "Clock",
+    "ContactBuffers",
+    "ContactHistory",
+    "CouplingState",
+    "FluidState",
+    "Model",
+    "NeighborList",
+    "SceneBuilder",
+    "State",
+]

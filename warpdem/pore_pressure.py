@@ -71,20 +71,20 @@ class PorePressureConfig:
 
 
 class PorePressure:
-    """The excess pore pressure of one :class:`~warpdem.simulation.Simulation`.
+    """The excess pore-pressure model of one :class:`~warpdem.simulation.Simulation`; its evolving array
+    is the State's ``cell_p_ex`` (:meth:`start`)."""
 
-    Device array:
-        cell_p_ex   float (nx, ny, nz) [Pa]: the paper's separate p_ex of the current fluid interval
-                    (zero in the other models, where p_ex is the fluid's relative pressure ``cell_p``);
-                    the particles feel the gradient of cell_p + cell_p_ex
-    """
-
-    def __init__(self, config: PorePressureConfig | None, shape: tuple[int, int, int], device) -> None:
+    def __init__(self, config: PorePressureConfig | None, device) -> None:
         self._check_type(config)
         self.config = config
         self.device = device
+        #: the paper's model: a p_ex of its own beside the fluid's relative pressure
         self.separate = config is not None and config.model == "paper"
-        self.cell_p_ex = wp.zeros(shape, dtype=real, device=device)
+
+    def start(self, cell_shape: tuple[int, int, int]) -> wp.array | None:
+        """The State's ``cell_p_ex`` at t = 0: (nx, ny, nz) zeros [Pa] for the paper's model, else None
+        (p_ex is then the fluid's relative pressure ``cell_p``)."""
+        return wp.zeros(cell_shape, dtype=real, device=self.device) if self.separate else None
 
     @staticmethod
     def _check_type(config) -> None:
@@ -109,24 +109,22 @@ class PorePressure:
                 f"PorePressureConfig(model={config.model!r}): the model sets the volume source; leave it at 'full'"
             )
 
-    def generate(self, coupling) -> None:
-        """Stage 5, after the porosity and the gate: the paper's p_ex of this interval (nothing else)."""
+    def generate(self, state) -> None:
+        """Stage 5, after the porosity and the gate: the paper's p_ex of this interval into
+        ``state.cell_p_ex`` (nothing else)."""
         if not self.separate:
             return
+        c = state.coupling
         ops.launch(
             generate_excess_pressure,
-            dim=self.cell_p_ex.shape,
-            inputs=[wp.float64(self.config.bulk_modulus), coupling.cell_gate, coupling.cell_delta_porosity],
-            outputs=[self.cell_p_ex],
+            dim=state.cell_p_ex.shape,
+            inputs=[wp.float64(self.config.bulk_modulus), c.cell_gate, c.cell_delta_porosity],
+            outputs=[state.cell_p_ex],
             device=self.device,
         )
 
-    def excess_pressure(self, fluid) -> np.ndarray:
+    def excess_pressure(self, state) -> np.ndarray:
         """(nx, ny, nz) excess pore pressure p_ex [Pa] (host, float64): the separate field for "paper",
         the fluid's relative pressure otherwise."""
-        if self.separate:
-            return self.cell_p_ex.numpy().astype(np.float64)
-        return fluid.pressure()
-
-    def state_arrays(self) -> dict[str, wp.array]:
-        return {"pore_pressure_cell_p_ex": self.cell_p_ex} if self.separate else {}
+        p = state.cell_p_ex if self.separate else state.fluid.cell_p
+        return p.numpy().astype(np.float64)

@@ -223,23 +223,12 @@ class Simulation:
                 coupling = dataclasses.replace(coupling, volume_source=pore.volume_source)
             self.fluid = FluidSolver(grid, config, device=dev)
             self.fluid.set_dt(self.dt * self.fluid_substeps)
+            s.fluid = self.fluid.state
             #: the excess pore pressure (warpdem/pore_pressure.py)
-            self.pore_pressure = PorePressure(pore, tuple(grid.shape), dev)
-            if n:
-                self.coupling = Coupling(
-                    coupling,
-                    self.fluid,
-                    model,
-                    self.state_data,
-                    self.gravity,
-                    self.dt * self.fluid_substeps,
-                    self.pore_pressure,
-                )
-            s.parts.update(self.fluid.state_arrays())
-            if self.coupling is not None:
-                for name in ("exchange_impulse", "fluid_velocity", "fluid_acceleration", "pressure_force", "porosity"):
-                    s.parts[f"particle_{name}"] = getattr(s, f"particle_{name}")
-                s.parts.update(self.coupling.state_arrays())
+            self.pore_pressure = PorePressure(pore, dev)
+            s.cell_p_ex = self.pore_pressure.start(tuple(grid.shape))
+            if n:  # (makes s.coupling)
+                self.coupling = Coupling(coupling, self.fluid, model, s, self.gravity, self.dt * self.fluid_substeps)
         #: steps after which the pattern of launches repeats (contact-buffer parity, fluid interval)
         self._period = math.lcm(2, self.fluid_substeps)
         self.block_dim = check_step_kernel(step_kernel, block_dim)
@@ -310,7 +299,7 @@ class Simulation:
             self._grow(*need.tolist())
             return self._check_initial_overlap(limit)
         if cell_force is not None:  # the initial contact forces are the gate's first reference
-            ops.copy(self.coupling.cell_force_prev, cell_force.sum)
+            ops.copy(s.coupling.cell_force_prev, cell_force.sum)
         overlap = s.particle_overlap.numpy().copy()  # numpy() is a view on the CPU
         ops.zero(s.particle_overlap)
         ops.zero(self.contacts.buffers[1].count)
@@ -339,8 +328,8 @@ class Simulation:
         if self.fluid is not None and (step + 1) % self.fluid_substeps == 0:
             if coupling is not None:
                 coupling.before_fluid_step(s)  # 5 porosity, gate, volume source, momentum exchange
-                self.pore_pressure.generate(coupling)  # 5 excess pore pressure (the paper's -K_w G d(eps))
-            self.fluid.step(s.clock)  # 6-7 fluid predictor and HSMAC, over N dt
+                self.pore_pressure.generate(s)  # 5 excess pore pressure (the paper's -K_w G d(eps))
+            self.fluid.step(s.fluid, s.clock)  # 6-7 fluid predictor and HSMAC, over N dt
             if coupling is not None:
                 coupling.after_fluid_step(s)  # the fluid state the particles see in the next interval
         tick(s)  # time and a(t) for the next step
@@ -786,7 +775,7 @@ class Simulation:
         """(nx, ny, nz) excess pore water pressure p_ex [Pa] of the scene's pore-pressure model (host copy)."""
         if self.fluid is None:
             raise SimulationError("excess_pressure: the scene has no fluid grid")
-        return self.pore_pressure.excess_pressure(self.fluid)
+        return self.pore_pressure.excess_pressure(self.state_data)
 
     def state(self) -> SimpleNamespace:
         """Host copies (float64): x (position + compensated remainder), v, omega (N, 3) [m, m/s, rad/s];

@@ -209,9 +209,34 @@ def misnamed_parameters(sources: list[str]) -> list[str]:
     return bad
 
 
+def misordered_parameters(sources: list[str]) -> list[str]:
+    """Kernels with a parameter that is only read after one they store into (``_out``/``_inout``): a
+    kernel's parameters come as the model and the state it reads, then what it writes (MuJoCo Warp's
+    groups).  The ``wp.func``s are helpers with their own argument order and are not held to it."""
+    bad = []
+    for src in sources:
+        for node in ast.parse(src).body:
+            if not (isinstance(node, ast.FunctionDef) and _decorated(node)):
+                continue
+            if not any(ast.unparse(d).split("(")[0].endswith("kernel") for d in node.decorator_list):
+                continue
+            names = [a.arg for a in node.args.args]
+            written = [i for i, n in enumerate(names) if n.endswith(("_out", "_inout"))]
+            late = [n for i, n in enumerate(names) if written and i > written[0] and i not in written]
+            if late:
+                bad.append(f"{node.name}: {', '.join(late)} only read, after {names[written[0]]}")
+    return bad
+
+
 def test_kernel_parameter_names_say_what_the_kernel_does():
     sources = [p.read_text() for p in sorted(ROOT.glob("kernels/*.py"))]
     bad = misnamed_parameters(sources)
+    assert bad == [], "\n".join(bad)
+
+
+def test_kernel_parameters_come_read_then_written():
+    sources = [p.read_text() for p in sorted(ROOT.glob("kernels/*.py"))]
+    bad = misordered_parameters(sources)
     assert bad == [], "\n".join(bad)
 
 
@@ -245,6 +270,7 @@ def k(x: wp.array(dtype=float), y_out: wp.array(dtype=float), z_out: wp.array(dt
         "k(w): stored before any read, so its name should end in _out",
         "k(z_out): read before stored, so its name should end in _inout",
     ]
+    assert misordered_parameters([src]) == ["k: w only read, after y_out"]  # (the funcs are not held to it)
 
 
 # ------------------------------------------------------------------ the step's operations go through warpdem.ops

@@ -104,6 +104,10 @@ class _TidToParameters(ast.NodeTransformer):
         return self.generic_visit(node)
 
 
+#: the Python scalar annotations of a kernel parameter and the Warp types they stand for (Warp's rule)
+_PYTHON_SCALARS = {int: wp.int32, float: wp.float32, bool: wp.bool}
+
+
 def _function_def(func) -> ast.FunctionDef | None:
     """The ``def`` of a kernel's or wp.func's Python function, parsed from its source."""
     fn = ast.parse(textwrap.dedent(inspect.getsource(func))).body[0]
@@ -343,18 +347,19 @@ class _StepWriter:
         kernel = op.kernel
         if kernel not in self.gen.twins:
             raise UnsupportedStep(f"kernel {kernel.key} has no twin")
-        params = kernel.adj.args
+        params = list(inspect.signature(kernel.func).parameters.values())  # (annotations: Warp types)
         if len(params) != len(op.args):
             raise UnsupportedStep(f"kernel {kernel.key}: {len(op.args)} arguments for {len(params)} parameters")
         self.emit(depth, f"# {kernel.key}")  # (its size is in the tables: worlds of other sizes share the code)
         args = []
         for param, value in zip(params, op.args, strict=True):
-            if isinstance(param.type, wp.array):
-                args.append(self.array(depth, value, param.type.dtype, param.type.ndim))
-            elif wp.types.is_array(param.type):
-                raise UnsupportedStep(f"kernel {kernel.key}: parameter {param.label} of type {param.type}")
+            t = _PYTHON_SCALARS.get(param.annotation, param.annotation)
+            if isinstance(t, wp.array):
+                args.append(self.array(depth, value, t.dtype, t.ndim))
+            elif wp.types.is_array(t):
+                raise UnsupportedStep(f"kernel {kernel.key}: parameter {param.name} of type {t}")
             else:
-                args.append(self.scalar(value, param.type))
+                args.append(self.scalar(value, t))
         _module, _name, ndim = self.gen.twins[kernel]
         u = self.fresh()
         dims = [self.i(d) for d in op.dim]

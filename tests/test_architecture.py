@@ -10,32 +10,41 @@ ROOT = Path(__file__).resolve().parents[1]
 SOURCES = sorted(p for d in ("warpdem", "kernels", "scenes", "benchmarks") for p in ROOT.glob(f"{d}/*.py"))
 
 #: the accesses of a private name through something other than ``self``/``cls`` that are not another
-#: object's: a class's own static helper reached through the class, and the three attributes of
-#: Warp's vector and matrix types that the persistent step kernel reads to spell a type (length, shape,
-#: scalar type: Warp's public API has no accessor for them)
-OWN_OR_WARP = {
-    ("persistent.py", "t._length_"),  # a Warp vector type's length
-    ("persistent.py", "t._shape_"),
-    ("persistent.py", "t._wp_scalar_type_"),
-    ("pore_pressure.py", "PorePressure._check_type"),  # the class's own static helper
-}
+#: object's: a class's own static helper reached through the class
+OWN = {("pore_pressure.py", "PorePressure._check_type")}
+
+
+def _private(name) -> bool:
+    return isinstance(name, str) and name.startswith("_") and not name.startswith("__")
 
 
 def _private_accesses(path: Path) -> set[tuple[str, str]]:
+    """``owner._name`` and ``getattr(owner, "_name", ...)`` where owner is not self or cls (Warp's private
+    members included: the code uses Warp's public API only)."""
     out = set()
     for node in ast.walk(ast.parse(path.read_text())):
-        if isinstance(node, ast.Attribute) and node.attr.startswith("_") and not node.attr.startswith("__"):
-            owner = node.value
-            if isinstance(owner, ast.Name) and owner.id in ("self", "cls"):
-                continue
-            out.add((path.name, f"{ast.unparse(owner)}.{node.attr}"))
+        if isinstance(node, ast.Attribute) and _private(node.attr):
+            owner, attr = node.value, node.attr
+        elif (
+            isinstance(node, ast.Call)
+            and getattr(node.func, "id", None) in ("getattr", "hasattr", "setattr")
+            and len(node.args) >= 2
+            and isinstance(node.args[1], ast.Constant)
+            and _private(node.args[1].value)
+        ):
+            owner, attr = node.args[0], node.args[1].value
+        else:
+            continue
+        if isinstance(owner, ast.Name) and owner.id in ("self", "cls"):
+            continue
+        out.add((path.name, f"{ast.unparse(owner)}.{attr}"))
     return out
 
 
 def test_no_module_touches_another_objects_private_members():
     found = set().union(*(_private_accesses(p) for p in SOURCES))
-    assert found - OWN_OR_WARP == set(), sorted(found - OWN_OR_WARP)
-    assert OWN_OR_WARP - found == set(), f"no longer there, drop from the list: {sorted(OWN_OR_WARP - found)}"
+    assert found - OWN == set(), sorted(found - OWN)
+    assert OWN - found == set(), f"no longer there, drop from the list: {sorted(OWN - found)}"
 
 
 def test_no_import_cycle_among_warpdem_modules():

@@ -186,6 +186,20 @@ def _is_float(t) -> bool:
     return t in (wp.float16, wp.float32, wp.float64)
 
 
+def _composite(t) -> tuple[str, tuple[int, ...], type] | None:
+    """(kind, shape, scalar type) of a Warp vector, matrix or quaternion type, else None, through Warp's
+    public API (which has no accessor for them): the element count and a zero instance's row and
+    NumPy scalar type."""
+    types = wp.types
+    kind = next((k for k, test in (("vec", types.type_is_vector), ("mat", types.type_is_matrix)) if test(t)), None)
+    kind = kind or ("quat" if types.type_is_quaternion(t) else None)
+    if kind is None:
+        return None
+    zero, size = t(), types.type_size(t)
+    shape = (size // len(zero[0]), len(zero[0])) if kind == "mat" else (size,)
+    return kind, shape, wp.dtype_from_numpy(np.asarray(zero).dtype)
+
+
 class _Generator:
     """Writes the kernel source and fills the tables (P: uint64 pointers, I: int32, F: float64)."""
 
@@ -213,13 +227,13 @@ class _Generator:
                 alias = self.types[expr] = f"_T{len(self.types)}"
                 self.imports.append(f"from {t.cls.__module__} import {t.cls.__qualname__} as {alias}")
             return self.types[expr]
-        kind = getattr(t, "_wp_generic_type_str_", None)
-        if kind == "vec_t":
-            expr = f"wp.types.vector(length={t._length_}, dtype={_scalar_name(t._wp_scalar_type_)})"
-        elif kind == "mat_t":
-            expr = f"wp.types.matrix(shape={tuple(t._shape_)}, dtype={_scalar_name(t._wp_scalar_type_)})"
-        elif kind == "quat_t":
-            expr = f"wp.types.quaternion(dtype={_scalar_name(t._wp_scalar_type_)})"
+        kind, shape, comp = _composite(t) or (None, (), None)
+        if kind == "vec":
+            expr = f"wp.types.vector(length={shape[0]}, dtype={_scalar_name(comp)})"
+        elif kind == "mat":
+            expr = f"wp.types.matrix(shape={shape}, dtype={_scalar_name(comp)})"
+        elif kind == "quat":
+            expr = f"wp.types.quaternion(dtype={_scalar_name(comp)})"
         else:
             expr = _scalar_name(t)
         if expr not in self.types:
@@ -300,12 +314,12 @@ class _StepWriter:
             # on the CPU the copy at the top is the faster (a struct copied at every call costs time there)
             return f"_S{k}[_block]" if self.gen.struct_at_use else f"_st{k}"
         alias = self.gen.type_alias(t)
-        kind = getattr(t, "_wp_generic_type_str_", None)
-        if kind in ("vec_t", "mat_t", "quat_t"):
-            comp = t._wp_scalar_type_
+        composite = _composite(t)
+        if composite is not None:
+            _kind, shape, comp = composite
             cname = self.gen.type_alias(comp)
             flat = np.asarray(value, dtype=np.float64 if _is_float(comp) else np.int64).ravel()
-            if flat.size != int(np.prod(t._shape_)):
+            if flat.size != int(np.prod(shape)):
                 raise UnsupportedStep(f"a {t.__name__} argument with {flat.size} components")
             parts = [f"{cname}({self.f(c) if _is_float(comp) else self.i(c)})" for c in flat]
             return f"{alias}({', '.join(parts)})"
@@ -389,7 +403,7 @@ class _StepWriter:
 
     def _zero_of(self, dtype) -> str:
         alias = self.gen.type_alias(dtype)
-        return f"{alias}()" if getattr(dtype, "_wp_generic_type_str_", None) else f"{alias}(0)"
+        return f"{alias}()" if _composite(dtype) else f"{alias}(0)"
 
     def part_zero(self, depth: int, op: Zero):
         self.emit(depth, "# zero_()")

@@ -709,7 +709,8 @@ class Simulation:
         self._last_reorder = int(data.get("meta_last_reorder", 0))
         for name, dst in self.state_data.arrays().items():
             src = data.get(f"state_{name}")
-            if src is None or src.shape != tuple(dst.shape) + tuple(getattr(dst.dtype, "_shape_", ())):
+            fits = src is not None and src.shape[: dst.ndim] == tuple(dst.shape)
+            if not fits or src.size != dst.size * wp.types.type_size(dst.dtype):
                 raise ConfigError(f"checkpoint {path}: array {name} is missing or has another shape")
             dst.assign(src)
         self._steps = int(data["meta_steps"])

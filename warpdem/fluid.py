@@ -439,15 +439,14 @@ class FluidSolver:
 
         nx, ny, nz = grid.shape
         dev = self.device
-        shapes = [(nx + 1, ny, nz), (nx, ny + 1, nz), (nx, ny, nz + 1)]
         self.cell_shape = (nx, ny, nz)
-        self.face_shapes = shapes
+        #: the fluid's evolving arrays (a Simulation's State holds this record as ``State.fluid``)
+        self.state = FluidState.start(self.cell_shape, dev)
+        self.face_shapes = shapes = [tuple(a.shape) for a in self.state.face_velocity]
 
         def zeros(shape):
             return wp.zeros(shape, dtype=real, device=dev)
 
-        #: the fluid's evolving arrays (a Simulation's State holds this record as ``State.fluid``)
-        self.state = FluidState.start(self.cell_shape, dev)
         self.face_source = [zeros(s) for s in shapes]
         self.cell_source = zeros(self.cell_shape)
         self.dt = wp.zeros(1, dtype=real, device=dev)

@@ -58,8 +58,7 @@ import warp as wp
 
 from warpdem import precision
 from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid, FluidSolver, stable_time_step
-from warpdem.kernels.fluid_advection import predict
-from warpdem.kernels.hsmac import hsmac_sweep
+from warpdem.fluid_step import hsmac_sweep, predict
 from warpdem.scene import select_precision
 
 BYTES_PER_CELL = {"predictor": 88, "red_black": 96, "jacobi": 68}

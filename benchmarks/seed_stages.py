@@ -21,12 +21,9 @@ from pathlib import Path
 import warp as wp
 
 from warpdem import precision
-from warpdem.kernels.contact import eval_contact_forces
+from warpdem.dem import eval_contact_forces, integrate, tick, update_neighbors
+from warpdem.fluid_step import hsmac_solve, predict
 from warpdem.kernels.coupling import pad_fields
-from warpdem.kernels.fluid_advection import predict
-from warpdem.kernels.hsmac import hsmac_solve
-from warpdem.kernels.integrate import integrate, tick
-from warpdem.kernels.neighbors import update_neighbors
 from warpdem.persistent import PersistentSteps
 from warpdem.scene import select_precision
 from warpdem.scenes import seed_shaking, seed_shaking_3d

@@ -33,8 +33,6 @@ Equations (sources):
 
 import warp as wp
 
-from warpdem import ops
-
 
 @wp.struct
 class ContactResult:
@@ -534,87 +532,3 @@ def merge_contact_lanes(
     particle_f_out[i] = f
     particle_torque_out[i] = tau
     particle_overlap_out[i] = max_overlap
-
-
-def contact_lane_buffers(particle_count: int, lanes: int, capacity: int, device):
-    """Scratch of :data:`eval_contact_lanes` (None for one lane: the contacts are written in place)."""
-    if lanes <= 1:
-        return None
-    from types import SimpleNamespace
-
-    k = particle_count * lanes
-    return SimpleNamespace(
-        lanes=lanes,
-        partner=wp.zeros(k * capacity, dtype=int, device=device),
-        xi=wp.zeros(k * capacity, dtype=wp.vec3, device=device),
-        sums=wp.zeros(k, dtype=ContactSum, device=device),
-    )
-
-
-def eval_contact_forces(model, state, parity: int, cell_force=None):
-    """Launch :data:`eval_contacts` (or, with ``state.contacts.lanes`` set, :data:`eval_contact_lanes` and
-    :data:`merge_contact_lanes`); ``parity`` selects the history buffer to read.
-
-    ``cell_force`` (optional): an object with ``origin``, ``inv_spacing`` (vec3), ``shape`` (vec3i) and
-    a float64 3-D array ``sum``; each contact's normal force is then added to the cell of its
-    contact point (the pore-pressure gate).
-    """
-    contacts, neighbors = state.contacts, state.neighbors
-    src = contacts.buffers[parity]
-    dst = contacts.buffers[1 - parity]
-    if cell_force is None:
-        cell_force = contacts.no_cell_force
-    common = [
-        model.particle_radius,
-        model.particle_inv_mass,
-        model.particle_material,
-        model.particle_fixed,
-        model.material_pair,
-        model.material_count,
-        model.plane_point,
-        model.plane_normal,
-        model.plane_material,
-        model.plane_count,
-        model.particle_count,
-        state.clock.dt,
-        state.particle_x,
-        state.particle_x_residual,
-        state.particle_v,
-        state.particle_omega,
-        neighbors.count,
-        neighbors.indices,
-        neighbors.capacity,
-        src.count,
-        src.partner,
-        src.xi,
-        contacts.capacity,
-        int(cell_force is not contacts.no_cell_force),
-        cell_force.origin,
-        cell_force.inv_spacing,
-        cell_force.shape,
-    ]
-    results = [dst.count, dst.partner, dst.xi, state.particle_f, state.particle_torque, state.particle_overlap]
-    lanes = contacts.lanes
-    if lanes is None:
-        ops.launch(
-            eval_contacts,
-            dim=model.particle_count,
-            inputs=common,
-            outputs=[cell_force.sum, *results, state.overflow],
-            device=model.device,
-        )
-        return
-    ops.launch(
-        eval_contact_lanes,
-        dim=model.particle_count * lanes.lanes,
-        inputs=[*common, state.particle_overlap],
-        outputs=[cell_force.sum, lanes.partner, lanes.xi, lanes.sums],
-        device=model.device,
-    )
-    ops.launch(
-        merge_contact_lanes,
-        dim=model.particle_count,
-        inputs=[model.particle_count, contacts.capacity, lanes.partner, lanes.xi, lanes.sums],
-        outputs=[*results, state.overflow],
-        device=model.device,
-    )

@@ -38,17 +38,14 @@ visited; the largest |u_a| of the free faces is kept for the Courant check.
 
 Launches: the free faces whose whole stencil lies inside the arrays (two faces or cells from
 every boundary) take the interior fast path, :func:`predict_interior`, which reads the arrays
-directly; the remaining free faces, listed once per grid (:func:`free_boundary_faces`), take
+directly; the remaining free faces, listed once per grid (``warpdem.fluid_step.free_boundary_faces``), take
 :func:`predict_listed`, which resolves the boundary ghosts one axis at a time (fluid_bc.py).
 Both write u* of every free face into ``velocity_star``; the per-face arithmetic is one function
 (:func:`predict_face`), so the two paths agree bit for bit.  On grids with few interior faces
 (the 5 x 1 x 5 reference case has none) the listed kernel takes every free face: one launch.
 """
 
-import numpy as np
 import warp as wp
-
-from warpdem import ops
 
 from .fluid_bc import (
     GhostMaps,
@@ -355,89 +352,3 @@ def predict_listed(
             eps_u_old, eps_v_old, eps_w_old, eps_u_new, eps_v_new, eps_w_new, source_u, source_v, source_w,
             p_in, u_out, v_out, w_out, max_speed_in, max_speed_bits_out,
         )  # fmt: skip
-
-
-# ---------------------------------------------------------------------- host side
-def _is_free(kind_lo: str, kind_hi: str, n: int) -> np.ndarray:
-    """Mask over the n + 1 face coordinates along their own axis: True where the face is free."""
-    free = np.ones(n + 1, bool)
-    free[0] = kind_lo in ("pressure", "periodic")
-    free[n] = kind_hi in ("pressure", "periodic")
-    return free
-
-
-def free_boundary_faces(shape, kinds, use_interior: bool) -> np.ndarray:
-    """(count, 4) int32 rows (component, i, j, k) of the free faces the listed (ghost) kernel takes.
-
-    ``kinds``: the six boundary kind names ("no_slip", ..., "periodic") in face order 2 axis + side.
-    With ``use_interior`` the faces whose stencil is inside (:func:`stencil_inside`) are left to the
-    interior kernel; otherwise every free face is listed.
-    """
-    rows = []
-    for a in range(3):
-        fshape = [shape[b] + (1 if b == a else 0) for b in range(3)]
-        grids = np.meshgrid(*[np.arange(s) for s in fshape], indexing="ij")
-        free = _is_free(kinds[2 * a], kinds[2 * a + 1], shape[a])[grids[a]]
-        if use_interior:
-            inside = np.ones(fshape, bool)
-            for b in range(3):
-                top = shape[b] - (2 if b == a else 3)
-                inside &= (grids[b] >= 2) & (grids[b] <= top)
-            free &= ~inside
-        sel = np.nonzero(free)
-        rows.append(np.stack([np.full(len(sel[0]), a), *sel], axis=1))
-    return np.concatenate(rows).astype(np.int32)
-
-
-def interior_face_count(shape) -> int:
-    """Number of faces (all components) whose predictor stencil is inside the arrays."""
-    total = 0
-    for a in range(3):
-        count = 1
-        for b in range(3):
-            top = shape[b] - (2 if b == a else 3)
-            count *= max(top - 1, 0)
-        total += count
-    return total
-
-
-def predict(solver, state, eps_old) -> None:
-    """Launch the predictor of every free face of ``state`` into ``solver.velocity_star`` (held faces
-    untouched).
-
-    ``solver`` is a :class:`warpdem.fluid.FluidSolver`, ``state`` a :class:`warpdem.model.FluidState`;
-    ``eps_old`` the (u, v, w) face porosities at the start of the step.  The kernels take flat views
-    of the arrays (``solver.flat_view``).
-    """
-    s = solver
-    flat = s.flat_view
-    common = [
-        s.config.viscosity,
-        s.config.density,
-        wp.vec3(*s.config.body_force),
-        s.dt,
-        *flat(state.face_velocity),
-        *flat(eps_old),
-        *flat(state.face_porosity),
-        *flat(s.face_source),
-        flat(state.cell_p),
-        s.max_speed,
-    ]
-    outputs = [*flat(s.velocity_star), s.max_speed_bits]
-    if s.predict_box is not None:
-        box = s.predict_box
-        ops.launch(
-            predict_interior,
-            dim=(3 * box[0], box[1], box[2]),
-            inputs=[s.mac_grid, s.ghost_maps, box[0], s.scheme_id, *common],
-            outputs=outputs,
-            device=s.device,
-        )
-    if s.predict_faces.shape[0] > 0:
-        ops.launch(
-            predict_listed,
-            dim=s.predict_faces.shape[0],
-            inputs=[s.mac_grid, s.ghost_maps, s.predict_faces, s.scheme_id, *common],
-            outputs=outputs,
-            device=s.device,
-        )

@@ -36,8 +36,6 @@ velocity boundary faces keep their prescribed normal velocity.
 
 import warp as wp
 
-from warpdem import ops
-
 BC_VELOCITY = wp.constant(0)
 BC_FREE_SLIP = wp.constant(1)
 BC_PRESSURE = wp.constant(2)
@@ -313,20 +311,6 @@ def build_ghost_maps(grid: MacGrid, maps: GhostMaps):
         maps.cell_coord[t] = mc[cb]
         maps.cell_scale[t] = scale_c
         maps.cell_offset[t] = offset_c
-
-
-def make_ghost_maps(grid: MacGrid, device) -> GhostMaps:
-    """The :class:`GhostMaps` of ``grid`` (built on ``device``, once)."""
-    maps = GhostMaps()
-    maps.span = max(grid.shape[0], grid.shape[1], grid.shape[2]) + 2 * int(GHOST_REACH) + 1
-    maps.face_coord = wp.zeros(9 * maps.span, dtype=int, device=device)
-    maps.face_scale = wp.zeros(9 * maps.span, dtype=float, device=device)
-    maps.face_offset = wp.zeros(9 * maps.span, dtype=float, device=device)
-    maps.cell_coord = wp.zeros(3 * maps.span, dtype=int, device=device)
-    maps.cell_scale = wp.zeros(3 * maps.span, dtype=float, device=device)
-    maps.cell_offset = wp.zeros(3 * maps.span, dtype=float, device=device)
-    ops.launch(build_ghost_maps, dim=9 * maps.span, inputs=[grid, maps], device=device)
-    return maps
 
 
 @wp.func(inline=True)

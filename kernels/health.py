@@ -8,8 +8,6 @@ frames to decide whether the run may go on.
 
 import warp as wp
 
-from warpdem import ops
-
 
 @wp.kernel
 def measure_state(
@@ -52,25 +50,3 @@ def measure_state(
             if gap > -r_i:
                 worst = wp.max(worst, (r_i - gap) / r_i)
     overlap_out[i] = worst
-
-
-def measure(model, state, neighbors, overlap_out, finite_out) -> None:
-    ops.launch(
-        measure_state,
-        dim=model.particle_count,
-        inputs=[
-            model.particle_radius,
-            model.particle_fixed,
-            model.plane_point,
-            model.plane_normal,
-            model.plane_count,
-            state.particle_x,
-            state.particle_v,
-            state.particle_omega,
-            neighbors.count,
-            neighbors.indices,
-            neighbors.capacity,
-        ],
-        outputs=[overlap_out, finite_out],
-        device=model.device,
-    )

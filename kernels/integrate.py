@@ -27,8 +27,6 @@ next step, so changing time never requires re-capturing a graph.
 
 import warp as wp
 
-from warpdem import ops
-
 from .coupling import drag_gamma, table_step
 from .neighbors import flag_rebuild
 
@@ -151,55 +149,3 @@ def advance_clock(
         c = (wp.cos(table_scalars[1]) - wp.cos(w * t + table_scalars[1])) / w
         vel = float(t) * table_vectors[0] + float(c) * table_vectors[1]
     table_velocity_inout[0] = vel
-
-
-def integrate(model, state, gravity, coupling=None):
-    """Launch the leapfrog update of every particle (with the fluid forces of ``coupling``, if any)."""
-    neighbors, clock = state.neighbors, state.clock
-    c = coupling.kernel_constants() if coupling is not None else (0, 1.0, 0.0, 0.0, 0)
-    ops.launch(
-        integrate_particles,
-        dim=model.particle_count,
-        inputs=[
-            model.particle_inv_mass,
-            model.particle_inv_inertia,
-            model.particle_fixed,
-            model.particle_prescribed_velocity,
-            gravity,
-            clock.dt,
-            0.5 * neighbors.skin,
-            clock.table_velocity,
-            state.particle_f,
-            state.particle_torque,
-            clock.body_acceleration,
-            neighbors.x_ref,
-            int(coupling is not None),
-            model.particle_radius,
-            *c,
-            state.particle_pressure_force,
-            state.particle_fluid_velocity,
-            state.particle_fluid_acceleration,
-            state.particle_porosity,
-        ],
-        outputs=[
-            state.particle_x,
-            state.particle_x_residual,
-            state.particle_v,
-            state.particle_omega,
-            state.particle_exchange_impulse,
-            neighbors.rebuild_flag,
-        ],
-        device=model.device,
-    )
-
-
-def tick(state):
-    """Launch the one-thread update of ``state.clock`` at the end of a step."""
-    clock = state.clock
-    ops.launch(
-        advance_clock,
-        dim=1,
-        inputs=[clock.dt, clock.accel_vectors, clock.accel_scalars, clock.table_vectors, clock.table_scalars],
-        outputs=[clock.step_index, clock.time, clock.body_acceleration, clock.table_velocity, clock.table_travel],
-        device=clock.dt.device,
-    )

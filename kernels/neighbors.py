@@ -21,13 +21,6 @@ through ``overflow_out[2]`` and the host grows the cells and repeats the call, a
 
 import warp as wp
 
-from warpdem import ops
-
-#: Simulation(neighbor_search="auto") builds the list from all pairs up to this many particles
-ALL_PAIRS_MAX = 2048
-#: initial particles per cell of the cell list (grown on overflow)
-CELL_CAPACITY = 16
-
 
 @wp.func
 def list_partner(i: int, j: int, count: int, capacity: int, neighbor_list_out: wp.array(dtype=int)):
@@ -165,44 +158,3 @@ def flag_rebuild(
     """Raise the rebuild flag when a particle has moved more than skin/2 since the last build."""
     if wp.length(x_new - x_ref) > half_skin:
         rebuild_flag_out[0] = 1
-
-
-def build_neighbors(model, state):
-    """Rebuild ``state.neighbors`` (from all pairs, or binning into the cell list and then the list:
-    ``neighbors.all_pairs``).  Kernels only: it runs inside a conditional graph node."""
-    neighbors, overflow = state.neighbors, state.overflow
-    cells = neighbors.cells
-    if not neighbors.all_pairs:
-        ops.launch(clear_cells, dim=cells.count.shape[0], outputs=[cells.count], device=model.device)
-        ops.launch(
-            bin_particles,
-            dim=model.particle_count,
-            inputs=[state.particle_x, 1.0 / neighbors.cell_size, cells.dim, cells.capacity],
-            outputs=[cells.count, cells.particles, overflow],
-            device=model.device,
-        )
-    ops.launch(
-        build_neighbor_list,
-        dim=model.particle_count,
-        inputs=[
-            int(neighbors.all_pairs),
-            model.particle_count,
-            model.particle_radius,
-            model.particle_fixed,
-            neighbors.skin,
-            neighbors.capacity,
-            1.0 / neighbors.cell_size,
-            cells.dim,
-            cells.capacity,
-            cells.count,
-            cells.particles,
-            state.particle_x,
-        ],
-        outputs=[neighbors.count, neighbors.indices, neighbors.x_ref, neighbors.rebuild_flag, overflow],
-        device=model.device,
-    )
-
-
-def update_neighbors(model, state):
-    """Rebuild the neighbour list on the device when the displacement check asked for it."""
-    ops.capture_if(state.neighbors.rebuild_flag, on_true=lambda: build_neighbors(model, state))

@@ -35,8 +35,6 @@ Pa the porosity noise is far below a pascal.
 
 import warp as wp
 
-from warpdem import ops
-
 SELECT_ALL = wp.constant(0)  # every particle
 SELECT_STATIC = wp.constant(1)  # fixed particles with no prescribed velocity (their volume never changes)
 SELECT_MOVING = wp.constant(2)  # all the others
@@ -147,40 +145,3 @@ def accumulate_solid_volume(
                 share = volume * fx * fy * fz
                 if share != wp.float64(0.0):
                     wp.atomic_add(cell_solid_out, wrap_index(i, nx), wrap_index(j, ny), wrap_index(k, nz), share)
-
-
-def compute_solid_volume(
-    grid, model, state, cell_solid, weight=None, periodic=(0, 0, 0), select=SELECT_ALL, base=None, shift=None
-) -> None:
-    """Set ``cell_solid`` (float64 [m^3], shape of the grid) to zero, or to a copy of ``base``, and add
-    the share of every particle of ``select`` (SELECT_*); with ``weight`` (one float per particle)
-    each share is multiplied by the particle's weight; ``periodic`` (3 flags) marks the axes whose
-    volume wraps round instead of folding into the boundary cells; with ``shift`` (a device array of
-    one ``wp.vec3d`` [m]) every particle counts as if it sat at x - shift."""
-    if base is None:
-        ops.zero(cell_solid)
-    else:
-        ops.copy(cell_solid, base)
-    ops.launch(
-        accumulate_solid_volume,
-        dim=model.particle_count,
-        inputs=[
-            wp.vec3d(*grid.origin),
-            wp.vec3d(*grid.spacing),
-            wp.vec3d(*[1.0 / h for h in grid.spacing]),
-            wp.vec3i(*grid.shape),
-            wp.vec3i(*[int(v) for v in periodic]),
-            model.particle_radius,
-            model.particle_fixed,
-            model.particle_prescribed_velocity,
-            int(weight is not None),
-            int(select),
-            int(shift is not None),
-            state.particle_x,
-            state.particle_x_residual,
-            model.particle_radius if weight is None else weight,
-            shift,  # (None: a null array, never read)
-        ],
-        outputs=[cell_solid],
-        device=model.device,
-    )

@@ -44,11 +44,10 @@ import warp as wp
 
 import warpdem as wd
 from warpdem import paper_metrics as pm
-from warpdem.coupling import DRAG_LAWS, CouplingConfig
+from warpdem.coupling import DRAG_LAWS, CouplingConfig, compute_solid_volume
 from warpdem.errors import ConfigError, check_finite, check_nonnegative, check_positive
 from warpdem.figures import pyplot, save_figure
 from warpdem.files import CorruptFile, move_aside
-from warpdem.kernels.porosity import compute_solid_volume
 from warpdem.pore_pressure import MODELS, PorePressureConfig
 from warpdem.precision import cache_root, np_real, real
 from warpdem.runner import FrameRecord, History, run_frames

@@ -1,6 +1,6 @@
 """The code's shape: no module reaches into another object's private members; no import cycle among
 warpdem's modules; every kernel parameter's name says whether the kernel stores into it; the step's
-operations go through warpdem.ops.  Reference: the source itself (read with ast)."""
+operations go through warpdem.ops; kernels/ holds device code only.  Reference: the source itself (read with ast)."""
 
 import ast
 from pathlib import Path
@@ -286,7 +286,7 @@ def k(x: wp.array(dtype=float), y_out: wp.array(dtype=float), z_out: wp.array(dt
 #: the modules a step runs through: what the persistent kernel records (warpdem/ops.py)
 STEP_MODULES = [
     *sorted(ROOT.glob("kernels/*.py")),
-    *(ROOT / "warpdem" / f"{n}.py" for n in ("simulation", "fluid", "coupling", "pore_pressure")),
+    *(ROOT / "warpdem" / f"{n}.py" for n in ("simulation", "dem", "fluid", "fluid_step", "coupling", "pore_pressure")),
 ]
 WARP_OPERATIONS = {"launch", "launch_tiled", "copy", "capture_if", "capture_while"}
 
@@ -313,4 +313,43 @@ def test_the_step_launches_through_warpdem_ops():
         "line 1: wp.launch",
         "line 2: .zero_",
         "line 3: .fill_",
+    ]
+
+
+# ------------------------------------------------------------------ kernels/ holds device code only
+#: what a module of kernels/ may define at its top level, besides constants: Warp's device code
+DEVICE_DECORATORS = {"wp.kernel", "wp.func", "wp.func_native", "wp.struct"}
+
+
+def host_code(source: str) -> list[str]:
+    """The top-level functions and classes that are not Warp kernels, functions or structs, and the
+    imports of anything but Warp and kernels/' own modules."""
+    found = []
+    for node in ast.parse(source).body:
+        if isinstance(node, (ast.FunctionDef, ast.ClassDef)):
+            names = {ast.unparse(d.func if isinstance(d, ast.Call) else d) for d in node.decorator_list}
+            if not names & DEVICE_DECORATORS:
+                found.append(f"line {node.lineno}: {node.name}")
+        elif isinstance(node, ast.Import):
+            found += [f"line {node.lineno}: import {a.name}" for a in node.names if a.name != "warp"]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0:
+            found.append(f"line {node.lineno}: from {node.module}")
+    return found
+
+
+def test_kernels_hold_device_code_only():
+    """The launchers (the host side of each stage) live in warpdem/ (dem.py, fluid_step.py, coupling.py,
+    pore_pressure.py); kernels/ holds the kernels, their functions and structs, and constants."""
+    found = {p.name: host_code(p.read_text()) for p in sorted(ROOT.glob("kernels/*.py"))}
+    assert {k: v for k, v in found.items() if v} == {}
+    made_up = (
+        "import warp as wp\nimport numpy as np\nfrom warpdem import ops\nfrom .fluid_bc import MacGrid\n"
+        "@wp.kernel\ndef k(a: int):\n    pass\n@wp.func(inline=True)\ndef f(a: int):\n    return a\n"
+        "def launch(m):\n    pass\nclass Holder:\n    pass\n"
+    )
+    assert host_code(made_up) == [
+        "line 2: import numpy",
+        "line 3: from warpdem",
+        "line 11: launch",
+        "line 13: Holder",
     ]

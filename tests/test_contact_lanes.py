@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 import warpdem as wd
+from warpdem.dem import contact_lane_buffers, eval_contact_forces
 from warpdem.errors import ConfigError
-from warpdem.kernels.contact import contact_lane_buffers, eval_contact_forces
 from warpdem.scenes import seed_shaking
 
 PARAMS = {"particle_count": 16, "water": False, "max_duration": 0.15, "settle_speed": 0.05, "step_kernel": "graph"}

@@ -16,8 +16,7 @@ import warp as wp
 from fluid_reference import FluidReference
 
 from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid, FluidSolver
-from warpdem.kernels.fluid_advection import predict
-from warpdem.kernels.hsmac import hsmac_sweep, measure_residual
+from warpdem.fluid_step import hsmac_sweep, measure_residual, predict
 
 # ---------------------------------------------------------------------- scenes
 #: every boundary type, on both sides of an axis, and a periodic pair; grids with interior faces

@@ -12,7 +12,7 @@ import pytest
 import warp as wp
 
 import warpdem as wd
-from warpdem.kernels.porosity import compute_solid_volume
+from warpdem.coupling import compute_solid_volume
 
 MAT = wd.Material(young=1e9, poisson=0.3, density=2500.0)
 

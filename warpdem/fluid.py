@@ -52,13 +52,11 @@ from .errors import (
     check_positive,
     check_vec3,
 )
+from .fluid_step import free_boundary_faces, hsmac_solve, interior_face_count, make_ghost_maps, predict
 from .kernels.fluid_advection import (
     INTERIOR_LAUNCH_FRACTION,
     SCHEME_TVD,
     SCHEME_UPWIND,
-    free_boundary_faces,
-    interior_face_count,
-    predict,
 )
 from .kernels.fluid_bc import (
     BC_FREE_SLIP,
@@ -66,7 +64,6 @@ from .kernels.fluid_bc import (
     BC_PRESSURE,
     BC_VELOCITY,
     MacGrid,
-    make_ghost_maps,
     mat33i,
     mat63,
     vec6,
@@ -85,7 +82,6 @@ from .kernels.hsmac import (
     STAT_NOT_CONVERGED,
     STAT_SOLVES,
     STAT_TOTAL_ITERATIONS,
-    hsmac_solve,
 )
 from .model import FluidState
 from .precision import np_real, real, vec3

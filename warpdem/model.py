@@ -197,7 +197,7 @@ class Model:
 
 @dataclass
 class Clock:
-    """The step's clock and the prescribed motions (device arrays; advanced by ``kernels.integrate.tick``).
+    """The step's clock and the prescribed motions (device arrays; advanced by ``warpdem.dem.tick``).
 
     dt                  (1,) real [s], the DEM step
     step_index          (1,) int64, steps taken

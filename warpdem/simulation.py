@@ -13,11 +13,18 @@ import numpy as np
 import warp as wp
 
 from . import ops
+from .dem import (
+    ALL_PAIRS_MAX,
+    CELL_CAPACITY,
+    build_neighbors,
+    contact_lane_buffers,
+    eval_contact_forces,
+    integrate,
+    measure,
+    tick,
+    update_neighbors,
+)
 from .errors import ConfigError, SimulationError, check_positive, check_positive_int, check_vec3
-from .kernels.contact import contact_lane_buffers, eval_contact_forces
-from .kernels.health import measure
-from .kernels.integrate import integrate, tick
-from .kernels.neighbors import ALL_PAIRS_MAX, CELL_CAPACITY, build_neighbors, update_neighbors
 from .model import CellList, Clock, ContactBuffers, ContactHistory, Model, NeighborList
 from .precision import np_real, real, vec3
 from .timestep import TimeStepReport, report_time_step, time_step_report
@@ -108,7 +115,7 @@ class Simulation:
                        (state(), particle_state(), health(), checkpoints and outputs are in the
                        scene's order).  The Model's device arrays are permuted with the state, so
                        the Model then belongs to this Simulation alone.
-    neighbor_search    "auto" (default: "all_pairs" up to kernels.neighbors.ALL_PAIRS_MAX particles, else
+    neighbor_search    "auto" (default: "all_pairs" up to dem.ALL_PAIRS_MAX particles, else
                        "cell_list"), "all_pairs" (N tests per particle) or "cell_list" (a hashed cell
                        list, 27 cells per particle); either is rebuilt only when the skin demands, on
                        every device, and gives the same list

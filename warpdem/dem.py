@@ -1,0 +1,227 @@
+"""The DEM stages' launchers: each takes the model and the state (``warpdem.model``) and launches its
+kernels through :mod:`warpdem.ops` (what the persistent kernel records).
+
+Stage 1, neighbours (:func:`update_neighbors`, kernels/neighbors.py); stage 2, contacts
+(:func:`eval_contact_forces`, kernels/contact.py); stages 3 + 4, fluid forces and integration
+(:func:`integrate`, kernels/integrate.py); the clock (:func:`tick`); and the frames' health check
+(:func:`measure`, kernels/health.py), which is not part of the step.
+"""
+
+from types import SimpleNamespace
+
+import warp as wp
+
+from . import ops
+from .kernels.contact import ContactSum, eval_contact_lanes, eval_contacts, merge_contact_lanes
+from .kernels.health import measure_state
+from .kernels.integrate import advance_clock, integrate_particles
+from .kernels.neighbors import bin_particles, build_neighbor_list, clear_cells
+from .precision import vec3
+
+#: Simulation(neighbor_search="auto") builds the list from all pairs up to this many particles
+ALL_PAIRS_MAX = 2048
+#: initial particles per cell of the cell list (grown on overflow)
+CELL_CAPACITY = 16
+
+
+# ---------------------------------------------------------------------- 1 neighbours
+def build_neighbors(model, state):
+    """Rebuild ``state.neighbors`` (from all pairs, or binning into the cell list and then the list:
+    ``neighbors.all_pairs``).  Kernels only: it runs inside a conditional graph node."""
+    neighbors, overflow = state.neighbors, state.overflow
+    cells = neighbors.cells
+    if not neighbors.all_pairs:
+        ops.launch(clear_cells, dim=cells.count.shape[0], outputs=[cells.count], device=model.device)
+        ops.launch(
+            bin_particles,
+            dim=model.particle_count,
+            inputs=[state.particle_x, 1.0 / neighbors.cell_size, cells.dim, cells.capacity],
+            outputs=[cells.count, cells.particles, overflow],
+            device=model.device,
+        )
+    ops.launch(
+        build_neighbor_list,
+        dim=model.particle_count,
+        inputs=[
+            int(neighbors.all_pairs),
+            model.particle_count,
+            model.particle_radius,
+            model.particle_fixed,
+            neighbors.skin,
+            neighbors.capacity,
+            1.0 / neighbors.cell_size,
+            cells.dim,
+            cells.capacity,
+            cells.count,
+            cells.particles,
+            state.particle_x,
+        ],
+        outputs=[neighbors.count, neighbors.indices, neighbors.x_ref, neighbors.rebuild_flag, overflow],
+        device=model.device,
+    )
+
+
+def update_neighbors(model, state):
+    """Rebuild the neighbour list on the device when the displacement check asked for it."""
+    ops.capture_if(state.neighbors.rebuild_flag, on_true=lambda: build_neighbors(model, state))
+
+
+# ---------------------------------------------------------------------- 2 contacts
+def contact_lane_buffers(particle_count: int, lanes: int, capacity: int, device):
+    """Scratch of :data:`eval_contact_lanes` (None for one lane: the contacts are written in place)."""
+    if lanes <= 1:
+        return None
+    k = particle_count * lanes
+    return SimpleNamespace(
+        lanes=lanes,
+        partner=wp.zeros(k * capacity, dtype=int, device=device),
+        xi=wp.zeros(k * capacity, dtype=vec3, device=device),
+        sums=wp.zeros(k, dtype=ContactSum, device=device),
+    )
+
+
+def eval_contact_forces(model, state, parity: int, cell_force=None):
+    """Launch :data:`eval_contacts` (or, with ``state.contacts.lanes`` set, :data:`eval_contact_lanes` and
+    :data:`merge_contact_lanes`); ``parity`` selects the history buffer to read.
+
+    ``cell_force`` (optional): an object with ``origin``, ``inv_spacing`` (vec3), ``shape`` (vec3i) and
+    a float64 3-D array ``sum``; each contact's normal force is then added to the cell of its
+    contact point (the pore-pressure gate).
+    """
+    contacts, neighbors = state.contacts, state.neighbors
+    src = contacts.buffers[parity]
+    dst = contacts.buffers[1 - parity]
+    if cell_force is None:
+        cell_force = contacts.no_cell_force
+    common = [
+        model.particle_radius,
+        model.particle_inv_mass,
+        model.particle_material,
+        model.particle_fixed,
+        model.material_pair,
+        model.material_count,
+        model.plane_point,
+        model.plane_normal,
+        model.plane_material,
+        model.plane_count,
+        model.particle_count,
+        state.clock.dt,
+        state.particle_x,
+        state.particle_x_residual,
+        state.particle_v,
+        state.particle_omega,
+        neighbors.count,
+        neighbors.indices,
+        neighbors.capacity,
+        src.count,
+        src.partner,
+        src.xi,
+        contacts.capacity,
+        int(cell_force is not contacts.no_cell_force),
+        cell_force.origin,
+        cell_force.inv_spacing,
+        cell_force.shape,
+    ]
+    results = [dst.count, dst.partner, dst.xi, state.particle_f, state.particle_torque, state.particle_overlap]
+    lanes = contacts.lanes
+    if lanes is None:
+        ops.launch(
+            eval_contacts,
+            dim=model.particle_count,
+            inputs=common,
+            outputs=[cell_force.sum, *results, state.overflow],
+            device=model.device,
+        )
+        return
+    ops.launch(
+        eval_contact_lanes,
+        dim=model.particle_count * lanes.lanes,
+        inputs=[*common, state.particle_overlap],
+        outputs=[cell_force.sum, lanes.partner, lanes.xi, lanes.sums],
+        device=model.device,
+    )
+    ops.launch(
+        merge_contact_lanes,
+        dim=model.particle_count,
+        inputs=[model.particle_count, contacts.capacity, lanes.partner, lanes.xi, lanes.sums],
+        outputs=[*results, state.overflow],
+        device=model.device,
+    )
+
+
+# ---------------------------------------------------------------------- 3 + 4 fluid forces, integration; the clock
+def integrate(model, state, gravity, coupling=None):
+    """Launch the leapfrog update of every particle (with the fluid forces of ``coupling``, if any)."""
+    neighbors, clock = state.neighbors, state.clock
+    c = coupling.kernel_constants() if coupling is not None else (0, 1.0, 0.0, 0.0, 0)
+    ops.launch(
+        integrate_particles,
+        dim=model.particle_count,
+        inputs=[
+            model.particle_inv_mass,
+            model.particle_inv_inertia,
+            model.particle_fixed,
+            model.particle_prescribed_velocity,
+            gravity,
+            clock.dt,
+            0.5 * neighbors.skin,
+            clock.table_velocity,
+            state.particle_f,
+            state.particle_torque,
+            clock.body_acceleration,
+            neighbors.x_ref,
+            int(coupling is not None),
+            model.particle_radius,
+            *c,
+            state.particle_pressure_force,
+            state.particle_fluid_velocity,
+            state.particle_fluid_acceleration,
+            state.particle_porosity,
+        ],
+        outputs=[
+            state.particle_x,
+            state.particle_x_residual,
+            state.particle_v,
+            state.particle_omega,
+            state.particle_exchange_impulse,
+            neighbors.rebuild_flag,
+        ],
+        device=model.device,
+    )
+
+
+def tick(state):
+    """Launch the one-thread update of ``state.clock`` at the end of a step."""
+    clock = state.clock
+    ops.launch(
+        advance_clock,
+        dim=1,
+        inputs=[clock.dt, clock.accel_vectors, clock.accel_scalars, clock.table_vectors, clock.table_scalars],
+        outputs=[clock.step_index, clock.time, clock.body_acceleration, clock.table_velocity, clock.table_travel],
+        device=clock.dt.device,
+    )
+
+
+# ---------------------------------------------------------------------- the frames' health check
+def measure(model, state, neighbors, overlap_out, finite_out) -> None:
+    """Per particle: its largest overlap (a fraction of the smaller radius) into ``overlap_out``, 1 into
+    ``finite_out`` where x, v and omega are finite."""
+    ops.launch(
+        measure_state,
+        dim=model.particle_count,
+        inputs=[
+            model.particle_radius,
+            model.particle_fixed,
+            model.plane_point,
+            model.plane_normal,
+            model.plane_count,
+            state.particle_x,
+            state.particle_v,
+            state.particle_omega,
+            neighbors.count,
+            neighbors.indices,
+            neighbors.capacity,
+        ],
+        outputs=[overlap_out, finite_out],
+        device=model.device,
+    )

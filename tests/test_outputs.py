@@ -78,6 +78,26 @@ def test_animate_refuses_a_folder_without_usd(tmp_path, capsys):
     assert "holds no USD file" in capsys.readouterr().err
 
 
+def test_frame_interval_and_usd_save_interval_are_checked(tmp_path):
+    import warpdem as wd
+    from warpdem.errors import ConfigError
+    from warpdem.runner import run_frames
+    from warpdem.usd import UsdWriter
+
+    b = wd.SceneBuilder()
+    b.add_particles([[0.0, 0.0, 1.0]], 0.01, material=wd.Material(young=1e7, poisson=0.3, density=2500.0))
+    sim = wd.Simulation(b.finalize("cpu"), dt=1e-4)
+    with pytest.raises(
+        ConfigError, match=r"frame_interval = 4e-05 s must be more than half the time step dt = 0.0001 s"
+    ):
+        run_frames(sim, 0.01, 4e-5)
+    assert sim.time == 0.0  # refused before any step
+    run_frames(sim, 0.001, 6e-5)  # 0.6 dt: one step per frame
+    assert sim.time == pytest.approx(0.001)
+    with pytest.raises(ConfigError, match=r"save_every = 0 must be an integer >= 1"):
+        UsdWriter(tmp_path / "a.usdc", frame_rate=10.0, save_every=0)
+
+
 def test_progress_bar_on_a_terminal_and_log_lines_elsewhere(monkeypatch, caplog):
     import logging
 

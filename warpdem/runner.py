@@ -270,7 +270,8 @@ def run_frames(
     checkpoint_every: int = 20,
     resume: str | os.PathLike | None = None,
 ) -> RunStats:
-    """Advance ``sim`` to time ``until`` [s], calling ``on_frame(sim, k)`` every ``frame_interval`` [s].
+    """Advance ``sim`` to time ``until`` [s], calling ``on_frame(sim, k)`` every ``frame_interval`` [s]
+    (more than half a time step: a frame every round(frame_interval / dt) steps).
 
     Frame 0 is written before the first step of a new run.  ``stop_when(sim)`` is evaluated at frames
     and ends the run early when it returns True.  With ``checkpoint`` (a path), the whole state --
@@ -292,7 +293,11 @@ def run_frames(
         if record is not None:
             record.restore({k[len("record_") :]: v for k, v in extra.items() if k.startswith("record_")})
         log.info("resumed from %s at t = %.6g s (frame %d)", resume, sim.time, frame)
-    steps_per_frame = max(1, round(frame_interval / sim.dt))
+    steps_per_frame = round(frame_interval / sim.dt)
+    if steps_per_frame < 1:
+        raise ConfigError(
+            f"frame_interval = {frame_interval!r} s must be more than half the time step dt = {sim.dt!r} s"
+        )
     total_steps = max(0, round((until - sim.time) / sim.dt))
     frames = math.ceil(total_steps / steps_per_frame)
 

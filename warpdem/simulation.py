@@ -322,17 +322,17 @@ class Simulation:
     def _step(self, step: int) -> None:
         """Step number ``step`` (0-based), launches only (graph-capturable): the stages of docs/architecture.md."""
         m, s, coupling = self.model, self.state_data, self.coupling
+        last_of_interval = (step + 1) % self.fluid_substeps == 0  # the fluid advances after this step
         if m.particle_count:
             parity = step % 2  # which contact-history buffer is read
             update_neighbors(m, s)  # 1 neighbours (when the skin demands)
-            last_of_interval = (step + 1) % self.fluid_substeps == 0
             cell_force = None
             if coupling is not None and last_of_interval:
                 cell_force = coupling.cell_force  # per-cell contact-force sums (the pore-pressure gate)
                 ops.zero(cell_force.sum)
             eval_contact_forces(m, s, parity, cell_force)  # 2 contacts
             integrate(m, s, self.gravity, coupling)  # 3 fluid forces + 4 integrate
-        if self.fluid is not None and (step + 1) % self.fluid_substeps == 0:
+        if self.fluid is not None and last_of_interval:
             if coupling is not None:
                 coupling.before_fluid_step(s)  # 5 porosity, gate, volume source, momentum exchange
                 self.pore_pressure.generate(s)  # 5 excess pore pressure (the paper's -K_w G d(eps))

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
-from .errors import ConfigError
+from .errors import ConfigError, check_positive_int
 
 
 def _vec3f_array(a: np.ndarray) -> Vt.Vec3fArray:
@@ -56,7 +56,7 @@ class UsdWriter:
 
             self.vtk = VtkSeries(self.path.with_suffix(".pvd"), frame_rate, append=append)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.save_every = max(1, int(save_every))
+        self.save_every = check_positive_int("save_every", save_every)
         self.frame_rate = float(frame_rate)
         self._particles = None
         self._fluid = None

@@ -31,7 +31,8 @@ import warp as wp
 from fluid_throughput import resources, run_ptxas
 
 from warpdem import precision
-from warpdem.persistent import PersistentSteps, _If, _Launch, _While, record
+from warpdem.ops import If, Launch, While
+from warpdem.persistent import PersistentSteps, record
 from warpdem.scene import select_precision
 from warpdem.scenes import seed_shaking, seed_shaking_3d
 
@@ -57,12 +58,12 @@ def step_ops(ops: list, path: str = "") -> list[tuple[str, object]]:
     """(where, kernel) of each launch of one step, in order; both branches, a loop's body once."""
     out = []
     for op in ops:
-        if isinstance(op, _Launch):
+        if isinstance(op, Launch):
             out.append((path, op.kernel))
-        elif isinstance(op, _If):
+        elif isinstance(op, If):
             out += step_ops(op.on_true, path + "if ")
             out += step_ops(op.on_false, path + "else ")
-        elif isinstance(op, _While):
+        elif isinstance(op, While):
             out += step_ops(op.body, path + "loop ")
     return out
 

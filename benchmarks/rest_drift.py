@@ -10,18 +10,26 @@ the scenario waited for every bead to be at rest).  This prints what a device gi
     WARPDEM_PRECISION=float64 python benchmarks/rest_drift.py cuda:0
 """
 
-import sys
+import argparse
 import tempfile
 from pathlib import Path
 
 from warpdem.scenes import seed_shaking
 
-device = sys.argv[1] if len(sys.argv) > 1 else "cuda:0"
-with tempfile.TemporaryDirectory() as tmp:
-    rows = seed_shaking.rest_drift(device, Path(tmp))
-for model, dt, sigma, peak in rows:
-    bound = 0.05 * sigma
-    print(
-        f"REST device {device} {model} dt {dt:g}: sigma'_v0 {sigma:.2f} Pa, "
-        f"peak |p_ex| {peak:.3g} Pa, bound {bound:.3g} Pa"
-    )
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("device", nargs="?", default="cuda:0", help="Warp device (cuda:0)")
+    device = ap.parse_args().device
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = seed_shaking.rest_drift(device, Path(tmp))
+    for model, dt, sigma, peak in rows:
+        bound = 0.05 * sigma
+        print(
+            f"REST device {device} {model} dt {dt:g}: sigma'_v0 {sigma:.2f} Pa, "
+            f"peak |p_ex| {peak:.3g} Pa, bound {bound:.3g} Pa"
+        )
+
+
+if __name__ == "__main__":
+    main()

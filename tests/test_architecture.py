@@ -19,8 +19,8 @@ def _private(name) -> bool:
 
 
 def _private_accesses(path: Path) -> set[tuple[str, str]]:
-    """``owner._name`` and ``getattr(owner, "_name", ...)`` where owner is not self or cls (Warp's private
-    members included: the code uses Warp's public API only)."""
+    """``owner._name``, ``getattr(owner, "_name", ...)`` where owner is not self or cls, and ``from module
+    import _name`` (Warp's private members included: the code uses Warp's public API only)."""
     out = set()
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Attribute) and _private(node.attr):
@@ -33,6 +33,9 @@ def _private_accesses(path: Path) -> set[tuple[str, str]]:
             and _private(node.args[1].value)
         ):
             owner, attr = node.args[0], node.args[1].value
+        elif isinstance(node, ast.ImportFrom) and node.module and any(_private(a.name) for a in node.names):
+            out |= {(path.name, f"{node.module}.{a.name}") for a in node.names if _private(a.name)}
+            continue
         else:
             continue
         if isinstance(owner, ast.Name) and owner.id in ("self", "cls"):
@@ -45,6 +48,39 @@ def test_no_module_touches_another_objects_private_members():
     found = set().union(*(_private_accesses(p) for p in SOURCES))
     assert found - OWN == set(), sorted(found - OWN)
     assert OWN - found == set(), f"no longer there, drop from the list: {sorted(OWN - found)}"
+
+
+def test_the_check_sees_private_imports_and_attributes(tmp_path):
+    made_up = tmp_path / "made_up.py"
+    made_up.write_text("from warpdem.persistent import PersistentSteps, _If\nx = obj._hidden\ny = self._own\n")
+    assert _private_accesses(made_up) == {("made_up.py", "warpdem.persistent._If"), ("made_up.py", "obj._hidden")}
+
+
+def test_benchmarks_import_what_exists():
+    """Every name a benchmark script imports from warpdem (or from a sibling script) exists: a script
+    left behind by a change of the code fails here, not on the day it is run."""
+    import importlib
+
+    scripts = {p.stem: p for p in ROOT.glob("benchmarks/*.py")}
+    missing = []
+    for path in scripts.values():
+        for node in ast.walk(ast.parse(path.read_text())):
+            if not isinstance(node, ast.ImportFrom) or node.level or not node.module:
+                continue
+            if node.module.split(".")[0] == "warpdem":
+                module = importlib.import_module(node.module)
+                names = set(dir(module))
+                for a in node.names:  # a submodule imported by name counts too
+                    if a.name not in names and importlib.util.find_spec(f"{node.module}.{a.name}") is None:
+                        missing.append(f"{path.name}: {node.module}.{a.name}")
+            elif node.module in scripts:
+                tree = ast.parse(scripts[node.module].read_text())
+                defined = {n.name for n in tree.body if isinstance(n, (ast.FunctionDef, ast.ClassDef))}
+                defined |= {
+                    t.id for n in tree.body if isinstance(n, ast.Assign) for t in n.targets if isinstance(t, ast.Name)
+                }
+                missing += [f"{path.name}: {node.module}.{a.name}" for a in node.names if a.name not in defined]
+    assert missing == []
 
 
 def test_no_import_cycle_among_warpdem_modules():

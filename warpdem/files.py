@@ -59,7 +59,8 @@ def atomic_save_npz(path: str | os.PathLike, **arrays) -> None:
         np.savez(f, **arrays)
 
 
-def _json_default(o):
+def json_default(o):
+    """NumPy scalars and arrays as JSON numbers and lists (``json.dumps(default=...)``)."""
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):
@@ -68,7 +69,7 @@ def _json_default(o):
 
 
 def write_json(path: str | os.PathLike, data: dict) -> None:
-    atomic_write_text(path, json.dumps(data, indent=2, default=_json_default, allow_nan=True) + "\n")
+    atomic_write_text(path, json.dumps(data, indent=2, default=json_default, allow_nan=True) + "\n")
 
 
 def checksum(arrays: dict[str, np.ndarray]) -> str:

@@ -42,9 +42,9 @@ from .errors import ConfigError
 from .figures import pyplot, save_figure
 from .runner import Interrupted
 from .scene import (
-    _coerce,
     apply_overrides,
     atomic_write_text,
+    coerce_param,
     params_to_toml,
     resolve_device,
     run_in_folder,
@@ -83,7 +83,7 @@ def parse_sweeps(items: list[str], params) -> list[tuple[str, list]]:
         values = [v.strip() for v in text.split(",")]
         if not text or any(v == "" for v in values):
             raise ConfigError(f"--sweep {item!r}: every value must be non-empty (key=v1,v2,...)")
-        typed = [_coerce(name, v, example) for v in values]
+        typed = [coerce_param(name, v, example) for v in values]
         if len(set(map(repr, typed))) != len(typed):
             raise ConfigError(f"--sweep {item!r}: a value is repeated")
         out.append((name, typed))

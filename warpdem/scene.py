@@ -24,7 +24,7 @@ import tomllib
 
 from . import precision
 from .errors import ConfigError
-from .files import _json_default, atomic_save_npz, atomic_write_text, write_json  # noqa: F401 - re-exported
+from .files import atomic_save_npz, atomic_write_text, json_default, write_json  # noqa: F401 - re-exported
 
 log = logging.getLogger("warpdem")
 
@@ -40,7 +40,7 @@ def _field_types(cls) -> dict[str, dataclasses.Field]:
     return {f.name: f for f in dataclasses.fields(cls)}
 
 
-def _coerce(name: str, value: Any, example: Any) -> Any:
+def coerce_param(name: str, value: Any, example: Any) -> Any:
     """Convert ``value`` (a string from the command line, or a TOML value) to the type of ``example``."""
     try:
         if isinstance(example, bool):
@@ -62,7 +62,7 @@ def _coerce(name: str, value: Any, example: Any) -> Any:
             items = value if isinstance(value, list | tuple) else str(value).strip("()[] ").split(",")
             if len(items) != len(example):
                 raise ValueError
-            return tuple(_coerce(name, v, e) for v, e in zip(items, example, strict=True))
+            return tuple(coerce_param(name, v, e) for v, e in zip(items, example, strict=True))
         return str(value)
     except (TypeError, ValueError):
         kind = type(example).__name__
@@ -81,7 +81,7 @@ def apply_overrides(params, overrides: dict[str, Any]):
             close = difflib.get_close_matches(name, list(fields), n=1)
             hint = f"; did you mean '{close[0]}'?" if close else ""
             raise ConfigError(f"unknown parameter '{key}' for this scene{hint} (known: {', '.join(fields)})")
-        changes[name] = _coerce(name, value, getattr(params, name))
+        changes[name] = coerce_param(name, value, getattr(params, name))
     out = dataclasses.replace(params, **changes)
     if hasattr(out, "validate"):
         out.validate()
@@ -318,5 +318,5 @@ def scene_main(module, name: str, argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps(summary, indent=2, default=_json_default))
+    print(json.dumps(summary, indent=2, default=json_default))
     return 0

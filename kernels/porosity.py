@@ -35,6 +35,8 @@ Pa the porosity noise is far below a pascal.
 
 import warp as wp
 
+from .fluid_bc import wrap
+
 SELECT_ALL = wp.constant(0)  # every particle
 SELECT_STATIC = wp.constant(1)  # fixed particles with no prescribed velocity (their volume never changes)
 SELECT_MOVING = wp.constant(2)  # all the others
@@ -75,14 +77,6 @@ def axis_range(n: int, periodic: int, origin: wp.float64, inv_h: wp.float64, c: 
         lo = wp.max(lo, 0)
         hi = wp.min(hi, n - 1)
     return wp.vec2i(lo, hi)
-
-
-@wp.func
-def wrap_index(i: int, n: int):
-    m = i % n
-    if m < 0:
-        m += n
-    return m
 
 
 @wp.kernel
@@ -144,4 +138,4 @@ def accumulate_solid_volume(
                 fz = axis_fraction(k, nz, pz, grid_origin[2], grid_spacing[2], x[2], r, inv_r)
                 share = volume * fx * fy * fz
                 if share != wp.float64(0.0):
-                    wp.atomic_add(cell_solid_out, wrap_index(i, nx), wrap_index(j, ny), wrap_index(k, nz), share)
+                    wp.atomic_add(cell_solid_out, wrap(i, nx), wrap(j, ny), wrap(k, nz), share)

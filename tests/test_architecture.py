@@ -59,7 +59,7 @@ def test_the_check_sees_private_imports_and_attributes(tmp_path):
 def test_benchmarks_import_what_exists():
     """Every name a benchmark script imports from warpdem (or from a sibling script) exists: a script
     left behind by a change of the code fails here, not on the day it is run."""
-    import importlib
+    import importlib.util
 
     scripts = {p.stem: p for p in ROOT.glob("benchmarks/*.py")}
     missing = []
@@ -368,7 +368,7 @@ def host_code(source: str) -> list[str]:
                 found.append(f"line {node.lineno}: {node.name}")
         elif isinstance(node, ast.Import):
             found += [f"line {node.lineno}: import {a.name}" for a in node.names if a.name != "warp"]
-        elif isinstance(node, ast.ImportFrom) and node.level == 0:
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module.split(".")[0] != "warp":
             found.append(f"line {node.lineno}: from {node.module}")
     return found
 

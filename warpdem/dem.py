@@ -68,7 +68,7 @@ def update_neighbors(model, state):
 
 # ---------------------------------------------------------------------- 2 contacts
 def contact_lane_buffers(particle_count: int, lanes: int, capacity: int, device):
-    """Scratch of :data:`eval_contact_lanes` (None for one lane: the contacts are written in place)."""
+    """Scratch of the kernel ``eval_contact_lanes`` (None for one lane: the contacts are written in place)."""
     if lanes <= 1:
         return None
     k = particle_count * lanes
@@ -81,8 +81,8 @@ def contact_lane_buffers(particle_count: int, lanes: int, capacity: int, device)
 
 
 def eval_contact_forces(model, state, parity: int, cell_force=None):
-    """Launch :data:`eval_contacts` (or, with ``state.contacts.lanes`` set, :data:`eval_contact_lanes` and
-    :data:`merge_contact_lanes`); ``parity`` selects the history buffer to read.
+    """Launch the kernel ``eval_contacts`` (or, with ``state.contacts.lanes`` set, ``eval_contact_lanes`` and
+    ``merge_contact_lanes``; kernels/contact.py); ``parity`` selects the history buffer to read.
 
     ``cell_force`` (optional): an object with ``origin``, ``inv_spacing`` (vec3), ``shape`` (vec3i) and
     a float64 3-D array ``sum``; each contact's normal force is then added to the cell of its

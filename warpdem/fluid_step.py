@@ -51,8 +51,8 @@ def free_boundary_faces(shape, kinds, use_interior: bool) -> np.ndarray:
     """(count, 4) int32 rows (component, i, j, k) of the free faces the listed (ghost) kernel takes.
 
     ``kinds``: the six boundary kind names ("no_slip", ..., "periodic") in face order 2 axis + side.
-    With ``use_interior`` the faces whose stencil is inside (:func:`stencil_inside`) are left to the
-    interior kernel; otherwise every free face is listed.
+    With ``use_interior`` the faces whose stencil is inside (``stencil_inside`` of kernels/fluid_advection.py)
+    are left to the interior kernel; otherwise every free face is listed.
     """
     rows = []
     for a in range(3):

@@ -203,9 +203,10 @@ def tick(state):
 
 
 # ---------------------------------------------------------------------- the frames' health check
-def measure(model, state, neighbors, overlap_out, finite_out) -> None:
+def measure(model, state, overlap_out, finite_out) -> None:
     """Per particle: its largest overlap (a fraction of the smaller radius) into ``overlap_out``, 1 into
     ``finite_out`` where x, v and omega are finite."""
+    neighbors = state.neighbors
     ops.launch(
         measure_state,
         dim=model.particle_count,

@@ -503,7 +503,7 @@ class Simulation:
                 build_neighbors(m, s)
         overlap = wp.empty(m.particle_count, dtype=real, device=self.device)
         finite = wp.empty(m.particle_count, dtype=int, device=self.device)
-        measure(m, s, self.neighbors, overlap, finite)
+        measure(m, s, overlap, finite)
         peak = self._to_ids(s.particle_overlap.numpy())
         ops.zero(s.particle_overlap)
         return SimpleNamespace(overlap=self._to_ids(overlap.numpy()), peak=peak, finite=self._to_ids(finite.numpy()))

@@ -107,9 +107,9 @@ def main() -> None:
         lambda k: wp.launch(
             pad_fields,
             dim=c.pad_total,
-            inputs=[f.mac_grid, c.pad_maps, *flat(s.fluid.face_velocity), flat(s.fluid.cell_p)]
+            inputs=[f.mac_grid, c.pad_maps, f.face_field(s.fluid.face_velocity), flat(s.fluid.cell_p)]
             + [flat(c.zero_p_ex if s.cell_p_ex is None else s.cell_p_ex), flat(s.fluid.cell_porosity)],
-            outputs=[*flat(c.velocity_pad), *flat(c.pressure_gradient_pad), flat(c.porosity_pad)],
+            outputs=[f.face_field(c.velocity_pad), f.face_field(c.pressure_gradient_pad), flat(c.porosity_pad)],
             device=dev,
         ),
     )

@@ -37,6 +37,7 @@ import warp as wp
 
 from .fluid_bc import (
     BC_PERIODIC,
+    FaceField,
     MacGrid,
     cell_flat,
     cell_ghost,
@@ -205,19 +206,13 @@ def pad_fields(
     grid: MacGrid,
     maps: PadMaps,
     # State in (flat):
-    u: wp.array(dtype=float),
-    v: wp.array(dtype=float),
-    w: wp.array(dtype=float),
+    velocity: FaceField,
     cell_p: wp.array(dtype=float),
     cell_p_ex: wp.array(dtype=float),
     cell_porosity: wp.array(dtype=float),
     # Out (flat views of the pads):
-    u_pad_out: wp.array(dtype=float),
-    v_pad_out: wp.array(dtype=float),
-    w_pad_out: wp.array(dtype=float),
-    gx_pad_out: wp.array(dtype=float),
-    gy_pad_out: wp.array(dtype=float),
-    gz_pad_out: wp.array(dtype=float),
+    velocity_pad_out: FaceField,
+    grad_p_pad_out: FaceField,
     porosity_pad_out: wp.array(dtype=float),
 ):
     """Face velocities, gradients of the pressure the particles feel (the fluid's relative pressure plus
@@ -231,8 +226,8 @@ def pad_fields(
         return
     wt = maps.weight[t]
     grad = wt[2] * (cell_p[e[1]] + cell_p_ex[e[1]]) - wt[3] * (cell_p[e[2]] + cell_p_ex[e[2]]) + wt[4]
-    face_store(u_pad_out, v_pad_out, w_pad_out, c, t - begin, wt[0] * face_load(u, v, w, c, e[0]) + wt[1])
-    face_store(gx_pad_out, gy_pad_out, gz_pad_out, c, t - begin, grad)
+    face_store(velocity_pad_out, c, t - begin, wt[0] * face_load(velocity, c, e[0]) + wt[1])
+    face_store(grad_p_pad_out, c, t - begin, grad)
 
 
 @wp.func
@@ -317,12 +312,8 @@ def sample_fluid(
     pressure_force: int,
     # State in (flat padded fields, see pad_fields):
     particle_x: wp.array(dtype=wp.vec3),
-    u_pad: wp.array(dtype=float),
-    v_pad: wp.array(dtype=float),
-    w_pad: wp.array(dtype=float),
-    gx_pad: wp.array(dtype=float),
-    gy_pad: wp.array(dtype=float),
-    gz_pad: wp.array(dtype=float),
+    velocity_pad: FaceField,
+    grad_p_pad: FaceField,
     porosity_pad: wp.array(dtype=float),
     # Out (particle_fluid_velocity is read first: the value of the last sample):
     particle_fluid_velocity_inout: wp.array(dtype=wp.vec3),
@@ -338,8 +329,14 @@ def sample_fluid(
     bu, su, tu = pad_stencil(grid, origin, x, 0)
     bv, sv, tv = pad_stencil(grid, origin, x, 1)
     bw, sw, tw = pad_stencil(grid, origin, x, 2)
-    uf = wp.vec3(trilinear(u_pad, bu, su, tu), trilinear(v_pad, bv, sv, tv), trilinear(w_pad, bw, sw, tw))
-    grad_p = wp.vec3(trilinear(gx_pad, bu, su, tu), trilinear(gy_pad, bv, sv, tv), trilinear(gz_pad, bw, sw, tw))
+    uf = wp.vec3(
+        trilinear(velocity_pad.u, bu, su, tu),
+        trilinear(velocity_pad.v, bv, sv, tv),
+        trilinear(velocity_pad.w, bw, sw, tw),
+    )
+    grad_p = wp.vec3(
+        trilinear(grad_p_pad.u, bu, su, tu), trilinear(grad_p_pad.v, bv, sv, tv), trilinear(grad_p_pad.w, bw, sw, tw)
+    )
     a_f = wp.vec3(0.0)
     if first == 0:
         a_f = (uf - particle_fluid_velocity_inout[i]) / fluid_dt_in[0]
@@ -361,9 +358,7 @@ def scatter_exchange(
     particle_x: wp.array(dtype=wp.vec3),
     particle_impulse_inout: wp.array(dtype=wp.vec3),
     # Out (flat pads of the face shapes, zero on entry; fold_exchange empties them):
-    source_u_pad_out: wp.array(dtype=float),
-    source_v_pad_out: wp.array(dtype=float),
-    source_w_pad_out: wp.array(dtype=float),
+    source_pad_out: FaceField,
 ):
     """Return minus each particle's exchanged impulse J [N s] to the faces of its stencil, with the
     interpolation's own weights:  S_a += -w J_a / (rho_f V_cell dt_f)  [m/s^2]  (into the pads;
@@ -376,9 +371,9 @@ def scatter_exchange(
     bu, su, tu = pad_stencil(grid, origin, x, 0)
     bv, sv, tv = pad_stencil(grid, origin, x, 1)
     bw, sw, tw = pad_stencil(grid, origin, x, 2)
-    scatter_trilinear(source_u_pad_out, bu, su, tu, J[0] * scale)
-    scatter_trilinear(source_v_pad_out, bv, sv, tv, J[1] * scale)
-    scatter_trilinear(source_w_pad_out, bw, sw, tw, J[2] * scale)
+    scatter_trilinear(source_pad_out.u, bu, su, tu, J[0] * scale)
+    scatter_trilinear(source_pad_out.v, bv, sv, tv, J[1] * scale)
+    scatter_trilinear(source_pad_out.w, bw, sw, tw, J[2] * scale)
     particle_impulse_inout[i] = wp.vec3(0.0)
 
 
@@ -386,25 +381,21 @@ def scatter_exchange(
 def fold_exchange(
     maps: PadMaps,
     # In/out (flat views): the exchange pads, emptied
-    source_u_pad_inout: wp.array(dtype=float),
-    source_v_pad_inout: wp.array(dtype=float),
-    source_w_pad_inout: wp.array(dtype=float),
+    source_pad_inout: FaceField,
     # Out (flat, zero on entry: face_porosity_from_cells clears them):
-    face_source_u_out: wp.array(dtype=float),
-    face_source_v_out: wp.array(dtype=float),
-    face_source_w_out: wp.array(dtype=float),
+    face_source_out: FaceField,
 ):
     """Fold each face pad entry onto its face (:class:`PadMaps`: the nearest in-range face, or the
     periodic image, whose twin face receives the same share) and empty the pad."""
     t = wp.tid()
     c, begin = pad_segment(maps, t)
-    s = face_load(source_u_pad_inout, source_v_pad_inout, source_w_pad_inout, c, t - begin)
+    s = face_load(source_pad_inout, c, t - begin)
     if s != 0.0:
-        face_store(source_u_pad_inout, source_v_pad_inout, source_w_pad_inout, c, t - begin, 0.0)
+        face_store(source_pad_inout, c, t - begin, 0.0)
         e = maps.index[t]
-        face_atomic_add(face_source_u_out, face_source_v_out, face_source_w_out, c, e[3], s)
+        face_atomic_add(face_source_out, c, e[3], s)
         if e[4] >= 0:
-            face_atomic_add(face_source_u_out, face_source_v_out, face_source_w_out, c, e[4], s)
+            face_atomic_add(face_source_out, c, e[4], s)
 
 
 SOURCE_FULL = wp.constant(0)  # volume source in every cell ("full")
@@ -533,12 +524,8 @@ def face_porosity_from_cells(
     grid: MacGrid,
     cell_porosity: wp.array(dtype=float),
     # Out (flat):
-    eps_u_out: wp.array(dtype=float),
-    eps_v_out: wp.array(dtype=float),
-    eps_w_out: wp.array(dtype=float),
-    source_u_out: wp.array(dtype=float),
-    source_v_out: wp.array(dtype=float),
-    source_w_out: wp.array(dtype=float),
+    eps_out: FaceField,
+    source_out: FaceField,
 ):
     """The face porosities of all three components (:func:`face_porosity`), and the faces' momentum
     sources cleared for :func:`fold_exchange`; launched over the (n_x + 1)(n_y + 1)(n_z + 1) nodes."""
@@ -547,13 +534,13 @@ def face_porosity_from_cells(
     i, j, k = idx[0], idx[1], idx[2]
     if j < ny and k < nz:
         f = face_flat(grid, 0, idx)
-        eps_u_out[f] = face_porosity(grid, cell_porosity, 0, idx)
-        source_u_out[f] = 0.0
+        eps_out.u[f] = face_porosity(grid, cell_porosity, 0, idx)
+        source_out.u[f] = 0.0
     if i < nx and k < nz:
         f = face_flat(grid, 1, idx)
-        eps_v_out[f] = face_porosity(grid, cell_porosity, 1, idx)
-        source_v_out[f] = 0.0
+        eps_out.v[f] = face_porosity(grid, cell_porosity, 1, idx)
+        source_out.v[f] = 0.0
     if i < nx and j < ny:
         f = face_flat(grid, 2, idx)
-        eps_w_out[f] = face_porosity(grid, cell_porosity, 2, idx)
-        source_w_out[f] = 0.0
+        eps_out.w[f] = face_porosity(grid, cell_porosity, 2, idx)
+        source_out.w[f] = 0.0

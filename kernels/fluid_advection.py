@@ -48,6 +48,7 @@ Both write u* of every free face into ``velocity_star``; the per-face arithmetic
 import warp as wp
 
 from .fluid_bc import (
+    FaceField,
     GhostMaps,
     MacGrid,
     cell_at,
@@ -113,12 +114,8 @@ def stencil_inside(grid: MacGrid, a: int, idx: wp.vec3i):
 def momentum_rhs(
     grid: MacGrid,
     maps: GhostMaps,
-    u: wp.array(dtype=float),
-    v: wp.array(dtype=float),
-    w: wp.array(dtype=float),
-    eps_u: wp.array(dtype=float),
-    eps_v: wp.array(dtype=float),
-    eps_w: wp.array(dtype=float),
+    vel: FaceField,
+    eps: FaceField,
     a: int,
     idx: wp.vec3i,
     flat: int,
@@ -144,10 +141,10 @@ def momentum_rhs(
         if b == a or checked == 0 or grid.inert_axes[b] == 0:
             inv_b = grid.inv_spacing[b]
             x = idx[b]
-            u_m2 = face_at(grid, maps, u, v, w, a, idx, flat, b, x - 2, checked)
-            u_m1, q_m1 = face_state_at(grid, maps, u, v, w, eps_u, eps_v, eps_w, a, idx, flat, b, x - 1, checked)
-            u_p1, q_p1 = face_state_at(grid, maps, u, v, w, eps_u, eps_v, eps_w, a, idx, flat, b, x + 1, checked)
-            u_p2 = face_at(grid, maps, u, v, w, a, idx, flat, b, x + 2, checked)
+            u_m2 = face_at(grid, maps, vel, a, idx, flat, b, x - 2, checked)
+            u_m1, q_m1 = face_state_at(grid, maps, vel, eps, a, idx, flat, b, x - 1, checked)
+            u_p1, q_p1 = face_state_at(grid, maps, vel, eps, a, idx, flat, b, x + 1, checked)
+            u_p2 = face_at(grid, maps, vel, a, idx, flat, b, x + 2, checked)
             q_hi = float(0.0)
             q_lo = float(0.0)
             stress = float(0.0)
@@ -161,10 +158,10 @@ def momentum_rhs(
                 up = shifted(idx, b, x + 1)
                 lo_b = face_flat(grid, b, idx)
                 hi_b = lo_b + grid.face_strides[b, b]
-                b_hi_l = face_flux_at(grid, maps, u, v, w, eps_u, eps_v, eps_w, b, up, hi_b, a, xa - 1, checked)
-                b_hi_r = face_flux_at(grid, maps, u, v, w, eps_u, eps_v, eps_w, b, up, hi_b, a, xa, checked)
-                b_lo_l = face_flux_at(grid, maps, u, v, w, eps_u, eps_v, eps_w, b, idx, lo_b, a, xa - 1, checked)
-                b_lo_r = face_flux_at(grid, maps, u, v, w, eps_u, eps_v, eps_w, b, idx, lo_b, a, xa, checked)
+                b_hi_l = face_flux_at(grid, maps, vel, eps, b, up, hi_b, a, xa - 1, checked)
+                b_hi_r = face_flux_at(grid, maps, vel, eps, b, up, hi_b, a, xa, checked)
+                b_lo_l = face_flux_at(grid, maps, vel, eps, b, idx, lo_b, a, xa - 1, checked)
+                b_lo_r = face_flux_at(grid, maps, vel, eps, b, idx, lo_b, a, xa, checked)
                 q_hi = 0.5 * (b_hi_l + b_hi_r)
                 q_lo = 0.5 * (b_lo_l + b_lo_r)
                 tau_hi = (b_hi_r - b_hi_l) * inv_a + (q_p1 - q0) * inv_b
@@ -188,44 +185,32 @@ def predict_face(
     density: float,
     body_force: float,
     dt: float,
-    u_in: wp.array(dtype=float),
-    v_in: wp.array(dtype=float),
-    w_in: wp.array(dtype=float),
-    eps_u_old: wp.array(dtype=float),
-    eps_v_old: wp.array(dtype=float),
-    eps_w_old: wp.array(dtype=float),
-    eps_u_new: wp.array(dtype=float),
-    eps_v_new: wp.array(dtype=float),
-    eps_w_new: wp.array(dtype=float),
-    source_u: wp.array(dtype=float),
-    source_v: wp.array(dtype=float),
-    source_w: wp.array(dtype=float),
+    velocity_in: FaceField,
+    eps_old: FaceField,
+    eps_new: FaceField,
+    source: FaceField,
     p_in: wp.array(dtype=float),
-    u_out: wp.array(dtype=float),
-    v_out: wp.array(dtype=float),
-    w_out: wp.array(dtype=float),
+    velocity_out: FaceField,
     max_speed_in: wp.array(dtype=wp.float32),
     max_speed_bits_out: wp.array(dtype=wp.int32),
 ):
     """u_a* of the free a-face ``idx`` (module docstring) into the out array; |u_a| into the speed maximum."""
     f = face_flat(grid, a, idx)
-    u0 = face_load(u_in, v_in, w_in, a, f)
-    q0 = face_load(eps_u_old, eps_v_old, eps_w_old, a, f) * u0
-    rhs = momentum_rhs(
-        grid, maps, u_in, v_in, w_in, eps_u_old, eps_v_old, eps_w_old, a, idx, f, u0, q0, scheme, viscosity, checked
-    )
+    u0 = face_load(velocity_in, a, f)
+    q0 = face_load(eps_old, a, f) * u0
+    rhs = momentum_rhs(grid, maps, velocity_in, eps_old, a, idx, f, u0, q0, scheme, viscosity, checked)
     # pressure gradient (relative pressure) and body force, with the new face porosity
-    eps1 = face_load(eps_u_new, eps_v_new, eps_w_new, a, f)
+    eps1 = face_load(eps_new, a, f)
     xa = idx[a]
     c = cell_flat(grid, idx)
     p_hi = cell_at(grid, maps, p_in, idx, c, a, xa, 1.0, checked)
     p_lo = cell_at(grid, maps, p_in, idx, c, a, xa - 1, 1.0, checked)
     dpdx = (p_hi - p_lo) * grid.inv_spacing[a]
-    q1 = q0 + dt * (rhs + eps1 * (body_force - dpdx / density) + face_load(source_u, source_v, source_w, a, f))
+    q1 = q0 + dt * (rhs + eps1 * (body_force - dpdx / density) + face_load(source, a, f))
     u1 = float(0.0)
     if eps1 > 1.0e-6:
         u1 = q1 / eps1
-    face_store(u_out, v_out, w_out, a, f, u1)
+    face_store(velocity_out, a, f, u1)
     # largest |u_a| for the Courant check: speeds are >= 0, so their bit patterns order like the values
     # and the maximum is an integer atomic (no compare-and-swap loop); read before, so it is rare.
     # A float32 diagnostic in either build (the bit trick needs 32 bits)
@@ -246,24 +231,14 @@ def predict_interior(
     body_force: wp.vec3,
     dt_in: wp.array(dtype=float),
     # State in:
-    u_in: wp.array(dtype=float),
-    v_in: wp.array(dtype=float),
-    w_in: wp.array(dtype=float),
-    eps_u_old: wp.array(dtype=float),
-    eps_v_old: wp.array(dtype=float),
-    eps_w_old: wp.array(dtype=float),
-    eps_u_new: wp.array(dtype=float),
-    eps_v_new: wp.array(dtype=float),
-    eps_w_new: wp.array(dtype=float),
-    source_u: wp.array(dtype=float),
-    source_v: wp.array(dtype=float),
-    source_w: wp.array(dtype=float),
+    velocity_in: FaceField,
+    eps_old: FaceField,
+    eps_new: FaceField,
+    source: FaceField,
     p_in: wp.array(dtype=float),
     max_speed_in: wp.array(dtype=wp.float32),
     # Out:
-    u_out: wp.array(dtype=float),
-    v_out: wp.array(dtype=float),
-    w_out: wp.array(dtype=float),
+    velocity_out: FaceField,
     max_speed_bits_out: wp.array(dtype=wp.int32),
 ):
     """Fast path: u* on the faces whose stencil is inside the arrays, no ghost logic.
@@ -278,23 +253,20 @@ def predict_interior(
     if a == 0:
         if stencil_inside(grid, 0, idx):
             predict_face(
-                grid, maps, 0, 0, idx, scheme, viscosity, density, body_force[0], dt, u_in, v_in, w_in,
-                eps_u_old, eps_v_old, eps_w_old, eps_u_new, eps_v_new, eps_w_new, source_u, source_v, source_w,
-                p_in, u_out, v_out, w_out, max_speed_in, max_speed_bits_out,
+                grid, maps, 0, 0, idx, scheme, viscosity, density, body_force[0], dt,
+                velocity_in, eps_old, eps_new, source, p_in, velocity_out, max_speed_in, max_speed_bits_out,
             )  # fmt: skip
     elif a == 1:
         if stencil_inside(grid, 1, idx):
             predict_face(
-                grid, maps, 1, 0, idx, scheme, viscosity, density, body_force[1], dt, u_in, v_in, w_in,
-                eps_u_old, eps_v_old, eps_w_old, eps_u_new, eps_v_new, eps_w_new, source_u, source_v, source_w,
-                p_in, u_out, v_out, w_out, max_speed_in, max_speed_bits_out,
+                grid, maps, 1, 0, idx, scheme, viscosity, density, body_force[1], dt,
+                velocity_in, eps_old, eps_new, source, p_in, velocity_out, max_speed_in, max_speed_bits_out,
             )  # fmt: skip
     else:
         if stencil_inside(grid, 2, idx):
             predict_face(
-                grid, maps, 2, 0, idx, scheme, viscosity, density, body_force[2], dt, u_in, v_in, w_in,
-                eps_u_old, eps_v_old, eps_w_old, eps_u_new, eps_v_new, eps_w_new, source_u, source_v, source_w,
-                p_in, u_out, v_out, w_out, max_speed_in, max_speed_bits_out,
+                grid, maps, 2, 0, idx, scheme, viscosity, density, body_force[2], dt,
+                velocity_in, eps_old, eps_new, source, p_in, velocity_out, max_speed_in, max_speed_bits_out,
             )  # fmt: skip
 
 
@@ -310,24 +282,14 @@ def predict_listed(
     body_force: wp.vec3,
     dt_in: wp.array(dtype=float),
     # State in:
-    u_in: wp.array(dtype=float),
-    v_in: wp.array(dtype=float),
-    w_in: wp.array(dtype=float),
-    eps_u_old: wp.array(dtype=float),
-    eps_v_old: wp.array(dtype=float),
-    eps_w_old: wp.array(dtype=float),
-    eps_u_new: wp.array(dtype=float),
-    eps_v_new: wp.array(dtype=float),
-    eps_w_new: wp.array(dtype=float),
-    source_u: wp.array(dtype=float),
-    source_v: wp.array(dtype=float),
-    source_w: wp.array(dtype=float),
+    velocity_in: FaceField,
+    eps_old: FaceField,
+    eps_new: FaceField,
+    source: FaceField,
     p_in: wp.array(dtype=float),
     max_speed_in: wp.array(dtype=wp.float32),
     # Out:
-    u_out: wp.array(dtype=float),
-    v_out: wp.array(dtype=float),
-    w_out: wp.array(dtype=float),
+    velocity_out: FaceField,
     max_speed_bits_out: wp.array(dtype=wp.int32),
 ):
     """Ghost path: u* on the listed free faces (component, i, j, k), boundary ghosts resolved per stencil point."""
@@ -336,19 +298,16 @@ def predict_listed(
     dt = dt_in[0]
     if f[0] == 0:
         predict_face(
-            grid, maps, 0, 1, idx, scheme, viscosity, density, body_force[0], dt, u_in, v_in, w_in,
-            eps_u_old, eps_v_old, eps_w_old, eps_u_new, eps_v_new, eps_w_new, source_u, source_v, source_w,
-            p_in, u_out, v_out, w_out, max_speed_in, max_speed_bits_out,
+            grid, maps, 0, 1, idx, scheme, viscosity, density, body_force[0], dt,
+            velocity_in, eps_old, eps_new, source, p_in, velocity_out, max_speed_in, max_speed_bits_out,
         )  # fmt: skip
     elif f[0] == 1:
         predict_face(
-            grid, maps, 1, 1, idx, scheme, viscosity, density, body_force[1], dt, u_in, v_in, w_in,
-            eps_u_old, eps_v_old, eps_w_old, eps_u_new, eps_v_new, eps_w_new, source_u, source_v, source_w,
-            p_in, u_out, v_out, w_out, max_speed_in, max_speed_bits_out,
+            grid, maps, 1, 1, idx, scheme, viscosity, density, body_force[1], dt,
+            velocity_in, eps_old, eps_new, source, p_in, velocity_out, max_speed_in, max_speed_bits_out,
         )  # fmt: skip
     else:
         predict_face(
-            grid, maps, 2, 1, idx, scheme, viscosity, density, body_force[2], dt, u_in, v_in, w_in,
-            eps_u_old, eps_v_old, eps_w_old, eps_u_new, eps_v_new, eps_w_new, source_u, source_v, source_w,
-            p_in, u_out, v_out, w_out, max_speed_in, max_speed_bits_out,
+            grid, maps, 2, 1, idx, scheme, viscosity, density, body_force[2], dt,
+            velocity_in, eps_old, eps_new, source, p_in, velocity_out, max_speed_in, max_speed_bits_out,
         )  # fmt: skip

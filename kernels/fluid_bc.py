@@ -25,7 +25,7 @@ value is ``scale * value(mirror) + offset`` of an interior face.
   outlet, and the wrapped index for a periodic pair (face ``n_a`` is a copy of
   face 0).
 
-Pressure ghosts (:func:`cell_pressure`): ``2 p_0 - p`` on a pressure outlet
+Pressure ghosts (:func:`cell_ghost`): ``2 p_0 - p`` on a pressure outlet
 (so ``p = p_0`` on the boundary face), the wrapped cell for periodic, the
 mirrored cell (zero gradient) on walls.
 
@@ -84,6 +84,25 @@ def wrap(x: int, n: int):
 
 
 @wp.func
+def cell_mirror(grid: MacGrid, b: int, x: int):
+    """(in-range coordinate, domain face 2 b + side, its BC_* kind) of the out-of-range cell coordinate
+    ``x`` along ``b``: wrapped on a periodic pair, else mirrored about the boundary face (-1 -> 0,
+    -2 -> 1, n -> n - 1)."""
+    n = grid.shape[b]
+    side = int(0)
+    if x >= n:
+        side = 1
+    face = 2 * b + side
+    kind = grid.bc_type[face]
+    if kind == BC_PERIODIC:
+        return wrap(x, n), face, kind
+    mirror = -1 - x
+    if side == 1:
+        mirror = 2 * n - 1 - x
+    return wp.clamp(mirror, 0, n - 1), face, kind
+
+
+@wp.func
 def ghost_face(grid: MacGrid, comp: int, idx: wp.vec3i):
     """Resolve an index of velocity component ``comp`` to (in-range index, scale, offset)."""
     m = wp.vec3i(idx[0], idx[1], idx[2])
@@ -110,151 +129,32 @@ def ghost_face(grid: MacGrid, comp: int, idx: wp.vec3i):
                     m[b] = wp.clamp(2 * xb - x, 0, n)
                     offset += scale * 2.0 * grid.bc_velocity[face, b]
                     scale = -scale
-        else:
-            if x < 0 or x >= n:
-                side = int(0)
-                if x >= n:
-                    side = 1
-                face = 2 * b + side
-                kind = grid.bc_type[face]
-                if kind == BC_PERIODIC:
-                    m[b] = wrap(x, n)
-                else:
-                    mirror = -1 - x
-                    if side == 1:
-                        mirror = 2 * n - 1 - x
-                    m[b] = wp.clamp(mirror, 0, n - 1)
-                    if kind == BC_VELOCITY:
-                        offset += scale * 2.0 * grid.bc_velocity[face, comp]
-                        scale = -scale
+        elif x < 0 or x >= n:
+            mb, face, kind = cell_mirror(grid, b, x)
+            m[b] = mb
+            if kind == BC_VELOCITY:
+                offset += scale * 2.0 * grid.bc_velocity[face, comp]
+                scale = -scale
     return m, scale, offset
-
-
-@wp.func
-def component(
-    u: wp.array3d(dtype=float), v: wp.array3d(dtype=float), w: wp.array3d(dtype=float), comp: int, m: wp.vec3i
-):
-    """Entry ``m`` (in range) of the array of component ``comp``."""
-    if comp == 0:
-        return u[m[0], m[1], m[2]]
-    if comp == 1:
-        return v[m[0], m[1], m[2]]
-    return w[m[0], m[1], m[2]]
-
-
-@wp.func
-def face_velocity(
-    grid: MacGrid,
-    u: wp.array3d(dtype=float),
-    v: wp.array3d(dtype=float),
-    w: wp.array3d(dtype=float),
-    comp: int,
-    idx: wp.vec3i,
-):
-    """Interstitial velocity [m/s] of component ``comp`` at face ``idx`` (ghosts resolved)."""
-    m, scale, offset = ghost_face(grid, comp, idx)
-    return scale * component(u, v, w, comp, m) + offset
-
-
-@wp.func
-def face_flux(
-    grid: MacGrid,
-    u: wp.array3d(dtype=float),
-    v: wp.array3d(dtype=float),
-    w: wp.array3d(dtype=float),
-    eps_u: wp.array3d(dtype=float),
-    eps_v: wp.array3d(dtype=float),
-    eps_w: wp.array3d(dtype=float),
-    comp: int,
-    idx: wp.vec3i,
-):
-    """Superficial velocity q = eps_f u [m/s] of component ``comp`` at face ``idx`` (ghost porosity mirrored)."""
-    m, scale, offset = ghost_face(grid, comp, idx)
-    return component(eps_u, eps_v, eps_w, comp, m) * (scale * component(u, v, w, comp, m) + offset)
 
 
 @wp.func
 def cell_ghost(grid: MacGrid, idx: wp.vec3i):
-    """:func:`cell_value`'s ghost of cell ``idx`` as (in-range index, scale, offset / outlet_weight)."""
+    """The ghost of cell ``idx`` as (in-range index, scale, offset / outlet_weight): a cell-centred value
+    there is ``scale value[index] + outlet_weight offset``, wrapped (periodic), mirrored (walls),
+    ``2 outlet_weight p_0 - value`` (pressure outlet)."""
     m = wp.vec3i(idx[0], idx[1], idx[2])
     scale = float(1.0)
     offset = float(0.0)
     for b in range(3):
-        n = grid.shape[b]
         x = m[b]
-        if x < 0 or x >= n:
-            side = int(0)
-            if x >= n:
-                side = 1
-            face = 2 * b + side
-            kind = grid.bc_type[face]
-            if kind == BC_PERIODIC:
-                m[b] = wrap(x, n)
-            else:
-                mirror = -1 - x
-                if side == 1:
-                    mirror = 2 * n - 1 - x
-                m[b] = wp.clamp(mirror, 0, n - 1)
-                if kind == BC_PRESSURE:
-                    offset += scale * 2.0 * grid.bc_pressure[face]
-                    scale = -scale
+        if x < 0 or x >= grid.shape[b]:
+            mb, face, kind = cell_mirror(grid, b, x)
+            m[b] = mb
+            if kind == BC_PRESSURE:
+                offset += scale * 2.0 * grid.bc_pressure[face]
+                scale = -scale
     return m, scale, offset
-
-
-@wp.func
-def cell_value(grid: MacGrid, field: wp.array3d(dtype=float), idx: wp.vec3i, outlet_weight: float):
-    """Cell-centred ``field`` at ``idx``, ghosts resolved: wrapped (periodic), mirrored (walls),
-    ``2 outlet_weight p_0 - field`` (pressure outlet)."""
-    m, scale, offset = cell_ghost(grid, idx)
-    return scale * field[m[0], m[1], m[2]] + outlet_weight * offset
-
-
-@wp.func
-def cell_pressure(grid: MacGrid, p: wp.array3d(dtype=float), idx: wp.vec3i):
-    """Relative pressure [Pa] of cell ``idx``; on an outlet the ghost is 2 p_0 - p."""
-    return cell_value(grid, p, idx, 1.0)
-
-
-@wp.func
-def cell_increment(grid: MacGrid, dp: wp.array3d(dtype=float), idx: wp.vec3i):
-    """A pressure increment of cell ``idx``; on an outlet (p_0 held) the ghost is -dp."""
-    return cell_value(grid, dp, idx, 0.0)
-
-
-@wp.func
-def face_is_free(grid: MacGrid, comp: int, idx: wp.vec3i):
-    """True where the face velocity is advanced by the fluid (not held at a prescribed value)."""
-    f = idx[comp]
-    n = grid.shape[comp]
-    if f > 0 and f < n:
-        return True
-    side = int(0)
-    if f == n:
-        side = 1
-    kind = grid.bc_type[2 * comp + side]
-    return kind == BC_PRESSURE or kind == BC_PERIODIC
-
-
-@wp.func
-def face_pressure_weight(grid: MacGrid, comp: int, f: int):
-    """How strongly the pressure of an adjacent cell moves face ``f`` along ``comp``: 0, 1 or 2.
-
-    0: prescribed face (or a periodic axis of one cell, where both sides are the
-    same cell); 1: interior or periodic face; 2: pressure-outlet face, whose far
-    side is the ghost 2 p_0 - p, half a cell away.
-    """
-    n = grid.shape[comp]
-    if f > 0 and f < n:
-        return 1.0
-    side = int(0)
-    if f == n:
-        side = 1
-    kind = grid.bc_type[2 * comp + side]
-    if kind == BC_PRESSURE:
-        return 2.0
-    if kind == BC_PERIODIC and n > 1:
-        return 1.0
-    return 0.0
 
 
 # ---------------------------------------------------------------------- flat arrays, ghost maps (hot kernels)
@@ -338,40 +238,45 @@ def cell_flat(grid: MacGrid, idx: wp.vec3i):
     return idx[0] * grid.cell_strides[0] + idx[1] * grid.cell_strides[1] + idx[2]
 
 
+@wp.struct
+class FaceField:
+    """A field on the faces: the flat arrays of its three components (u-, v- and w-faces)."""
+
+    u: wp.array(dtype=float)
+    v: wp.array(dtype=float)
+    w: wp.array(dtype=float)
+
+
 @wp.func(inline=True)
-def face_load(u: wp.array(dtype=float), v: wp.array(dtype=float), w: wp.array(dtype=float), c: int, f: int):
+def face_load(field: FaceField, c: int, f: int):
     """Entry ``f`` of the (flat) array of component ``c``."""
     if c == 0:
-        return u[f]
+        return field.u[f]
     if c == 1:
-        return v[f]
-    return w[f]
+        return field.v[f]
+    return field.w[f]
 
 
 @wp.func(inline=True)
-def face_store(
-    u_out: wp.array(dtype=float), v_out: wp.array(dtype=float), w_out: wp.array(dtype=float), c: int, f: int, x: float
-):
+def face_store(field_out: FaceField, c: int, f: int, x: float):
     """Entry ``f`` of the (flat) array of component ``c`` = x."""
     if c == 0:
-        u_out[f] = x
+        field_out.u[f] = x
     elif c == 1:
-        v_out[f] = x
+        field_out.v[f] = x
     else:
-        w_out[f] = x
+        field_out.w[f] = x
 
 
 @wp.func(inline=True)
-def face_atomic_add(
-    u_out: wp.array(dtype=float), v_out: wp.array(dtype=float), w_out: wp.array(dtype=float), c: int, f: int, x: float
-):
+def face_atomic_add(field_out: FaceField, c: int, f: int, x: float):
     """Entry ``f`` of the (flat) array of component ``c`` += x, atomically."""
     if c == 0:
-        wp.atomic_add(u_out, f, x)
+        wp.atomic_add(field_out.u, f, x)
     elif c == 1:
-        wp.atomic_add(v_out, f, x)
+        wp.atomic_add(field_out.v, f, x)
     else:
-        wp.atomic_add(w_out, f, x)
+        wp.atomic_add(field_out.w, f, x)
 
 
 @wp.func(inline=True)
@@ -384,38 +289,24 @@ def shifted(idx: wp.vec3i, b: int, x: int):
 
 @wp.func(inline=True)
 def face_at(
-    grid: MacGrid,
-    maps: GhostMaps,
-    u: wp.array(dtype=float),
-    v: wp.array(dtype=float),
-    w: wp.array(dtype=float),
-    c: int,
-    idx: wp.vec3i,
-    flat: int,
-    b: int,
-    x: int,
-    checked: int,
+    grid: MacGrid, maps: GhostMaps, vel: FaceField, c: int, idx: wp.vec3i, flat: int, b: int, x: int, checked: int
 ):
     """Interstitial velocity [m/s] of component ``c`` at ``idx`` (flat index ``flat``) moved to ``x``
     along ``b``; ``checked``: the ghost resolved from the map, ``scale u[mirror] + offset``."""
     stride = grid.face_strides[c, b]
     if checked == 0:
-        return face_load(u, v, w, c, flat + (x - idx[b]) * stride)
+        return face_load(vel, c, flat + (x - idx[b]) * stride)
     t = (3 * c + b) * maps.span + x + GHOST_REACH
-    vel = face_load(u, v, w, c, flat + (maps.face_coord[t] - idx[b]) * stride)
-    return maps.face_scale[t] * vel + maps.face_offset[t]
+    value = face_load(vel, c, flat + (maps.face_coord[t] - idx[b]) * stride)
+    return maps.face_scale[t] * value + maps.face_offset[t]
 
 
 @wp.func(inline=True)
 def face_state_at(
     grid: MacGrid,
     maps: GhostMaps,
-    u: wp.array(dtype=float),
-    v: wp.array(dtype=float),
-    w: wp.array(dtype=float),
-    eps_u: wp.array(dtype=float),
-    eps_v: wp.array(dtype=float),
-    eps_w: wp.array(dtype=float),
+    vel: FaceField,
+    eps: FaceField,
     c: int,
     idx: wp.vec3i,
     flat: int,
@@ -428,24 +319,20 @@ def face_state_at(
     stride = grid.face_strides[c, b]
     if checked == 0:
         f = flat + (x - idx[b]) * stride
-        vel = face_load(u, v, w, c, f)
-        return vel, face_load(eps_u, eps_v, eps_w, c, f) * vel
+        value = face_load(vel, c, f)
+        return value, face_load(eps, c, f) * value
     t = (3 * c + b) * maps.span + x + GHOST_REACH
     f = flat + (maps.face_coord[t] - idx[b]) * stride
-    vel = maps.face_scale[t] * face_load(u, v, w, c, f) + maps.face_offset[t]
-    return vel, face_load(eps_u, eps_v, eps_w, c, f) * vel
+    value = maps.face_scale[t] * face_load(vel, c, f) + maps.face_offset[t]
+    return value, face_load(eps, c, f) * value
 
 
 @wp.func(inline=True)
 def face_flux_at(
     grid: MacGrid,
     maps: GhostMaps,
-    u: wp.array(dtype=float),
-    v: wp.array(dtype=float),
-    w: wp.array(dtype=float),
-    eps_u: wp.array(dtype=float),
-    eps_v: wp.array(dtype=float),
-    eps_w: wp.array(dtype=float),
+    vel: FaceField,
+    eps: FaceField,
     c: int,
     idx: wp.vec3i,
     flat: int,
@@ -454,7 +341,7 @@ def face_flux_at(
     checked: int,
 ):
     """Superficial velocity q = eps u [m/s] of component ``c`` at ``idx`` moved to ``x`` along ``b``."""
-    vel, q = face_state_at(grid, maps, u, v, w, eps_u, eps_v, eps_w, c, idx, flat, b, x, checked)
+    value, q = face_state_at(grid, maps, vel, eps, c, idx, flat, b, x, checked)
     return q
 
 
@@ -470,7 +357,7 @@ def cell_at(
     outlet_weight: float,
     checked: int,
 ):
-    """:func:`cell_value` of the (flat) ``field`` at cell ``idx`` (flat index ``flat``, perhaps out of
+    """The (flat) cell-centred ``field`` at cell ``idx`` (flat index ``flat``, perhaps out of
     range along ``b``) moved to ``x`` along ``b``; the other coordinates in range."""
     stride = grid.cell_strides[b]
     if checked == 0:
@@ -490,7 +377,8 @@ def boundary_kind(grid: MacGrid, b: int, high: bool):
 
 @wp.func(inline=True)
 def face_free_at(grid: MacGrid, c: int, f: int):
-    """:func:`face_is_free` for coordinate ``f`` along ``c`` of a face of component ``c``."""
+    """True where the face at coordinate ``f`` along ``c`` (component ``c``) is advanced by the fluid: interior,
+    pressure outlet or periodic (not held at a prescribed velocity)."""
     n = grid.shape[c]
     if f > 0 and f < n:
         return True
@@ -500,7 +388,11 @@ def face_free_at(grid: MacGrid, c: int, f: int):
 
 @wp.func(inline=True)
 def face_weight_at(grid: MacGrid, c: int, f: int):
-    """:func:`face_pressure_weight` (0, 1 or 2) of the face at coordinate ``f`` along ``c``."""
+    """How strongly the pressure of an adjacent cell moves the face at coordinate ``f`` along ``c``: 0, 1 or 2.
+
+    0: prescribed face (or a periodic axis of one cell, where both sides are the same cell); 1: interior
+    or periodic face; 2: pressure-outlet face, whose far side is the ghost 2 p_0 - p, half a cell away.
+    """
     n = grid.shape[c]
     if f > 0 and f < n:
         return 1.0

@@ -55,6 +55,7 @@ import warp as wp
 
 from .fluid_bc import (
     BC_PERIODIC,
+    FaceField,
     GhostMaps,
     MacGrid,
     cell_at,
@@ -101,12 +102,8 @@ def continuity_balance(
     inv_bulk: float,
     density: float,
     dt: float,
-    u: wp.array(dtype=float),
-    v: wp.array(dtype=float),
-    w: wp.array(dtype=float),
-    eps_u: wp.array(dtype=float),
-    eps_v: wp.array(dtype=float),
-    eps_w: wp.array(dtype=float),
+    vel: FaceField,
+    eps: FaceField,
     source: float,
     dp_cell: float,
     idx: wp.vec3i,
@@ -122,10 +119,10 @@ def continuity_balance(
     for a in range(3):
         lo = face_flat(grid, a, idx)
         hi = lo + grid.face_strides[a, a]
-        eps_lo = face_load(eps_u, eps_v, eps_w, a, lo)
-        eps_hi = face_load(eps_u, eps_v, eps_w, a, hi)
-        flux_hi = eps_hi * face_load(u, v, w, a, hi)
-        flux_lo = eps_lo * face_load(u, v, w, a, lo)
+        eps_lo = face_load(eps, a, lo)
+        eps_hi = face_load(eps, a, hi)
+        flux_hi = eps_hi * face_load(vel, a, hi)
+        flux_lo = eps_lo * face_load(vel, a, lo)
         div += (flux_hi - flux_lo) * grid.inv_spacing[a]
         c = dt / density * grid.inv_spacing[a] * grid.inv_spacing[a]
         w_lo = face_weight_at(grid, a, idx[a])
@@ -168,16 +165,9 @@ def record_residual(value: float, residual_bits_inout: wp.array(dtype=wp.int32),
 
 
 @wp.func(inline=True)
-def add_face(
-    u_inout: wp.array(dtype=float),
-    v_inout: wp.array(dtype=float),
-    w_inout: wp.array(dtype=float),
-    a: int,
-    f: int,
-    value: float,
-):
-    """component(a)[f] += value (a plain read--modify--write: callers guarantee exclusive faces)."""
-    face_store(u_inout, v_inout, w_inout, a, f, face_load(u_inout, v_inout, w_inout, a, f) + value)
+def add_face(vel_inout: FaceField, a: int, f: int, value: float):
+    """Entry ``f`` of component ``a`` += value (a plain read--modify--write: callers guarantee exclusive faces)."""
+    face_store(vel_inout, a, f, face_load(vel_inout, a, f) + value)
 
 
 @wp.func(inline=True)
@@ -185,9 +175,7 @@ def correct_faces(
     grid: MacGrid,
     idx: wp.vec3i,
     du: wp.vec3,
-    u_inout: wp.array(dtype=float),
-    v_inout: wp.array(dtype=float),
-    w_inout: wp.array(dtype=float),
+    vel_inout: FaceField,
 ):
     """The six faces of cell ``idx`` after its pressure change: along each axis a, u_lo -= w_lo du_a,
     u_hi += w_hi du_a, then the periodic twins of boundary faces.
@@ -207,20 +195,20 @@ def correct_faces(
         lo[a] = face_flat(grid, a, idx)
         w_lo[a] = face_weight_at(grid, a, idx[a])
         w_hi[a] = face_weight_at(grid, a, idx[a] + 1)
-        old_lo[a] = face_load(u_inout, v_inout, w_inout, a, lo[a])  # every axis has n + 1 faces: lo + stride exists
-        old_hi[a] = face_load(u_inout, v_inout, w_inout, a, lo[a] + grid.face_strides[a, a])
+        old_lo[a] = face_load(vel_inout, a, lo[a])  # every axis has n + 1 faces: lo + stride exists
+        old_hi[a] = face_load(vel_inout, a, lo[a] + grid.face_strides[a, a])
     for a in range(3):
         if w_lo[a] > 0.0:
-            face_store(u_inout, v_inout, w_inout, a, lo[a], old_lo[a] + -w_lo[a] * du[a])
+            face_store(vel_inout, a, lo[a], old_lo[a] + -w_lo[a] * du[a])
         if w_hi[a] > 0.0:
-            face_store(u_inout, v_inout, w_inout, a, lo[a] + grid.face_strides[a, a], old_hi[a] + w_hi[a] * du[a])
+            face_store(vel_inout, a, lo[a] + grid.face_strides[a, a], old_hi[a] + w_hi[a] * du[a])
     for a in range(3):
         n = grid.shape[a]
         stride = grid.face_strides[a, a]
         if w_lo[a] > 0.0 and idx[a] == 0 and grid.bc_type[2 * a] == BC_PERIODIC:
-            add_face(u_inout, v_inout, w_inout, a, lo[a] + n * stride, -w_lo[a] * du[a])
+            add_face(vel_inout, a, lo[a] + n * stride, -w_lo[a] * du[a])
         if w_hi[a] > 0.0 and idx[a] + 1 == n and grid.bc_type[2 * a + 1] == BC_PERIODIC:
-            add_face(u_inout, v_inout, w_inout, a, lo[a] + stride - n * stride, w_hi[a] * du[a])
+            add_face(vel_inout, a, lo[a] + stride - n * stride, w_hi[a] * du[a])
 
 
 @wp.kernel
@@ -232,17 +220,11 @@ def hsmac_begin(
     inv_bulk: float,
     dt_in: wp.array(dtype=float),
     # State in:
-    u_star: wp.array(dtype=float),
-    v_star: wp.array(dtype=float),
-    w_star: wp.array(dtype=float),
-    eps_u: wp.array(dtype=float),
-    eps_v: wp.array(dtype=float),
-    eps_w: wp.array(dtype=float),
+    velocity_star: FaceField,
+    eps: FaceField,
     cell_source: wp.array(dtype=float),
     # Out:
-    u_out: wp.array(dtype=float),
-    v_out: wp.array(dtype=float),
-    w_out: wp.array(dtype=float),
+    velocity_out: FaceField,
     dp_step_out: wp.array(dtype=float),
     residual_bits_inout: wp.array(dtype=wp.int32),
     stats_out: wp.array(dtype=int),
@@ -258,18 +240,18 @@ def hsmac_begin(
     i, j, k = idx[0], idx[1], idx[2]
     if j < ny and k < nz and face_free_at(grid, 0, i):
         f = face_flat(grid, 0, idx)
-        u_out[f] = u_star[f]
+        velocity_out.u[f] = velocity_star.u[f]
     if i < nx and k < nz and face_free_at(grid, 1, j):
         f = face_flat(grid, 1, idx)
-        v_out[f] = v_star[f]
+        velocity_out.v[f] = velocity_star.v[f]
     if i < nx and j < ny and face_free_at(grid, 2, k):
         f = face_flat(grid, 2, idx)
-        w_out[f] = w_star[f]
+        velocity_out.w[f] = velocity_star.w[f]
     if i < nx and j < ny and k < nz:
         c = cell_flat(grid, idx)
         dp_step_out[c] = 0.0
         r, diagonal, eps_mean = continuity_balance(
-            grid, inv_bulk, density, dt_in[0], u_star, v_star, w_star, eps_u, eps_v, eps_w, cell_source[c], 0.0, idx
+            grid, inv_bulk, density, dt_in[0], velocity_star, eps, cell_source[c], 0.0, idx
         )
         record_residual(residual_norm(r, eps_mean), residual_bits_inout, t, slots)
     if i == 0 and j == 0 and k == 0:
@@ -285,12 +267,8 @@ def hsmac_cell_jacobi(
     inv_bulk: float,
     dt_in: wp.array(dtype=float),
     # State in:
-    u_in: wp.array(dtype=float),
-    v_in: wp.array(dtype=float),
-    w_in: wp.array(dtype=float),
-    eps_u: wp.array(dtype=float),
-    eps_v: wp.array(dtype=float),
-    eps_w: wp.array(dtype=float),
+    velocity_in: FaceField,
+    eps: FaceField,
     cell_source: wp.array(dtype=float),
     # Out:
     dp_step_inout: wp.array(dtype=float),
@@ -302,7 +280,7 @@ def hsmac_cell_jacobi(
     idx = unravel(c, grid.shape[1], grid.shape[2])
     dp_cell = dp_step_inout[c]
     r, diagonal, eps_mean = continuity_balance(
-        grid, inv_bulk, density, dt_in[0], u_in, v_in, w_in, eps_u, eps_v, eps_w, cell_source[c], dp_cell, idx
+        grid, inv_bulk, density, dt_in[0], velocity_in, eps, cell_source[c], dp_cell, idx
     )
     dp = pressure_correction(r, diagonal, relaxation)
     dp_step_inout[c] = dp_cell + dp
@@ -317,9 +295,7 @@ def jacobi_face(
     idx: wp.vec3i,
     scale: float,
     dp_in: wp.array(dtype=float),
-    u_inout: wp.array(dtype=float),
-    v_inout: wp.array(dtype=float),
-    w_inout: wp.array(dtype=float),
+    velocity_inout: FaceField,
 ):
     """u += dt (dp_lo - dp_hi) / (rho_f dx_a) on the a-face ``idx`` if the pressure moves it."""
     x = idx[a]
@@ -328,7 +304,7 @@ def jacobi_face(
     c = cell_flat(grid, idx)
     dp_lo = cell_at(grid, maps, dp_in, idx, c, a, x - 1, 0.0, 1)
     dp_hi = cell_at(grid, maps, dp_in, idx, c, a, x, 0.0, 1)
-    add_face(u_inout, v_inout, w_inout, a, face_flat(grid, a, idx), scale * grid.inv_spacing[a] * (dp_lo - dp_hi))
+    add_face(velocity_inout, a, face_flat(grid, a, idx), scale * grid.inv_spacing[a] * (dp_lo - dp_hi))
 
 
 @wp.kernel
@@ -341,9 +317,7 @@ def hsmac_face_jacobi(
     # State in:
     dp_in: wp.array(dtype=float),
     # Out:
-    u_inout: wp.array(dtype=float),
-    v_inout: wp.array(dtype=float),
-    w_inout: wp.array(dtype=float),
+    velocity_inout: FaceField,
 ):
     """Jacobi pass 2: u += dt (dp_lo - dp_hi) / (rho_f dx_a) on every free face, all three components.
 
@@ -354,11 +328,11 @@ def hsmac_face_jacobi(
     i, j, k = idx[0], idx[1], idx[2]
     scale = dt_in[0] / density
     if j < ny and k < nz:
-        jacobi_face(grid, maps, 0, idx, scale, dp_in, u_inout, v_inout, w_inout)
+        jacobi_face(grid, maps, 0, idx, scale, dp_in, velocity_inout)
     if i < nx and k < nz:
-        jacobi_face(grid, maps, 1, idx, scale, dp_in, u_inout, v_inout, w_inout)
+        jacobi_face(grid, maps, 1, idx, scale, dp_in, velocity_inout)
     if i < nx and j < ny:
-        jacobi_face(grid, maps, 2, idx, scale, dp_in, u_inout, v_inout, w_inout)
+        jacobi_face(grid, maps, 2, idx, scale, dp_in, velocity_inout)
 
 
 @wp.kernel
@@ -371,14 +345,10 @@ def hsmac_cell_red_black(
     inv_bulk: float,
     dt_in: wp.array(dtype=float),
     # State in:
-    eps_u: wp.array(dtype=float),
-    eps_v: wp.array(dtype=float),
-    eps_w: wp.array(dtype=float),
+    eps: FaceField,
     cell_source: wp.array(dtype=float),
     # Out:
-    u_inout: wp.array(dtype=float),
-    v_inout: wp.array(dtype=float),
-    w_inout: wp.array(dtype=float),
+    velocity_inout: FaceField,
     dp_step_inout: wp.array(dtype=float),
 ):
     """One colour of a red--black sweep: cells with (i + j + k) % 2 == color correct p and their faces.
@@ -395,13 +365,13 @@ def hsmac_cell_red_black(
     c = cell_flat(grid, idx)
     dp_cell = dp_step_inout[c]
     r, diagonal, eps_mean = continuity_balance(
-        grid, inv_bulk, density, dt, u_inout, v_inout, w_inout, eps_u, eps_v, eps_w, cell_source[c], dp_cell, idx
+        grid, inv_bulk, density, dt, velocity_inout, eps, cell_source[c], dp_cell, idx
     )
     dp = pressure_correction(r, diagonal, relaxation)
     dp_step_inout[c] = dp_cell + dp
     scale = dt / density
     du = wp.vec3(scale * grid.inv_spacing[0] * dp, scale * grid.inv_spacing[1] * dp, scale * grid.inv_spacing[2] * dp)
-    correct_faces(grid, idx, du, u_inout, v_inout, w_inout)
+    correct_faces(grid, idx, du, velocity_inout)
 
 
 @wp.kernel
@@ -413,12 +383,8 @@ def hsmac_residual(
     inv_bulk: float,
     dt_in: wp.array(dtype=float),
     # State in:
-    u_in: wp.array(dtype=float),
-    v_in: wp.array(dtype=float),
-    w_in: wp.array(dtype=float),
-    eps_u: wp.array(dtype=float),
-    eps_v: wp.array(dtype=float),
-    eps_w: wp.array(dtype=float),
+    velocity_in: FaceField,
+    eps: FaceField,
     cell_source: wp.array(dtype=float),
     dp_step: wp.array(dtype=float),
     # Out:
@@ -429,7 +395,7 @@ def hsmac_residual(
     c = wp.tid()
     idx = unravel(c, grid.shape[1], grid.shape[2])
     r, diagonal, eps_mean = continuity_balance(
-        grid, inv_bulk, density, dt_in[0], u_in, v_in, w_in, eps_u, eps_v, eps_w, cell_source[c], dp_step[c], idx
+        grid, inv_bulk, density, dt_in[0], velocity_in, eps, cell_source[c], dp_step[c], idx
     )
     record_residual(residual_norm(r, eps_mean), residual_bits_inout, c, slots)
 
@@ -480,14 +446,10 @@ def hsmac_finish(
     commit_porosity: int,
     # State in:
     dp_step: wp.array(dtype=float),
-    eps_u: wp.array(dtype=float),
-    eps_v: wp.array(dtype=float),
-    eps_w: wp.array(dtype=float),
+    eps: FaceField,
     # Out:
     p_inout: wp.array(dtype=float),
-    eps_u_prev_out: wp.array(dtype=float),
-    eps_v_prev_out: wp.array(dtype=float),
-    eps_w_prev_out: wp.array(dtype=float),
+    eps_prev_out: FaceField,
 ):
     """p^{n+1} = p^n + (accumulated increment of the solve); with ``commit_porosity`` (the end of a fluid
     step) also eps_prev = eps on every face.  Launched over the (n_x + 1)(n_y + 1)(n_z + 1) nodes."""
@@ -500,10 +462,10 @@ def hsmac_finish(
     if commit_porosity != 0:
         if j < ny and k < nz:
             f = face_flat(grid, 0, idx)
-            eps_u_prev_out[f] = eps_u[f]
+            eps_prev_out.u[f] = eps.u[f]
         if i < nx and k < nz:
             f = face_flat(grid, 1, idx)
-            eps_v_prev_out[f] = eps_v[f]
+            eps_prev_out.v[f] = eps.v[f]
         if i < nx and j < ny:
             f = face_flat(grid, 2, idx)
-            eps_w_prev_out[f] = eps_w[f]
+            eps_prev_out.w[f] = eps.w[f]

@@ -128,15 +128,29 @@ def _decorated(fn: ast.FunctionDef) -> bool:
     return False
 
 
-def _root(node) -> str | None:
+def _root_node(node):
+    """The name ``a`` of ``a[...]``, ``a.u[...]``, ``a.u`` (the node itself for a name)."""
     while isinstance(node, (ast.Subscript, ast.Attribute)):
         node = node.value
+    return node
+
+
+def _root(node) -> str | None:
+    node = _root_node(node)
     return node.id if isinstance(node, ast.Name) else None
 
 
+#: structs that hold evolving arrays (checked as an array is; other structs' arrays are tables built
+#: once at set-up and are not checked)
+STATE_STRUCTS = {"FaceField"}
+
+
 def _is_array(arg: ast.arg) -> bool:
-    """An array parameter (a struct's arrays are tables built once at set-up; they are not checked)."""
-    return arg.annotation is not None and "array" in ast.unparse(arg.annotation)
+    """An array parameter, or a struct of evolving arrays (:data:`STATE_STRUCTS`)."""
+    if arg.annotation is None:
+        return False
+    text = ast.unparse(arg.annotation)
+    return "array" in text or text in STATE_STRUCTS
 
 
 def _statement_chains(fn: ast.FunctionDef) -> dict[int, tuple]:
@@ -191,7 +205,7 @@ def parameter_use(sources: list[str]) -> dict[str, dict[str, tuple[bool, bool]]]
                 for t in node.targets if isinstance(node, ast.Assign) else [node.target]:
                     if isinstance(t, ast.Subscript) and _root(t) in params:
                         stores.append((_root(t), (chain[id(t)], 1)))
-                        skip.add(id(t.value))
+                        skip.add(id(_root_node(t)))
                         if isinstance(node, ast.AugAssign):
                             reads.append((_root(t), (chain[id(t)], 0)))
             elif isinstance(node, ast.Attribute) and node.attr == "shape":
@@ -200,15 +214,14 @@ def parameter_use(sources: list[str]) -> dict[str, dict[str, tuple[bool, bool]]]
                 callee = node.func.attr if isinstance(node.func, ast.Attribute) else getattr(node.func, "id", "")
                 args = [(i, a) for i, a in enumerate(node.args)] + [(k.arg, k.value) for k in node.keywords]
                 for key, a in args:
-                    if isinstance(a, ast.Name) and a.id in params:
-                        if callee in ATOMICS and key == 0:
-                            stores.append((a.id, (chain[id(node)], 1)))
-                            skip.add(id(a))
-                        elif callee in fns:
-                            cparams = [c.arg for c in fns[callee].args.args]
-                            target = cparams[key] if isinstance(key, int) else key
-                            calls.append((a.id, callee, target, chain[id(node)]))
-                            skip.add(id(a))
+                    if callee in ATOMICS and key == 0 and _root(a) in params:  # (a field of a struct too)
+                        stores.append((_root(a), (chain[id(node)], 1)))
+                        skip.add(id(_root_node(a)))
+                    elif callee in fns and _root(a) in params and isinstance(a, (ast.Name, ast.Attribute)):
+                        cparams = [c.arg for c in fns[callee].args.args]
+                        target = cparams[key] if isinstance(key, int) else key
+                        calls.append((_root(a), callee, target, chain[id(node)]))
+                        skip.add(id(_root_node(a)))
         for node in ast.walk(fn):
             if isinstance(node, ast.Name) and node.id in params and id(node) not in skip:
                 reads.append((node.id, (chain[id(node)], 0)))
@@ -285,13 +298,16 @@ def test_kernel_parameters_come_read_then_written():
     assert bad == [], "\n".join(bad)
 
 
-def test_parameter_check_sees_stores_and_reads_through_functions():
-    """The checker itself, on a made-up module: each misnaming it must report, and none else."""
-    src = """
+PUT = """
 @wp.func
 def put(a_out: wp.array(dtype=float), i: int, x: float):
     a_out[i] = x
+"""
 
+
+def test_parameter_check_sees_stores_and_reads_through_functions():
+    """The checker itself, on a made-up module: each misnaming it must report, and none else."""
+    src = PUT + """
 @wp.func
 def bump(a: wp.array(dtype=float), i: int):
     a[i] += 1.0
@@ -316,6 +332,29 @@ def k(x: wp.array(dtype=float), y_out: wp.array(dtype=float), z_out: wp.array(dt
         "k(z_out): read before stored, so its name should end in _inout",
     ]
     assert misordered_parameters([src]) == ["k: w only read, after y_out"]  # (the funcs are not held to it)
+
+
+def test_parameter_check_sees_the_arrays_of_a_face_field():
+    """A FaceField parameter is checked as an array: stores into its fields, atomics on them and their
+    passing to a function that stores count; a struct of set-up tables (MacGrid) is not checked."""
+    src = """
+@wp.kernel
+def k(a: FaceField, b_out: FaceField, c: FaceField, d_out: FaceField, e_inout: FaceField, h: FaceField,
+      g: MacGrid):
+    i = wp.tid()
+    b_out.u[i] = a.v[i]
+    wp.atomic_add(c.w, i, 1.0)
+    d_out.u[i] = d_out.u[i] + 1.0
+    e_inout.v[i] = 0.0
+    put(h.u, i, a.w[i])
+    g.table[i] = 1.0
+""" + PUT
+    assert sorted(misnamed_parameters([src])) == [
+        "k(c): stored before any read, so its name should end in _out",
+        "k(d_out): read before stored, so its name should end in _inout",
+        "k(e_inout): stored before any read, so its name should end in _out",
+        "k(h): stored before any read, so its name should end in _out",
+    ]
 
 
 # ------------------------------------------------------------------ the step's operations go through warpdem.ops

@@ -197,7 +197,7 @@ class Coupling:
     def sample(self, state, first: bool = False) -> None:
         """After a fluid step: the fluid velocity, acceleration, porosity and pressure force at each particle."""
         f, m, fs = self.fluid, self.model, state.fluid
-        flat = f.flat_view
+        flat, faces = f.flat_view, f.face_field
         p_ex = self.zero_p_ex if state.cell_p_ex is None else state.cell_p_ex
         ops.launch(
             pad_fields,
@@ -205,12 +205,12 @@ class Coupling:
             inputs=[
                 f.mac_grid,
                 self.pad_maps,
-                *flat(fs.face_velocity),
+                faces(fs.face_velocity),
                 flat(fs.cell_p),
                 flat(p_ex),
                 flat(fs.cell_porosity),
             ],
-            outputs=[*flat(self.velocity_pad), *flat(self.pressure_gradient_pad), flat(self.porosity_pad)],
+            outputs=[faces(self.velocity_pad), faces(self.pressure_gradient_pad), flat(self.porosity_pad)],
             device=m.device,
         )
         ops.launch(
@@ -224,8 +224,8 @@ class Coupling:
                 int(first),
                 int(self.config.pressure_force and self.config.pressure_gradient_force),
                 state.particle_x,
-                *flat(self.velocity_pad),
-                *flat(self.pressure_gradient_pad),
+                faces(self.velocity_pad),
+                faces(self.pressure_gradient_pad),
                 flat(self.porosity_pad),
             ],
             outputs=[
@@ -273,7 +273,7 @@ class Coupling:
             face_porosity_from_cells,
             dim=(nx + 1) * (ny + 1) * (nz + 1),
             inputs=[f.mac_grid, f.flat_view(fs.cell_porosity)],
-            outputs=[*f.flat_view(fs.face_porosity), *f.flat_view(f.face_source)],
+            outputs=[f.face_field(fs.face_porosity), f.face_field(f.face_source)],
             device=dev,
         )
 
@@ -339,14 +339,14 @@ class Coupling:
             scatter_exchange,
             dim=m.particle_count,
             inputs=[f.mac_grid, self.origin, f.config.density, self.interval_dt, state.particle_x],
-            outputs=[state.particle_exchange_impulse, *f.flat_view(self.source_pad)],
+            outputs=[state.particle_exchange_impulse, f.face_field(self.source_pad)],
             device=m.device,
         )
         ops.launch(
             fold_exchange,
             dim=self._face_pad_total,
             inputs=[self.pad_maps],
-            outputs=[*f.flat_view(self.source_pad), *f.flat_view(f.face_source)],
+            outputs=[f.face_field(self.source_pad), f.face_field(f.face_source)],
             device=m.device,
         )
 

@@ -3,7 +3,7 @@ and the HSMAC iteration (stage 7, kernels/hsmac.py), launched through :mod:`warp
 
 ``solver`` is a :class:`warpdem.fluid.FluidSolver` (settings, set-up tables, one step's scratch),
 ``state`` the :class:`warpdem.model.FluidState` it advances; the kernels take flat views of the arrays
-(``solver.flat_view``).
+(``solver.flat_view``), the face fields as one argument each (``solver.face_field``).
 """
 
 import numpy as np
@@ -88,24 +88,22 @@ def predict(solver, state, eps_old) -> None:
     untouched).
 
     ``solver`` is a :class:`warpdem.fluid.FluidSolver`, ``state`` a :class:`warpdem.model.FluidState`;
-    ``eps_old`` the (u, v, w) face porosities at the start of the step.  The kernels take flat views
-    of the arrays (``solver.flat_view``).
+    ``eps_old`` the (u, v, w) face porosities at the start of the step.
     """
-    s = solver
-    flat = s.flat_view
+    s, faces = solver, solver.face_field
     common = [
         s.config.viscosity,
         s.config.density,
         vec3(*s.config.body_force),
         s.dt,
-        *flat(state.face_velocity),
-        *flat(eps_old),
-        *flat(state.face_porosity),
-        *flat(s.face_source),
-        flat(state.cell_p),
+        faces(state.face_velocity),
+        faces(eps_old),
+        faces(state.face_porosity),
+        faces(s.face_source),
+        s.flat_view(state.cell_p),
         s.max_speed,
     ]
-    outputs = [*flat(s.velocity_star), s.max_speed_bits]
+    outputs = [faces(s.velocity_star), s.max_speed_bits]
     if s.predict_box is not None:
         box = s.predict_box
         ops.launch(
@@ -139,23 +137,31 @@ def _nodes(solver) -> int:
 def _sweep(solver, state) -> None:
     """One HSMAC sweep over every cell (2 launches: red then black, or the Jacobi cell and face passes)."""
     s, c, dev, flat = solver, solver.config, solver.device, solver.flat_view
-    vel, eps = flat(state.face_velocity), flat(state.face_porosity)
+    vel, eps = s.face_field(state.face_velocity), s.face_field(state.face_porosity)
     if s.red_black:
         nx, ny, nz = s.cell_shape
         for color in (0, 1):
             ops.launch(
                 hsmac_cell_red_black,
                 dim=((nx + 1) // 2) * ny * nz,
-                inputs=[s.mac_grid, color, s.relaxation, c.density, c.inverse_bulk_modulus, s.dt]
-                + [*eps, flat(s.cell_source)],
-                outputs=[*vel, flat(s.dp_step)],
+                inputs=[
+                    s.mac_grid,
+                    color,
+                    s.relaxation,
+                    c.density,
+                    c.inverse_bulk_modulus,
+                    s.dt,
+                    eps,
+                    flat(s.cell_source),
+                ],
+                outputs=[vel, flat(s.dp_step)],
                 device=dev,
             )
         return
     ops.launch(
         hsmac_cell_jacobi,
         dim=_cells(s),
-        inputs=[s.mac_grid, s.relaxation, c.density, c.inverse_bulk_modulus, s.dt, *vel, *eps, flat(s.cell_source)],
+        inputs=[s.mac_grid, s.relaxation, c.density, c.inverse_bulk_modulus, s.dt, vel, eps, flat(s.cell_source)],
         outputs=[flat(s.dp_step), flat(s.dp_sweep)],
         device=dev,
     )
@@ -163,7 +169,7 @@ def _sweep(solver, state) -> None:
         hsmac_face_jacobi,
         dim=_nodes(s),
         inputs=[s.mac_grid, s.ghost_maps, c.density, s.dt, flat(s.dp_sweep)],
-        outputs=vel,
+        outputs=[vel],
         device=dev,
     )
 
@@ -185,8 +191,15 @@ def measure_residual(solver, state) -> None:
     ops.launch(
         hsmac_residual,
         dim=_cells(s),
-        inputs=[s.mac_grid, s.residual_slots, c.density, c.inverse_bulk_modulus, s.dt, *flat(state.face_velocity)]
-        + [*flat(state.face_porosity), flat(s.cell_source), flat(s.dp_step)],
+        inputs=[
+            s.mac_grid,
+            s.residual_slots,
+            c.density,
+            c.inverse_bulk_modulus,
+            s.dt,
+            s.face_field(state.face_velocity),
+        ]
+        + [s.face_field(state.face_porosity), flat(s.cell_source), flat(s.dp_step)],
         outputs=[s.residual_scratch],
         device=s.device,
     )
@@ -203,13 +216,13 @@ def hsmac_solve(solver, state, commit_porosity: bool = False) -> None:
     """Take u* (``solver.velocity_star``) into ``state`` and sweep until max_c |R_c| / eps_c <= tolerance or
     max_iterations (checked every k sweeps on the device); then p += p - p^n and, with
     ``commit_porosity``, face_porosity_prev = face_porosity."""
-    s, c, flat = solver, solver.config, solver.flat_view
+    s, c, flat, faces = solver, solver.config, solver.flat_view, solver.face_field
     ops.launch(
         hsmac_begin,
         dim=_nodes(s),
-        inputs=[s.mac_grid, s.residual_slots, c.density, c.inverse_bulk_modulus, s.dt, *flat(s.velocity_star)]
-        + [*flat(state.face_porosity), flat(s.cell_source)],
-        outputs=[*flat(state.face_velocity), flat(s.dp_step), s.residual_scratch, s.solver_stats],
+        inputs=[s.mac_grid, s.residual_slots, c.density, c.inverse_bulk_modulus, s.dt, faces(s.velocity_star)]
+        + [faces(state.face_porosity), flat(s.cell_source)],
+        outputs=[faces(state.face_velocity), flat(s.dp_step), s.residual_scratch, s.solver_stats],
         device=s.device,
     )
     _check(s, 0)
@@ -217,8 +230,8 @@ def hsmac_solve(solver, state, commit_porosity: bool = False) -> None:
     ops.launch(
         hsmac_finish,
         dim=_nodes(s),
-        inputs=[s.mac_grid, int(commit_porosity), flat(s.dp_step), *flat(state.face_porosity)],
-        outputs=[flat(state.cell_p), *flat(state.face_porosity_prev)],
+        inputs=[s.mac_grid, int(commit_porosity), flat(s.dp_step), faces(state.face_porosity)],
+        outputs=[flat(state.cell_p), faces(state.face_porosity_prev)],
         device=s.device,
     )
 

@@ -19,8 +19,10 @@ How -- the physics stays written once.  Nothing here knows what a step does:
    ``for x in range(lane, n, block_dim)`` around the twin, then a barrier; a conditional reads its
    flag, waits, and branches (every lane takes the same branch); a ``capture_while`` becomes a
    ``while`` on its flag.  Arguments are not baked into the source: array pointers and shapes,
-   scalars and launch dimensions sit in three device tables, so the kernel compiles once per step
-   *structure* and block size (``__launch_bounds__``; cached by Warp), not per scene.  Steps of one
+   scalars and launch dimensions sit in three device tables (a struct of arrays, a FaceField, is
+   built from its arrays' entries; another struct is read from a per-world array of its values), so
+   the kernel compiles once per step *structure* and block size (``__launch_bounds__``; cached by
+   Warp), not per scene.  Steps of one
    period with the same structure (e.g. the two parities of the contact-history buffers) share their
    code and differ by table offsets.
 
@@ -182,6 +184,14 @@ def _scalar_name(t) -> str:
     raise UnsupportedStep(f"scalar type {t}")
 
 
+def _array_fields(t) -> list | None:
+    """[(name, array annotation)] of struct type ``t`` when every field is an array (a FaceField), else None."""
+    fields = inspect.get_annotations(t.cls)
+    if fields and all(isinstance(a, wp.array) for a in fields.values()):
+        return list(fields.items())
+    return None
+
+
 def _is_float(t) -> bool:
     return t in (wp.float16, wp.float32, wp.float64)
 
@@ -301,6 +311,16 @@ class _StepWriter:
         self.emit(depth, f"_a@@_{u} = wp.array(ptr={self.p(ptr)}, shape=({dims},), dtype={self.gen.type_alias(dtype)})")
         return f"_a@@_{u}"
 
+    def struct_of_arrays(self, depth: int, value, t) -> str:
+        """A struct of arrays, built in the kernel from its arrays' table entries (as plain array arguments
+        are: they may differ from step to step and from world to world)."""
+        fields = [(name, self.array(depth, getattr(value, name), a.dtype, a.ndim)) for name, a in _array_fields(t)]
+        u = self.fresh()
+        self.emit(depth, f"_s@@_{u} = {self.gen.type_alias(t)}()")
+        for name, expr in fields:
+            self.emit(depth, f"_s@@_{u}.{name} = {expr}")
+        return f"_s@@_{u}"
+
     def scalar(self, value, t) -> str:
         if wp.types.type_is_struct(t):
             k = next((k for k, s in enumerate(self.gen.structs) if s is value), None)
@@ -372,6 +392,8 @@ class _StepWriter:
                 args.append(self.array(depth, value, t.dtype, t.ndim))
             elif wp.types.is_array(t):
                 raise UnsupportedStep(f"kernel {kernel.key}: parameter {param.name} of type {t}")
+            elif wp.types.type_is_struct(t) and _array_fields(t):
+                args.append(self.struct_of_arrays(depth, value, t))
             else:
                 args.append(self.scalar(value, t))
         _module, _name, ndim = self.gen.twins[kernel]

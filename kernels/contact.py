@@ -35,6 +35,55 @@ import warp as wp
 
 
 @wp.struct
+class ContactModel:
+    """What the contact kernels read of the model (set-up tables): per particle the radius [m], 1/mass
+    [1/kg], material and fixed flag; the material-pair table (E*, sqrt(4 G*/E*), mu, h at row
+    material_i * material_count + material_j); per plane a point [m], the unit normal and material."""
+
+    particle_radius: wp.array(dtype=float)
+    particle_inv_mass: wp.array(dtype=float)
+    particle_material: wp.array(dtype=int)
+    particle_fixed: wp.array(dtype=int)
+    material_pair: wp.array(dtype=wp.vec4)
+    material_count: int
+    plane_point: wp.array(dtype=wp.vec3)
+    plane_normal: wp.array(dtype=wp.vec3)
+    plane_material: wp.array(dtype=int)
+    plane_count: int
+    particle_count: int
+
+
+@wp.struct
+class ParticleMotion:
+    """The particles' centres [m] (float32 with the compensated remainder), velocities [m/s] and angular
+    velocities [rad/s]."""
+
+    x: wp.array(dtype=wp.vec3)
+    x_residual: wp.array(dtype=wp.vec3)
+    v: wp.array(dtype=wp.vec3)
+    omega: wp.array(dtype=wp.vec3)
+
+
+@wp.struct
+class NeighborSlots:
+    """The Verlet list: particle i's count[i] neighbours in indices[i capacity ...] (the capacity is an
+    argument of its own)."""
+
+    count: wp.array(dtype=int)
+    indices: wp.array(dtype=int)
+
+
+@wp.struct
+class HistorySlots:
+    """One side of the double-buffered contact history: per particle its count, per slot (i capacity + s)
+    the partner id and the tangential spring xi [m]."""
+
+    count: wp.array(dtype=int)
+    partner: wp.array(dtype=int)
+    xi: wp.array(dtype=wp.vec3)
+
+
+@wp.struct
 class ContactResult:
     force: wp.vec3
     torque: wp.vec3
@@ -126,19 +175,12 @@ def add_cell_force(
 
 
 @wp.func
-def find_history(
-    i: int,
-    partner: int,
-    capacity: int,
-    contact_count_in: wp.array(dtype=int),
-    contact_partner_in: wp.array(dtype=int),
-    contact_xi_in: wp.array(dtype=wp.vec3),
-):
+def find_history(i: int, partner: int, capacity: int, history_in: HistorySlots):
     """Tangential displacement stored last step for contact (i, partner), zero if new."""
-    count = wp.min(contact_count_in[i], capacity)
+    count = wp.min(history_in.count[i], capacity)
     for s in range(count):
-        if contact_partner_in[i * capacity + s] == partner:
-            return contact_xi_in[i * capacity + s]
+        if history_in.partner[i * capacity + s] == partner:
+            return history_in.xi[i * capacity + s]
     return wp.vec3(0.0)
 
 
@@ -155,28 +197,12 @@ def particle_contacts(
     i: int,
     first: int,
     stride: int,
-    particle_radius: wp.array(dtype=float),
-    particle_inv_mass: wp.array(dtype=float),
-    particle_material: wp.array(dtype=int),
-    particle_fixed: wp.array(dtype=int),
-    material_pair: wp.array(dtype=wp.vec4),
-    material_count: int,
-    plane_point: wp.array(dtype=wp.vec3),
-    plane_normal: wp.array(dtype=wp.vec3),
-    plane_material: wp.array(dtype=int),
-    plane_count: int,
-    particle_count: int,
+    model: ContactModel,
     dt: float,
-    particle_x: wp.array(dtype=wp.vec3),
-    particle_x_residual: wp.array(dtype=wp.vec3),
-    particle_v: wp.array(dtype=wp.vec3),
-    particle_omega: wp.array(dtype=wp.vec3),
-    neighbor_count: wp.array(dtype=int),
-    neighbor_list: wp.array(dtype=int),
+    motion: ParticleMotion,
+    neighbors: NeighborSlots,
     neighbor_capacity: int,
-    contact_count_in: wp.array(dtype=int),
-    contact_partner_in: wp.array(dtype=int),
-    contact_xi_in: wp.array(dtype=wp.vec3),
+    history_in: HistorySlots,
     contact_capacity: int,
     cell_force_enabled: int,
     cell_origin: wp.vec3,
@@ -193,34 +219,34 @@ def particle_contacts(
     (starting from ``max_overlap_in``) and the number of contacts; each contact's partner and spring
     are written to ``partner_out``/``xi_out`` at ``history_base + c`` for c < ``contact_capacity``.
     With first = 0, stride = 1 that is all of i's contacts, in list order (:data:`eval_contacts`)."""
-    x_i = particle_x[i]
-    res_i = particle_x_residual[i]
-    r_i = particle_radius[i]
-    pair_row = particle_material[i] * material_count
-    inv_m_i = particle_inv_mass[i]
-    v_i = particle_v[i]
-    w_i = particle_omega[i]
+    x_i = motion.x[i]
+    res_i = motion.x_residual[i]
+    r_i = model.particle_radius[i]
+    pair_row = model.particle_material[i] * model.material_count
+    inv_m_i = model.particle_inv_mass[i]
+    v_i = motion.v[i]
+    w_i = motion.omega[i]
     f = wp.vec3(0.0)
     tau = wp.vec3(0.0)
     count = int(0)
     max_overlap = max_overlap_in
 
     # particle--particle contacts from the neighbour list
-    for s in range(first, wp.min(neighbor_count[i], neighbor_capacity), stride):
-        j = neighbor_list[i * neighbor_capacity + s]
+    for s in range(first, wp.min(neighbors.count[i], neighbor_capacity), stride):
+        j = neighbors.indices[i * neighbor_capacity + s]
         # float32 difference of nearby centres is exact; the compensated remainders restore
         # the bits below float32 resolution (overlaps of stiff beads are ~1e-8 m, an ulp of
         # a 20 mm coordinate is 1.9e-9 m)
-        d_vec = (particle_x[j] - x_i) + (particle_x_residual[j] - res_i)
+        d_vec = (motion.x[j] - x_i) + (motion.x_residual[j] - res_i)
         dist = wp.length(d_vec)
-        r_j = particle_radius[j]
+        r_j = model.particle_radius[j]
         delta = r_i + r_j - dist
         if delta > 0.0 and dist > 0.0:
             n = d_vec / dist
-            pair = material_pair[pair_row + particle_material[j]]
+            pair = model.material_pair[pair_row + model.particle_material[j]]
             lever_i = r_i * n
-            v_rel = (v_i + wp.cross(w_i, lever_i)) - (particle_v[j] - wp.cross(particle_omega[j], r_j * n))
-            xi_old = find_history(i, j, contact_capacity, contact_count_in, contact_partner_in, contact_xi_in)
+            v_rel = (v_i + wp.cross(w_i, lever_i)) - (motion.v[j] - wp.cross(motion.omega[j], r_j * n))
+            xi_old = find_history(i, j, contact_capacity, history_in)
             res = hertz_mindlin(
                 n,
                 delta,
@@ -230,7 +256,7 @@ def particle_contacts(
                 pair[0],
                 pair[1],
                 r_i * r_j / (r_i + r_j),
-                1.0 / (inv_m_i + particle_inv_mass[j]),
+                1.0 / (inv_m_i + model.particle_inv_mass[j]),
                 pair[2],
                 pair[3],
                 dt,
@@ -239,7 +265,7 @@ def particle_contacts(
             tau = tau + res.torque
             max_overlap = wp.max(max_overlap, delta / wp.min(r_i, r_j))
             # each contact counted once: by the lower index, or by the free side of a wall contact
-            if cell_force_enabled != 0 and (i < j or particle_fixed[j] != 0):
+            if cell_force_enabled != 0 and (i < j or model.particle_fixed[j] != 0):
                 add_cell_force(
                     x_i + (r_i - 0.5 * delta) * n,
                     res.normal_force,
@@ -254,18 +280,16 @@ def particle_contacts(
             count += 1
 
     # particle--plane contacts
-    for k in range(first, plane_count, stride):
-        m = plane_normal[k]
-        gap = wp.dot(x_i - plane_point[k], m) + wp.dot(res_i, m)
+    for k in range(first, model.plane_count, stride):
+        m = model.plane_normal[k]
+        gap = wp.dot(x_i - model.plane_point[k], m) + wp.dot(res_i, m)
         delta = r_i - gap
         if delta > 0.0 and gap > -r_i:
             n = -m
-            pair = material_pair[pair_row + plane_material[k]]
+            pair = model.material_pair[pair_row + model.plane_material[k]]
             lever_i = r_i * n
             v_rel = v_i + wp.cross(w_i, lever_i)
-            xi_old = find_history(
-                i, particle_count + k, contact_capacity, contact_count_in, contact_partner_in, contact_xi_in
-            )
+            xi_old = find_history(i, model.particle_count + k, contact_capacity, history_in)
             res = hertz_mindlin(
                 n,
                 delta,
@@ -293,7 +317,7 @@ def particle_contacts(
                     cell_force_out,
                 )
             if count < contact_capacity:
-                partner_out[history_base + count] = particle_count + k
+                partner_out[history_base + count] = model.particle_count + k
                 xi_out[history_base + count] = res.xi
             count += 1
     out = ContactSum()
@@ -307,29 +331,13 @@ def particle_contacts(
 @wp.kernel
 def eval_contacts(
     # Model:
-    particle_radius: wp.array(dtype=float),
-    particle_inv_mass: wp.array(dtype=float),
-    particle_material: wp.array(dtype=int),
-    particle_fixed: wp.array(dtype=int),
-    material_pair: wp.array(dtype=wp.vec4),
-    material_count: int,
-    plane_point: wp.array(dtype=wp.vec3),
-    plane_normal: wp.array(dtype=wp.vec3),
-    plane_material: wp.array(dtype=int),
-    plane_count: int,
-    particle_count: int,
+    model: ContactModel,
     dt_in: wp.array(dtype=float),
     # State in:
-    particle_x: wp.array(dtype=wp.vec3),
-    particle_x_residual: wp.array(dtype=wp.vec3),
-    particle_v: wp.array(dtype=wp.vec3),
-    particle_omega: wp.array(dtype=wp.vec3),
-    neighbor_count: wp.array(dtype=int),
-    neighbor_list: wp.array(dtype=int),
+    motion: ParticleMotion,
+    neighbors: NeighborSlots,
     neighbor_capacity: int,
-    contact_count_in: wp.array(dtype=int),
-    contact_partner_in: wp.array(dtype=int),
-    contact_xi_in: wp.array(dtype=wp.vec3),
+    history_in: HistorySlots,
     contact_capacity: int,
     cell_force_enabled: int,
     cell_origin: wp.vec3,
@@ -337,9 +345,7 @@ def eval_contacts(
     cell_shape: wp.vec3i,
     # Out:
     cell_force_out: wp.array3d(dtype=wp.float64),
-    contact_count_out: wp.array(dtype=int),
-    contact_partner_out: wp.array(dtype=int),
-    contact_xi_out: wp.array(dtype=wp.vec3),
+    history_out: HistorySlots,
     particle_f_out: wp.array(dtype=wp.vec3),
     particle_torque_out: wp.array(dtype=wp.vec3),
     particle_overlap_inout: wp.array(dtype=float),
@@ -351,44 +357,12 @@ def eval_contacts(
     tau = wp.vec3(0.0)
     count = int(0)
     max_overlap = particle_overlap_inout[i]
-    if particle_fixed[i] == 0:
+    if model.particle_fixed[i] == 0:
         r = particle_contacts(
-            i,
-            0,
-            1,
-            particle_radius,
-            particle_inv_mass,
-            particle_material,
-            particle_fixed,
-            material_pair,
-            material_count,
-            plane_point,
-            plane_normal,
-            plane_material,
-            plane_count,
-            particle_count,
-            dt_in[0],
-            particle_x,
-            particle_x_residual,
-            particle_v,
-            particle_omega,
-            neighbor_count,
-            neighbor_list,
-            neighbor_capacity,
-            contact_count_in,
-            contact_partner_in,
-            contact_xi_in,
-            contact_capacity,
-            cell_force_enabled,
-            cell_origin,
-            cell_inv_spacing,
-            cell_shape,
-            cell_force_out,
-            i * contact_capacity,
-            contact_partner_out,
-            contact_xi_out,
-            max_overlap,
-        )
+            i, 0, 1, model, dt_in[0], motion, neighbors, neighbor_capacity, history_in, contact_capacity,
+            cell_force_enabled, cell_origin, cell_inv_spacing, cell_shape, cell_force_out,
+            i * contact_capacity, history_out.partner, history_out.xi, max_overlap,
+        )  # fmt: skip
         f = r.force
         tau = r.torque
         count = r.count
@@ -396,7 +370,7 @@ def eval_contacts(
         if count > contact_capacity:
             wp.atomic_max(overflow_out, 1, count)
 
-    contact_count_out[i] = wp.min(count, contact_capacity)
+    history_out.count[i] = wp.min(count, contact_capacity)
     particle_f_out[i] = f
     particle_torque_out[i] = tau
     particle_overlap_inout[i] = max_overlap
@@ -405,29 +379,13 @@ def eval_contacts(
 @wp.kernel
 def eval_contact_lanes(
     # Model:
-    particle_radius: wp.array(dtype=float),
-    particle_inv_mass: wp.array(dtype=float),
-    particle_material: wp.array(dtype=int),
-    particle_fixed: wp.array(dtype=int),
-    material_pair: wp.array(dtype=wp.vec4),
-    material_count: int,
-    plane_point: wp.array(dtype=wp.vec3),
-    plane_normal: wp.array(dtype=wp.vec3),
-    plane_material: wp.array(dtype=int),
-    plane_count: int,
-    particle_count: int,
+    model: ContactModel,
     dt_in: wp.array(dtype=float),
     # State in:
-    particle_x: wp.array(dtype=wp.vec3),
-    particle_x_residual: wp.array(dtype=wp.vec3),
-    particle_v: wp.array(dtype=wp.vec3),
-    particle_omega: wp.array(dtype=wp.vec3),
-    neighbor_count: wp.array(dtype=int),
-    neighbor_list: wp.array(dtype=int),
+    motion: ParticleMotion,
+    neighbors: NeighborSlots,
     neighbor_capacity: int,
-    contact_count_in: wp.array(dtype=int),
-    contact_partner_in: wp.array(dtype=int),
-    contact_xi_in: wp.array(dtype=wp.vec3),
+    history_in: HistorySlots,
     contact_capacity: int,
     cell_force_enabled: int,
     cell_origin: wp.vec3,
@@ -445,50 +403,19 @@ def eval_contact_lanes(
     :data:`merge_contact_lanes` adds the lanes up.  For tiny scenes run by one block, where a thread
     per particle leaves most of the block idle and each thread walks ~10 slots in a row."""
     t = wp.tid()
-    i = t % particle_count
+    n = model.particle_count
+    i = t % n
     r = ContactSum()
     r.force = wp.vec3(0.0)
     r.torque = wp.vec3(0.0)
     r.max_overlap = particle_overlap[i]
     r.count = 0
-    if particle_fixed[i] == 0:
+    if model.particle_fixed[i] == 0:
         r = particle_contacts(
-            i,
-            t // particle_count,
-            lane_sum_out.shape[0] // particle_count,
-            particle_radius,
-            particle_inv_mass,
-            particle_material,
-            particle_fixed,
-            material_pair,
-            material_count,
-            plane_point,
-            plane_normal,
-            plane_material,
-            plane_count,
-            particle_count,
-            dt_in[0],
-            particle_x,
-            particle_x_residual,
-            particle_v,
-            particle_omega,
-            neighbor_count,
-            neighbor_list,
-            neighbor_capacity,
-            contact_count_in,
-            contact_partner_in,
-            contact_xi_in,
-            contact_capacity,
-            cell_force_enabled,
-            cell_origin,
-            cell_inv_spacing,
-            cell_shape,
-            cell_force_out,
-            t * contact_capacity,
-            lane_partner_out,
-            lane_xi_out,
-            r.max_overlap,
-        )
+            i, t // n, lane_sum_out.shape[0] // n, model, dt_in[0], motion, neighbors, neighbor_capacity,
+            history_in, contact_capacity, cell_force_enabled, cell_origin, cell_inv_spacing, cell_shape,
+            cell_force_out, t * contact_capacity, lane_partner_out, lane_xi_out, r.max_overlap,
+        )  # fmt: skip
     lane_sum_out[t] = r
 
 
@@ -500,9 +427,7 @@ def merge_contact_lanes(
     lane_xi: wp.array(dtype=wp.vec3),
     lane_sum: wp.array(dtype=ContactSum),
     # Out:
-    contact_count_out: wp.array(dtype=int),
-    contact_partner_out: wp.array(dtype=int),
-    contact_xi_out: wp.array(dtype=wp.vec3),
+    history_out: HistorySlots,
     particle_f_out: wp.array(dtype=wp.vec3),
     particle_torque_out: wp.array(dtype=wp.vec3),
     particle_overlap_out: wp.array(dtype=float),
@@ -523,12 +448,12 @@ def merge_contact_lanes(
         max_overlap = wp.max(max_overlap, r.max_overlap)
         for c in range(wp.min(r.count, contact_capacity)):
             if count + c < contact_capacity:
-                contact_partner_out[i * contact_capacity + count + c] = lane_partner[t * contact_capacity + c]
-                contact_xi_out[i * contact_capacity + count + c] = lane_xi[t * contact_capacity + c]
+                history_out.partner[i * contact_capacity + count + c] = lane_partner[t * contact_capacity + c]
+                history_out.xi[i * contact_capacity + count + c] = lane_xi[t * contact_capacity + c]
         count += r.count
     if count > contact_capacity:
         wp.atomic_max(overflow_out, 1, count)
-    contact_count_out[i] = wp.min(count, contact_capacity)
+    history_out.count[i] = wp.min(count, contact_capacity)
     particle_f_out[i] = f
     particle_torque_out[i] = tau
     particle_overlap_out[i] = max_overlap

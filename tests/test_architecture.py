@@ -142,7 +142,7 @@ def _root(node) -> str | None:
 
 #: structs that hold evolving arrays (checked as an array is; other structs' arrays are tables built
 #: once at set-up and are not checked)
-STATE_STRUCTS = {"FaceField"}
+STATE_STRUCTS = {"FaceField", "ParticleMotion", "NeighborSlots", "HistorySlots"}
 
 
 def _is_array(arg: ast.arg) -> bool:

@@ -12,7 +12,16 @@ from types import SimpleNamespace
 import warp as wp
 
 from . import ops
-from .kernels.contact import ContactSum, eval_contact_lanes, eval_contacts, merge_contact_lanes
+from .kernels.contact import (
+    ContactModel,
+    ContactSum,
+    HistorySlots,
+    NeighborSlots,
+    ParticleMotion,
+    eval_contact_lanes,
+    eval_contacts,
+    merge_contact_lanes,
+)
 from .kernels.health import measure_state
 from .kernels.integrate import advance_clock, integrate_particles
 from .kernels.neighbors import bin_particles, build_neighbor_list, clear_cells
@@ -80,6 +89,43 @@ def contact_lane_buffers(particle_count: int, lanes: int, capacity: int, device)
     )
 
 
+def contact_model(model, state) -> ContactModel:
+    """The :class:`ContactModel` of ``model`` (the contact and health kernels' model argument)."""
+    m = model
+    return ops.struct(
+        state.contacts.arguments,
+        ContactModel,
+        particle_radius=m.particle_radius,
+        particle_inv_mass=m.particle_inv_mass,
+        particle_material=m.particle_material,
+        particle_fixed=m.particle_fixed,
+        material_pair=m.material_pair,
+        material_count=m.material_count,
+        plane_point=m.plane_point,
+        plane_normal=m.plane_normal,
+        plane_material=m.plane_material,
+        plane_count=m.plane_count,
+        particle_count=m.particle_count,
+    )
+
+
+def _motion_and_neighbors(state) -> list:
+    """[ParticleMotion, NeighborSlots, neighbour capacity] of ``state``."""
+    cache, n = state.contacts.arguments, state.neighbors
+    x, res, v, w = state.particle_x, state.particle_x_residual, state.particle_v, state.particle_omega
+    return [
+        ops.struct(cache, ParticleMotion, x=x, x_residual=res, v=v, omega=w),
+        ops.struct(cache, NeighborSlots, count=n.count, indices=n.indices),
+        n.capacity,
+    ]
+
+
+def _history(state, buffers) -> HistorySlots:
+    return ops.struct(
+        state.contacts.arguments, HistorySlots, count=buffers.count, partner=buffers.partner, xi=buffers.xi
+    )
+
+
 def eval_contact_forces(model, state, parity: int, cell_force=None):
     """Launch the kernel ``eval_contacts`` (or, with ``state.contacts.lanes`` set, ``eval_contact_lanes`` and
     ``merge_contact_lanes``; kernels/contact.py); ``parity`` selects the history buffer to read.
@@ -88,41 +134,23 @@ def eval_contact_forces(model, state, parity: int, cell_force=None):
     a float64 3-D array ``sum``; each contact's normal force is then added to the cell of its
     contact point (the pore-pressure gate).
     """
-    contacts, neighbors = state.contacts, state.neighbors
+    contacts = state.contacts
     src = contacts.buffers[parity]
     dst = contacts.buffers[1 - parity]
     if cell_force is None:
         cell_force = contacts.no_cell_force
     common = [
-        model.particle_radius,
-        model.particle_inv_mass,
-        model.particle_material,
-        model.particle_fixed,
-        model.material_pair,
-        model.material_count,
-        model.plane_point,
-        model.plane_normal,
-        model.plane_material,
-        model.plane_count,
-        model.particle_count,
+        contact_model(model, state),
         state.clock.dt,
-        state.particle_x,
-        state.particle_x_residual,
-        state.particle_v,
-        state.particle_omega,
-        neighbors.count,
-        neighbors.indices,
-        neighbors.capacity,
-        src.count,
-        src.partner,
-        src.xi,
+        *_motion_and_neighbors(state),
+        _history(state, src),
         contacts.capacity,
         int(cell_force is not contacts.no_cell_force),
         cell_force.origin,
         cell_force.inv_spacing,
         cell_force.shape,
     ]
-    results = [dst.count, dst.partner, dst.xi, state.particle_f, state.particle_torque, state.particle_overlap]
+    results = [_history(state, dst), state.particle_f, state.particle_torque, state.particle_overlap]
     lanes = contacts.lanes
     if lanes is None:
         ops.launch(
@@ -206,23 +234,10 @@ def tick(state):
 def measure(model, state, overlap_out, finite_out) -> None:
     """Per particle: its largest overlap (a fraction of the smaller radius) into ``overlap_out``, 1 into
     ``finite_out`` where x, v and omega are finite."""
-    neighbors = state.neighbors
     ops.launch(
         measure_state,
         dim=model.particle_count,
-        inputs=[
-            model.particle_radius,
-            model.particle_fixed,
-            model.plane_point,
-            model.plane_normal,
-            model.plane_count,
-            state.particle_x,
-            state.particle_v,
-            state.particle_omega,
-            neighbors.count,
-            neighbors.indices,
-            neighbors.capacity,
-        ],
+        inputs=[contact_model(model, state), *_motion_and_neighbors(state)],
         outputs=[overlap_out, finite_out],
         device=model.device,
     )

@@ -474,7 +474,7 @@ class FluidSolver:
         self.mac_grid.cell_strides = wp.vec3i(ny * nz, nz, 1)
         self.mac_grid.inert_axes = wp.vec3i(*[int(self.inert_axis(a)) for a in range(3)])
         self._flat_views: dict[int, tuple[wp.array, wp.array]] = {}
-        self._face_fields: dict[tuple, tuple] = {}
+        self._face_fields: dict = {}  # (ops.struct)
         #: one-axis ghost tables of the boundary paths (kernels/fluid_bc.py)
         self.ghost_maps = make_ghost_maps(self.mac_grid, dev)
 
@@ -510,13 +510,8 @@ class FluidSolver:
     def face_field(self, arrays) -> FaceField:
         """The :class:`~warpdem.kernels.fluid_bc.FaceField` of three face arrays (the u-, v- and w-faces,
         flat views), made once per triple: a kernel's face-field argument, the same object at every launch."""
-        key = tuple(id(a) for a in arrays)
-        entry = self._face_fields.get(key)
-        if entry is None or any(held is not a for held, a in zip(entry[0], arrays, strict=True)):
-            faces = FaceField()
-            faces.u, faces.v, faces.w = self.flat_view(list(arrays))
-            entry = self._face_fields[key] = (tuple(arrays), faces)
-        return entry[1]
+        u, v, w = self.flat_view(list(arrays))
+        return ops.struct(self._face_fields, FaceField, u=u, v=v, w=w)
 
     def inert_axis(self, axis: int) -> bool:
         """True for an axis of one cell between free-slip walls along which no boundary moves (MacGrid.inert_axes)."""

@@ -134,3 +134,16 @@ def capture_while(condition, body) -> None:
         wp.capture_while(condition, while_body=body)
     else:
         stack[-1].append(While(condition, _nested(body)))
+
+
+def struct(cache: dict, cls, **fields):
+    """The Warp struct ``cls`` holding ``fields`` (a launch argument), kept in ``cache`` under its fields'
+    identities: the same object at every launch of the same arrays (a struct is packed once, and the
+    persistent kernel's recording sees one argument), made again when an array is replaced."""
+    key = (cls, *((k, id(v) if isinstance(v, wp.array) else v) for k, v in fields.items()))
+    held = cache.get(key)
+    if held is None:
+        held = cache[key] = cls()
+        for k, v in fields.items():
+            setattr(held, k, v)
+    return held

@@ -19,10 +19,10 @@ How -- the physics stays written once.  Nothing here knows what a step does:
    ``for x in range(lane, n, block_dim)`` around the twin, then a barrier; a conditional reads its
    flag, waits, and branches (every lane takes the same branch); a ``capture_while`` becomes a
    ``while`` on its flag.  Arguments are not baked into the source: array pointers and shapes,
-   scalars and launch dimensions sit in three device tables (a struct of arrays, a FaceField, is
-   built from its arrays' entries; another struct is read from a per-world array of its values), so
-   the kernel compiles once per step *structure* and block size (``__launch_bounds__``; cached by
-   Warp), not per scene.  Steps of one
+   scalars and launch dimensions sit in three device tables (a struct of arrays and plain scalars,
+   such as a FaceField, is built from its fields' entries; one with vector or matrix fields, such as
+   MacGrid, is read from a per-world array of its values), so the kernel compiles once per step
+   *structure* and block size (``__launch_bounds__``; cached by Warp), not per scene.  Steps of one
    period with the same structure (e.g. the two parities of the contact-history buffers) share their
    code and differ by table offsets.
 
@@ -184,10 +184,11 @@ def _scalar_name(t) -> str:
     raise UnsupportedStep(f"scalar type {t}")
 
 
-def _array_fields(t) -> list | None:
-    """[(name, array annotation)] of struct type ``t`` when every field is an array (a FaceField), else None."""
+def _flat_fields(t) -> list | None:
+    """[(name, annotation)] of struct type ``t`` when every field is an array or a plain scalar, else None."""
     fields = inspect.get_annotations(t.cls)
-    if fields and all(isinstance(a, wp.array) for a in fields.values()):
+    plain = (int, float, wp.int32, wp.float32, wp.float64)
+    if fields and all(isinstance(a, wp.array) or a in plain for a in fields.values()):
         return list(fields.items())
     return None
 
@@ -311,10 +312,15 @@ class _StepWriter:
         self.emit(depth, f"_a@@_{u} = wp.array(ptr={self.p(ptr)}, shape=({dims},), dtype={self.gen.type_alias(dtype)})")
         return f"_a@@_{u}"
 
-    def struct_of_arrays(self, depth: int, value, t) -> str:
-        """A struct of arrays, built in the kernel from its arrays' table entries (as plain array arguments
-        are: they may differ from step to step and from world to world)."""
-        fields = [(name, self.array(depth, getattr(value, name), a.dtype, a.ndim)) for name, a in _array_fields(t)]
+    def flat_struct(self, depth: int, value, t) -> str:
+        """A struct of arrays and plain scalars, built in the kernel from its fields' table entries, as plain
+        arguments are (on sm_90 the seed case's kernel then spills 8 B less than with the struct read from
+        its per-world array; every struct built so, MacGrid's 54 numbers too, tripled them: 572 -> 1 904 B)."""
+        fields = [
+            (n, self.array(depth, getattr(value, n), a.dtype, a.ndim) if isinstance(a, wp.array) else
+             self.scalar(getattr(value, n), _PYTHON_SCALARS.get(a, a)))
+            for n, a in _flat_fields(t)
+        ]  # fmt: skip
         u = self.fresh()
         self.emit(depth, f"_s@@_{u} = {self.gen.type_alias(t)}()")
         for name, expr in fields:
@@ -392,8 +398,8 @@ class _StepWriter:
                 args.append(self.array(depth, value, t.dtype, t.ndim))
             elif wp.types.is_array(t):
                 raise UnsupportedStep(f"kernel {kernel.key}: parameter {param.name} of type {t}")
-            elif wp.types.type_is_struct(t) and _array_fields(t):
-                args.append(self.struct_of_arrays(depth, value, t))
+            elif wp.types.type_is_struct(t) and _flat_fields(t):
+                args.append(self.flat_struct(depth, value, t))
             else:
                 args.append(self.scalar(value, t))
         _module, _name, ndim = self.gen.twins[kernel]

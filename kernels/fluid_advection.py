@@ -55,7 +55,6 @@ from .fluid_bc import (
     cell_flat,
     face_at,
     face_flat,
-    face_flux_at,
     face_load,
     face_state_at,
     face_store,
@@ -158,10 +157,10 @@ def momentum_rhs(
                 up = shifted(idx, b, x + 1)
                 lo_b = face_flat(grid, b, idx)
                 hi_b = lo_b + grid.face_strides[b, b]
-                b_hi_l = face_flux_at(grid, maps, vel, eps, b, up, hi_b, a, xa - 1, checked)
-                b_hi_r = face_flux_at(grid, maps, vel, eps, b, up, hi_b, a, xa, checked)
-                b_lo_l = face_flux_at(grid, maps, vel, eps, b, idx, lo_b, a, xa - 1, checked)
-                b_lo_r = face_flux_at(grid, maps, vel, eps, b, idx, lo_b, a, xa, checked)
+                _u_hi_l, b_hi_l = face_state_at(grid, maps, vel, eps, b, up, hi_b, a, xa - 1, checked)
+                _u_hi_r, b_hi_r = face_state_at(grid, maps, vel, eps, b, up, hi_b, a, xa, checked)
+                _u_lo_l, b_lo_l = face_state_at(grid, maps, vel, eps, b, idx, lo_b, a, xa - 1, checked)
+                _u_lo_r, b_lo_r = face_state_at(grid, maps, vel, eps, b, idx, lo_b, a, xa, checked)
                 q_hi = 0.5 * (b_hi_l + b_hi_r)
                 q_lo = 0.5 * (b_lo_l + b_lo_r)
                 tau_hi = (b_hi_r - b_hi_l) * inv_a + (q_p1 - q0) * inv_b

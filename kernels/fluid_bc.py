@@ -328,24 +328,6 @@ def face_state_at(
 
 
 @wp.func(inline=True)
-def face_flux_at(
-    grid: MacGrid,
-    maps: GhostMaps,
-    vel: FaceField,
-    eps: FaceField,
-    c: int,
-    idx: wp.vec3i,
-    flat: int,
-    b: int,
-    x: int,
-    checked: int,
-):
-    """Superficial velocity q = eps u [m/s] of component ``c`` at ``idx`` moved to ``x`` along ``b``."""
-    value, q = face_state_at(grid, maps, vel, eps, c, idx, flat, b, x, checked)
-    return q
-
-
-@wp.func(inline=True)
 def cell_at(
     grid: MacGrid,
     maps: GhostMaps,

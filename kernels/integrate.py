@@ -27,6 +27,7 @@ next step, so changing time never requires re-capturing a graph.
 
 import warp as wp
 
+from .contact import ParticleMotion
 from .coupling import drag_gamma, table_step
 from .neighbors import flag_rebuild
 
@@ -59,16 +60,13 @@ def integrate_particles(
     particle_fluid_acceleration: wp.array(dtype=wp.vec3),
     particle_porosity: wp.array(dtype=float),
     # Out (updated in place):
-    particle_x_inout: wp.array(dtype=wp.vec3),
-    particle_x_residual_inout: wp.array(dtype=wp.vec3),
-    particle_v_inout: wp.array(dtype=wp.vec3),
-    particle_omega_inout: wp.array(dtype=wp.vec3),
+    motion_inout: ParticleMotion,
     particle_exchange_impulse_inout: wp.array(dtype=wp.vec3),
     rebuild_flag_out: wp.array(dtype=int),
 ):
     i = wp.tid()
     dt = dt_in[0]
-    v = particle_v_inout[i]
+    v = motion_inout.v[i]
     g = gravity + body_acceleration[0]
     if coupled == 0:
         if particle_fixed[i] == 0:
@@ -102,15 +100,15 @@ def integrate_particles(
         j = dt * (gamma * (u_f - v) + m_a * a_f) - m_a * (v - v_old)
         particle_exchange_impulse_inout[i] = particle_exchange_impulse_inout[i] + j
     if particle_fixed[i] == 0:
-        particle_omega_inout[i] = particle_omega_inout[i] + dt * particle_torque[i] * particle_inv_inertia[i]
+        motion_inout.omega[i] = motion_inout.omega[i] + dt * particle_torque[i] * particle_inv_inertia[i]
     else:
         v = particle_prescribed_velocity[i] + table_velocity[0]
-    particle_v_inout[i] = v
-    x_old = particle_x_inout[i]
-    dx = dt * v + particle_x_residual_inout[i]
+    motion_inout.v[i] = v
+    x_old = motion_inout.x[i]
+    dx = dt * v + motion_inout.x_residual[i]
     x = x_old + dx
-    particle_x_residual_inout[i] = dx - (x - x_old)  # what the float32 add rounded away
-    particle_x_inout[i] = x
+    motion_inout.x_residual[i] = dx - (x - x_old)  # what the float32 add rounded away
+    motion_inout.x[i] = x
     flag_rebuild(x, particle_x_ref[i], half_skin, rebuild_flag_out)
 
 

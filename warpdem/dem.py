@@ -109,13 +109,17 @@ def contact_model(model, state) -> ContactModel:
     )
 
 
+def _motion(state) -> ParticleMotion:
+    x, res, v, w = state.particle_x, state.particle_x_residual, state.particle_v, state.particle_omega
+    return ops.struct(state.contacts.arguments, ParticleMotion, x=x, x_residual=res, v=v, omega=w)
+
+
 def _motion_and_neighbors(state) -> list:
     """[ParticleMotion, NeighborSlots, neighbour capacity] of ``state``."""
-    cache, n = state.contacts.arguments, state.neighbors
-    x, res, v, w = state.particle_x, state.particle_x_residual, state.particle_v, state.particle_omega
+    n = state.neighbors
     return [
-        ops.struct(cache, ParticleMotion, x=x, x_residual=res, v=v, omega=w),
-        ops.struct(cache, NeighborSlots, count=n.count, indices=n.indices),
+        _motion(state),
+        ops.struct(state.contacts.arguments, NeighborSlots, count=n.count, indices=n.indices),
         n.capacity,
     ]
 
@@ -206,14 +210,7 @@ def integrate(model, state, gravity, coupling=None):
             state.particle_fluid_acceleration,
             state.particle_porosity,
         ],
-        outputs=[
-            state.particle_x,
-            state.particle_x_residual,
-            state.particle_v,
-            state.particle_omega,
-            state.particle_exchange_impulse,
-            neighbors.rebuild_flag,
-        ],
+        outputs=[_motion(state), state.particle_exchange_impulse, neighbors.rebuild_flag],
         device=model.device,
     )
 

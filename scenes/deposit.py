@@ -29,7 +29,7 @@ from warpdem.errors import ConfigError, check_nonnegative, check_positive
 from warpdem.figures import pyplot, save_figure
 from warpdem.files import differences, load_checked_npz, save_checked_npz
 from warpdem.geometry import container_particles, loose_array
-from warpdem.runner import History, run_frames
+from warpdem.runner import History, run_scene_frames
 from warpdem.scene import param, scene_entry, source_digest
 from warpdem.usd import UsdWriter, write_particle_frame
 
@@ -257,21 +257,18 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
         speed = np.linalg.norm(v, axis=1)
         history.add(time=s.time, kinetic_energy=0.5 * np.sum(mass * speed**2), max_speed=speed.max())
 
-    try:
-        stats = run_frames(
-            sim,
-            p.max_duration,
-            p.frame_interval,
-            on_frame=on_frame,
-            quiet=quiet,
-            stop_when=lambda s: s.time > min_time and settled(s, p.settle_speed),
-            history=history,
-            checkpoint=out / "checkpoint.npz",
-            resume=resume,
-        )
-    finally:
-        usd.close()
-        history.write_csv(out / "history.csv")
+    stats = run_scene_frames(
+        sim,
+        p.max_duration,
+        p.frame_interval,
+        out,
+        history,
+        on_frame=on_frame,
+        quiet=quiet,
+        stop_when=lambda s: s.time > min_time and settled(s, p.settle_speed),
+        resume=resume,
+        usd=usd,
+    )
     plot(out)
     s = sim.state()
     free = sim.model.host.fixed == 0

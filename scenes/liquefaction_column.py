@@ -30,7 +30,7 @@ from warpdem.figures import pyplot, save_figure
 from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid
 from warpdem.geometry import loose_array
 from warpdem.pore_pressure import MODELS, PorePressureConfig
-from warpdem.runner import History, run_frames
+from warpdem.runner import History, run_frames, run_scene_frames
 from warpdem.scene import atomic_save_npz, param, scene_entry
 from warpdem.scenes import deposit
 from warpdem.scenes.seed_shaking import effective_stress
@@ -172,7 +172,7 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
     h0 = surface_height(sim.state().x, radii)
     nz = grid.shape[2]
     history = History(["time", "settlement", *[f"r_u_{k}" for k in range(nz)], *[f"p_ex_{k}" for k in range(nz)]])
-    usd = UsdWriter(out / "column.usdc", frame_rate=1.0 / p.frame_interval, save_every=20)
+    usd = UsdWriter(out / "column.usdc", frame_rate=1.0 / p.frame_interval, save_every=20, append=resume is not None)
 
     def on_frame(s, k):
         p_layer = s.excess_pressure().mean(axis=(0, 1))
@@ -184,21 +184,10 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
         history.add(**row)
         write_particle_frame(usd, s, k)
 
-    try:
-        stats = run_frames(
-            sim,
-            p.duration,
-            p.frame_interval,
-            on_frame=on_frame,
-            quiet=quiet,
-            history=history,
-            checkpoint=out / "checkpoint.npz",
-            resume=resume,
-        )
-    finally:
-        usd.close()
-        history.write_csv(out / "history.csv")
-        atomic_save_npz(out / "layers.npz", z=grid.axis_coordinates(2), sigma_v0=layer_sigma)
+    atomic_save_npz(out / "layers.npz", z=grid.axis_coordinates(2), sigma_v0=layer_sigma)
+    stats = run_scene_frames(
+        sim, p.duration, p.frame_interval, out, history, on_frame=on_frame, quiet=quiet, resume=resume, usd=usd
+    )
     plot(out)
     h = np.genfromtxt(out / "history.csv", delimiter=",", names=True)
     ru = np.stack([h[f"r_u_{j}"] for j in range(nz)], axis=1)

@@ -50,7 +50,7 @@ from warpdem.figures import pyplot, save_figure
 from warpdem.files import CorruptFile, move_aside
 from warpdem.pore_pressure import MODELS, PorePressureConfig
 from warpdem.precision import cache_root, np_real, real
-from warpdem.runner import FrameRecord, History, run_frames
+from warpdem.runner import FrameRecord, History, run_scene_frames
 from warpdem.scene import atomic_save_npz, param, scene_entry
 from warpdem.scenes import deposit
 from warpdem.simulation import check_step_kernel
@@ -474,28 +474,14 @@ def run(
             for name, val in (("x", st.x), ("disp", st.x - x0), ("p_ex", p_ex), ("velocity", vel)):
                 record.snap(f"{name}_{tag}", val)
 
-    try:
-        stats = run_frames(
-            sim,
-            p.duration,
-            p.shake_frame_interval,
-            on_frame=on_frame,
-            quiet=quiet,
-            history=history,
-            record=record,
-            checkpoint=out / "checkpoint.npz",
-            resume=resume,
-        )
-    finally:
-        if usd is not None:
-            usd.close()
-        history.write_csv(out / "history.csv")
+    def write_outputs(h):
+        h.write_csv(out / "history.csv")
         atomic_save_npz(
             out / "cells.npz",
             centers=centers,
             sigma_v0=sigma_v0,
             **{name: record.stacked(name) for name in record.series},
-            time=history.column("time"),
+            time=h.column("time"),
         )
         atomic_save_npz(
             out / "snapshots.npz",
@@ -508,6 +494,20 @@ def run(
             shape=np.asarray(grid.shape),
             **record.snapshots,
         )
+
+    stats = run_scene_frames(
+        sim,
+        p.duration,
+        p.shake_frame_interval,
+        out,
+        history,
+        on_frame=on_frame,
+        quiet=quiet,
+        record=record,
+        resume=resume,
+        usd=usd,
+        write_outputs=write_outputs,
+    )
     if figures:
         plot(out)
     h = np.genfromtxt(out / "history.csv", delimiter=",", names=True)

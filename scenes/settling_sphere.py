@@ -39,7 +39,7 @@ from warpdem.coupling import CouplingConfig
 from warpdem.errors import ConfigError, check_nonnegative, check_positive
 from warpdem.figures import pyplot, save_figure
 from warpdem.fluid import FluidConfig, FluidGrid
-from warpdem.runner import History, run_frames
+from warpdem.runner import History, run_scene_frames
 from warpdem.scene import param, scene_entry
 from warpdem.usd import UsdWriter, write_frame
 
@@ -212,21 +212,18 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
             return
         write_frame(usd, s, k, (0.0, 0.0, -p.gravity), cell_size=p.cell)
 
-    try:
-        stats = run_frames(
-            sim,
-            duration,
-            frame_interval,
-            on_frame=on_frame,
-            quiet=quiet,
-            history=history,
-            checkpoint=out / "checkpoint.npz",
-            resume=resume,
-        )
-    finally:
-        if usd is not None:
-            usd.close()
-        write_history(out, history, p, sim.dt)
+    stats = run_scene_frames(
+        sim,
+        duration,
+        frame_interval,
+        out,
+        history,
+        on_frame=on_frame,
+        quiet=quiet,
+        resume=resume,
+        usd=usd,
+        write_outputs=lambda h: write_history(out, h, p, sim.dt),
+    )
     plot(out)
     h = np.genfromtxt(out / "history.csv", delimiter=",", names=True)
     v_end = float(h["velocity"][-1])

@@ -20,6 +20,7 @@ import time
 from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -355,3 +356,45 @@ def run_frames(
         progress.close()
     save()
     return stats
+
+
+def run_scene_frames(
+    sim,
+    until: float,
+    frame_interval: float,
+    out: str | os.PathLike,
+    history: History,
+    *,
+    on_frame: Callable[[object, int], None] | None = None,
+    quiet: bool = False,
+    stop_when: Callable[[object], bool] | None = None,
+    record: FrameRecord | None = None,
+    resume: str | os.PathLike | None = None,
+    usd=None,
+    write_outputs: Callable[[History], None] | None = None,
+) -> RunStats:
+    """:func:`run_frames` for a scene writing into the folder ``out``: the checkpoint is
+    ``out/checkpoint.npz``, and however the run ends (finished, an error, Ctrl-C or SIGTERM) the USD
+    writer ``usd`` (if any) is closed and the outputs written: ``write_outputs(history)``, by default the
+    history as ``out/history.csv``."""
+    out = Path(out)
+    try:
+        return run_frames(
+            sim,
+            until,
+            frame_interval,
+            on_frame=on_frame,
+            quiet=quiet,
+            stop_when=stop_when,
+            history=history,
+            record=record,
+            checkpoint=out / "checkpoint.npz",
+            resume=resume,
+        )
+    finally:
+        if usd is not None:
+            usd.close()
+        if write_outputs is None:
+            history.write_csv(out / "history.csv")
+        else:
+            write_outputs(history)

@@ -27,14 +27,12 @@ import struct
 import tempfile
 from pathlib import Path
 
-import warp as wp
 from fluid_throughput import resources, run_ptxas
+from seed_common import add_case_arguments, running_case, start
 
 from warpdem import precision
 from warpdem.ops import If, Launch, While
 from warpdem.persistent import PersistentSteps, record
-from warpdem.scene import select_precision
-from warpdem.scenes import seed_shaking, seed_shaking_3d
 
 
 def text_sections(cubin: Path) -> dict[str, int]:
@@ -87,8 +85,7 @@ def kernel_size(kernel, arch: int, ptxas: str, folder: Path, cache: dict) -> tup
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--precision", default=None, choices=precision.CHOICES, help="build of the kernels (float32)")
-    ap.add_argument("--case", choices=("slab", "3d"), default="slab")
+    add_case_arguments(ap, device=False)
     ap.add_argument("--substeps", type=int, default=1, help="fluid sub-cycling N")
     ap.add_argument("--arch", type=int, default=90, help="sm_ARCH (90: H100 and H200)")
     ap.add_argument("--block-dim", type=int, default=256)
@@ -96,14 +93,12 @@ def main() -> None:
     ap.add_argument("--ns-per-kb", type=float, default=62.0, help="cold-code cost inside the kernel [ns/kB]")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
-    select_precision(args.precision, command_line=True)
-    wp.init()
+    module = start(args)
     ptxas = shutil.which("ptxas") or next(
         (str(p) for p in sorted(Path("/usr/local").glob("cuda*/bin/ptxas")) if p.exists()), None
     )
     if ptxas is None:
         raise SystemExit("ptxas not found (the CUDA toolkit): no sm_ARCH sizes")
-    module = seed_shaking if args.case == "slab" else seed_shaking_3d
     result = {"case": args.case, "precision": precision.PRECISION, "arch": args.arch, "N": args.substeps}
     print(f"case {args.case}, {precision.PRECISION}, N = {args.substeps}, sm_{args.arch}, block {args.block_dim}")
     with tempfile.TemporaryDirectory() as tmp:
@@ -113,9 +108,7 @@ def main() -> None:
             p = module.Params(
                 fluid_substeps=args.substeps, step_kernel="graph", block_dim=args.block_dim, contact_lanes=lanes
             )
-            data, _ = seed_shaking.settled_packing(p, tmp, "cpu", quiet=True)
-            sim, _table = seed_shaking.shaking_simulation(p, data, "cpu")
-            sim.step(2 * sim.graph_steps)  # neighbour lists and histories of a running case
+            sim = running_case(p, "cpu")
             plan = PersistentSteps(  # built on the CPU, written as for CUDA (struct arguments read at use)
                 sim.launch_steps, sim.step_period, "cpu", args.block_dim, struct_at_use=True
             )

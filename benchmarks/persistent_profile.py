@@ -14,43 +14,34 @@ from __future__ import annotations
 
 import argparse
 import json
-import tempfile
 import time
 from pathlib import Path
 
 import warp as wp
+from seed_common import add_case_arguments, running_case, start
 
 from warpdem import precision
 from warpdem.persistent import PersistentSteps
-from warpdem.scene import select_precision
-from warpdem.scenes import seed_shaking, seed_shaking_3d
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--device", default="cpu")
-    ap.add_argument("--precision", default=None, choices=precision.CHOICES, help="build of the kernels (float32)")
-    ap.add_argument("--case", choices=("slab", "3d"), default="slab")
+    add_case_arguments(ap)
     ap.add_argument("--substeps", type=int, default=1, help="fluid sub-cycling N")
     ap.add_argument("--block-dim", type=int, default=256)
     ap.add_argument("--contact-lanes", type=int, default=1, help="threads per particle in the contact stage")
     ap.add_argument("--steps", type=int, default=2000, help="steps of the profiled launch")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
-    select_precision(args.precision, command_line=True)
-    wp.init()
+    module = start(args)
     dev = args.device
-    module = seed_shaking if args.case == "slab" else seed_shaking_3d
     p = module.Params(
         fluid_substeps=args.substeps,
         step_kernel="persistent",
         block_dim=args.block_dim,
         contact_lanes=args.contact_lanes,
     )
-    with tempfile.TemporaryDirectory() as tmp:
-        data, _ = seed_shaking.settled_packing(p, Path(tmp), dev, quiet=True)
-    sim, _table = seed_shaking.shaking_simulation(p, data, dev)
-    sim.step(2 * sim.graph_steps)  # the neighbour lists and histories of a running case
+    sim = running_case(p, dev)
     plan = PersistentSteps(sim.launch_steps, sim.step_period, sim.device, args.block_dim, profile_steps=args.steps)
     phase = sim.step_count % sim.step_period
     plan.launch(phase, 2)  # compiles

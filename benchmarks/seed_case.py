@@ -21,18 +21,16 @@ from pathlib import Path
 
 import warp as wp
 from coupled_throughput import coupled_bytes_per_step
+from seed_common import add_case_arguments, start
 
 from warpdem import precision
-from warpdem.scene import select_precision
-from warpdem.scenes import seed_shaking, seed_shaking_3d
+from warpdem.scenes import seed_shaking
 from warpdem.simulation import STEP_KERNELS
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--device", default="cpu")
-    ap.add_argument("--precision", default=None, choices=precision.CHOICES, help="build of the kernels (float32)")
-    ap.add_argument("--case", choices=("slab", "3d"), default="slab")
+    add_case_arguments(ap)
     ap.add_argument("--substeps", type=int, nargs="+", default=[1, 10], help="fluid sub-cycling N values")
     ap.add_argument("--measure", type=float, default=0.02, help="simulated seconds timed per variant")
     ap.add_argument("--duration", type=float, default=1.0, help="simulated seconds to extrapolate to")
@@ -44,9 +42,7 @@ def main() -> None:
     ap.add_argument("--bandwidth", type=float, default=0.0, help="device copy bandwidth [GB/s] for the floor")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
-    select_precision(args.precision, command_line=True)
-    wp.init()
-    module = seed_shaking if args.case == "slab" else seed_shaking_3d
+    module = start(args)
     rows = []
     print(f"device: {args.device} ({wp.get_device(args.device).name}), case {args.case}, {precision.PRECISION}")
     print(

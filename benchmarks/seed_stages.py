@@ -14,26 +14,21 @@ after each stage, and the whole step is timed first, from the settled packing.
 from __future__ import annotations
 
 import argparse
-import tempfile
 import time
-from pathlib import Path
 
 import warp as wp
+from seed_common import add_case_arguments, running_case, start
 
 from warpdem import precision
 from warpdem.dem import eval_contact_forces, integrate, tick, update_neighbors
 from warpdem.fluid_step import hsmac_solve, predict
 from warpdem.kernels.coupling import pad_fields
 from warpdem.persistent import PersistentSteps
-from warpdem.scene import select_precision
-from warpdem.scenes import seed_shaking, seed_shaking_3d
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--device", default="cpu")
-    ap.add_argument("--precision", default=None, choices=precision.CHOICES, help="build of the kernels (float32)")
-    ap.add_argument("--case", choices=("slab", "3d"), default="slab")
+    add_case_arguments(ap)
     ap.add_argument("--repeat", type=int, default=500, help="launches of a stage per captured graph")
     ap.add_argument(
         "--step-kernel",
@@ -43,14 +38,9 @@ def main() -> None:
     )
     ap.add_argument("--block-dim", type=int, default=256, help="block of the persistent kernel")
     args = ap.parse_args()
-    select_precision(args.precision, command_line=True)
-    wp.init()
+    module = start(args)
     dev = args.device
-    p = (seed_shaking if args.case == "slab" else seed_shaking_3d).Params(fluid_substeps=1)
-    with tempfile.TemporaryDirectory() as tmp:
-        data, _ = seed_shaking.settled_packing(p, Path(tmp), dev, quiet=True)
-    sim, _table = seed_shaking.shaking_simulation(p, data, dev)
-    sim.step(2 * sim.graph_steps)
+    sim = running_case(module.Params(fluid_substeps=1), dev)
     m, s, c, f = sim.model, sim.state_data, sim.coupling, sim.fluid
     sim.begin_call()  # the snapshot every stage's timing goes back to (Simulation.rewind)
     name = wp.get_device(dev).name

@@ -496,18 +496,9 @@ def run(
         )
 
     stats = run_scene_frames(
-        sim,
-        p.duration,
-        p.shake_frame_interval,
-        out,
-        history,
-        on_frame=on_frame,
-        quiet=quiet,
-        record=record,
-        resume=resume,
-        usd=usd,
-        write_outputs=write_outputs,
-    )
+        sim, p.duration, p.shake_frame_interval, out, history, on_frame=on_frame, quiet=quiet, record=record,
+        resume=resume, usd=usd, write_outputs=write_outputs,
+    )  # fmt: skip
     if figures:
         plot(out)
     h = np.genfromtxt(out / "history.csv", delimiter=",", names=True)

@@ -307,7 +307,9 @@ def put(a_out: wp.array(dtype=float), i: int, x: float):
 
 def test_parameter_check_sees_stores_and_reads_through_functions():
     """The checker itself, on a made-up module: each misnaming it must report, and none else."""
-    src = PUT + """
+    src = (
+        PUT
+        + """
 @wp.func
 def bump(a: wp.array(dtype=float), i: int):
     a[i] += 1.0
@@ -324,6 +326,7 @@ def k(x: wp.array(dtype=float), y_out: wp.array(dtype=float), z_out: wp.array(dt
     s_inout[i] = float(s_inout.shape[0])
     bump(q_out, i)
 """
+    )
     assert sorted(misnamed_parameters([src])) == [
         "bump(a): read before stored, so its name should end in _inout",
         "k(q_out): read before stored, so its name should end in _inout",
@@ -337,7 +340,8 @@ def k(x: wp.array(dtype=float), y_out: wp.array(dtype=float), z_out: wp.array(dt
 def test_parameter_check_sees_the_arrays_of_a_face_field():
     """A FaceField parameter is checked as an array: stores into its fields, atomics on them and their
     passing to a function that stores count; a struct of set-up tables (MacGrid) is not checked."""
-    src = """
+    src = (
+        """
 @wp.kernel
 def k(a: FaceField, b_out: FaceField, c: FaceField, d_out: FaceField, e_inout: FaceField, h: FaceField,
       g: MacGrid):
@@ -348,7 +352,9 @@ def k(a: FaceField, b_out: FaceField, c: FaceField, d_out: FaceField, e_inout: F
     e_inout.v[i] = 0.0
     put(h.u, i, a.w[i])
     g.table[i] = 1.0
-""" + PUT
+"""
+        + PUT
+    )
     assert sorted(misnamed_parameters([src])) == [
         "k(c): stored before any read, so its name should end in _out",
         "k(d_out): read before stored, so its name should end in _inout",

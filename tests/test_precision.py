@@ -126,34 +126,13 @@ def test_an_unknown_precision_is_refused_with_its_name_and_the_choices():
     assert "WARPDEM_PRECISION = 'float16' must be one of ('float32', 'float64')" in proc.stderr
 
 
-#: the verification tests the float64 build must pass as well (CPU): DEM, fluid, porosity, pore pressure
-FLOAT64_SUITE = [
-    "test_dem_impact.py",
-    "test_dem_friction.py",
-    "test_dem_integration.py",
-    "test_dem_neighbors.py",
-    "test_dem_settling.py",
-    "test_dem_reorder.py",
-    "test_fluid_poiseuille.py",
-    "test_fluid_cavity.py",
-    "test_fluid_hsmac.py",
-    "test_porosity.py",
-    "test_pore_pressure.py",
-    "test_precision.py",
-]
-
-
 @pytest.mark.skipif(precision.FLOAT64, reason="this is the float64 run itself")
-def test_float64_build_passes_the_verification_tests():
-    """The same tests, same tolerances, in a process built with WARPDEM_PRECISION=float64."""
-    here = Path(__file__).parent
-    env = dict(os.environ, WARPDEM_PRECISION="float64")
-    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-k", "not cuda"]
-    proc = subprocess.run(
-        [*cmd, *[str(here / f) for f in FLOAT64_SUITE]], capture_output=True, text=True, env=env, timeout=900
-    )
-    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
-    summary = proc.stdout.strip().splitlines()[-1]
+def test_float64_build_passes_the_verification_tests(float64_suite):
+    """The same tests, same tolerances, in a process built with WARPDEM_PRECISION=float64 (conftest.py's
+    FLOAT64_SUITE, run beside the rest of the suite from the end of collection)."""
+    status, output = float64_suite
+    assert status == 0, output[-6000:]
+    summary = output.strip().splitlines()[-1]
     passed = int(summary.split(" passed")[0].split()[-1])
     assert passed >= 60 and "failed" not in summary and "error" not in summary, summary  # 64 on 2026-12-13
 

@@ -13,7 +13,7 @@ holds to round-off.
 
 Tangential history lives in fixed-capacity per-particle slots, keyed by the
 partner id (a particle index, or ``particle_count + plane index`` for planes),
-double-buffered: the kernel reads ``contact_*_in`` and writes ``contact_*_out``.
+double-buffered: the kernel reads ``history_in`` and writes ``history_out`` (:class:`HistorySlots`).
 Overflow of the slots is reported through ``overflow_out`` and never drops a
 contact silently: the host grows the buffers and repeats the interval.
 

@@ -114,14 +114,9 @@ def _motion(state) -> ParticleMotion:
     return ops.struct(state.contacts.arguments, ParticleMotion, x=x, x_residual=res, v=v, omega=w)
 
 
-def _motion_and_neighbors(state) -> list:
-    """[ParticleMotion, NeighborSlots, neighbour capacity] of ``state``."""
+def _neighbors(state) -> NeighborSlots:
     n = state.neighbors
-    return [
-        _motion(state),
-        ops.struct(state.contacts.arguments, NeighborSlots, count=n.count, indices=n.indices),
-        n.capacity,
-    ]
+    return ops.struct(state.contacts.arguments, NeighborSlots, count=n.count, indices=n.indices)
 
 
 def _history(state, buffers) -> HistorySlots:
@@ -146,7 +141,9 @@ def eval_contact_forces(model, state, parity: int, cell_force=None):
     common = [
         contact_model(model, state),
         state.clock.dt,
-        *_motion_and_neighbors(state),
+        _motion(state),
+        _neighbors(state),
+        state.neighbors.capacity,
         _history(state, src),
         contacts.capacity,
         int(cell_force is not contacts.no_cell_force),
@@ -234,7 +231,7 @@ def measure(model, state, overlap_out, finite_out) -> None:
     ops.launch(
         measure_state,
         dim=model.particle_count,
-        inputs=[contact_model(model, state), *_motion_and_neighbors(state)],
+        inputs=[contact_model(model, state), _motion(state), _neighbors(state), state.neighbors.capacity],
         outputs=[overlap_out, finite_out],
         device=model.device,
     )

@@ -109,8 +109,8 @@ def main() -> None:
                 fluid_substeps=args.substeps, step_kernel="graph", block_dim=args.block_dim, contact_lanes=lanes
             )
             sim = running_case(p, "cpu")
-            plan = PersistentSteps(  # built on the CPU, written as for CUDA (struct arguments read at use)
-                sim.launch_steps, sim.step_period, "cpu", args.block_dim, struct_at_use=True
+            plan = PersistentSteps(  # built on the CPU, written for CUDA
+                sim.launch_steps, sim.step_period, "cpu", args.block_dim, written_for="cuda"
             )
             folder = tmp / f"k{len(kernels)}"
             folder.mkdir()

@@ -301,6 +301,32 @@ def scatter_trilinear(field_pad_out: wp.array(dtype=float), base: int, stride: w
             wp.atomic_add(field_pad_out, base + bx * stride[0] + by * stride[1] + bz * stride[2], w * value)
 
 
+@wp.struct
+class FluidForceLaw:
+    """The constants of the fluid forces in the integrator: ``coupled`` (0: no fluid), the drag law
+    (DRAG_*), the fluid density rho_f [kg/m^3], kinematic viscosity nu [m^2/s], the added-mass
+    coefficient C_M [-] and ``buoyancy`` (1: the pressure force and buoyancy act)."""
+
+    coupled: int
+    drag_law: int
+    density: float
+    viscosity: float
+    added_mass_coefficient: float
+    buoyancy: int
+
+
+@wp.struct
+class FluidAtParticles:
+    """The fluid as each particle sees it over a fluid interval (:func:`sample_fluid`, read by the
+    integrator): the interstitial velocity u_f [m/s], its rate of change Du_f/Dt [m/s^2], the
+    relative-pressure force -V_p grad p [N] and the porosity eps [-] at the centre."""
+
+    velocity: wp.array(dtype=wp.vec3)
+    acceleration: wp.array(dtype=wp.vec3)
+    pressure_force: wp.array(dtype=wp.vec3)
+    porosity: wp.array(dtype=float)
+
+
 @wp.kernel
 def sample_fluid(
     # Model:
@@ -315,11 +341,8 @@ def sample_fluid(
     velocity_pad: FaceField,
     grad_p_pad: FaceField,
     porosity_pad: wp.array(dtype=float),
-    # Out (particle_fluid_velocity is read first: the value of the last sample):
-    particle_fluid_velocity_inout: wp.array(dtype=wp.vec3),
-    particle_fluid_acceleration_out: wp.array(dtype=wp.vec3),
-    particle_pressure_force_out: wp.array(dtype=wp.vec3),
-    particle_porosity_out: wp.array(dtype=float),
+    # Out (its velocity is read first: the value of the last sample):
+    at_particles_inout: FluidAtParticles,
 ):
     """After each fluid step, the fluid state seen by every particle for the next interval: u_f, eps,
     the relative-pressure force -V_p grad p and Du_f/Dt = (u_f - u_f of the last sample) / dt_f."""
@@ -339,12 +362,12 @@ def sample_fluid(
     )
     a_f = wp.vec3(0.0)
     if first == 0:
-        a_f = (uf - particle_fluid_velocity_inout[i]) / fluid_dt_in[0]
-    particle_fluid_velocity_inout[i] = uf
-    particle_fluid_acceleration_out[i] = a_f
-    particle_pressure_force_out[i] = -float(pressure_force) * (4.0 / 3.0 * wp.pi * r * r * r) * grad_p
+        a_f = (uf - at_particles_inout.velocity[i]) / fluid_dt_in[0]
+    at_particles_inout.velocity[i] = uf
+    at_particles_inout.acceleration[i] = a_f
+    at_particles_inout.pressure_force[i] = -float(pressure_force) * (4.0 / 3.0 * wp.pi * r * r * r) * grad_p
     bc, sc, tc = pad_stencil(grid, origin, x, -1)
-    particle_porosity_out[i] = trilinear(porosity_pad, bc, sc, tc)
+    at_particles_inout.porosity[i] = trilinear(porosity_pad, bc, sc, tc)
 
 
 @wp.kernel
@@ -403,30 +426,6 @@ SOURCE_GATED = wp.constant(1)  # only where the contact-force sum rose ("gated")
 SOURCE_NONE = wp.constant(2)  # no volume source ("none")
 
 
-@wp.func
-def table_step(dt: float, velocity: wp.vec3):
-    """The table's displacement over one step, dt V, in float64."""
-    return wp.float64(dt) * wp.vec3d(wp.float64(velocity[0]), wp.float64(velocity[1]), wp.float64(velocity[2]))
-
-
-@wp.kernel
-def table_shift(
-    dt_in: wp.array(dtype=float),
-    table_velocity: wp.array(dtype=wp.vec3),
-    table_travel: wp.array(dtype=wp.vec3d),
-    # In/out: the table's travel at the last fluid step in, this one's out
-    travel_prev_inout: wp.array(dtype=wp.vec3d),
-    # Out:
-    shift_out: wp.array(dtype=wp.vec3d),
-):
-    """The table's displacement over the fluid interval that ends with this step's integration
-    (kinematic shaking): its travel so far (the clock's, which lacks this step's dt V until the clock
-    ticks) minus its travel at the last fluid step.  One thread."""
-    now = table_travel[0] + table_step(dt_in[0], table_velocity[0])
-    shift_out[0] = now - travel_prev_inout[0]
-    travel_prev_inout[0] = now
-
-
 @wp.kernel
 def porosity_from_solid(
     # Model:
@@ -461,7 +460,7 @@ def porosity_from_solid(
     ``cell_carried`` V_c is the solid volume the last fluid step's solids would have if the shaking
     table had carried them, rigidly, to where it is now: the fixed particles at their last positions
     (they move with the table alone) plus the free particles at x - dX, dX the
-    table's displacement over the interval (:func:`table_shift`).  Without a moving table V_c = V_s
+    table's displacement over the interval (kernels/integrate.py: ``table_shift``).  Without a moving table V_c = V_s
     (the caller passes ``cell_solid``) and s = -G d(eps) / dt_f, the seed's rule.  With kinematic
     shaking the rule is the seed's in the table's frame: the gate sorts the change of the solids
     relative to the table (compaction of the skeleton against particles moving through the water),

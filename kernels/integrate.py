@@ -28,8 +28,28 @@ next step, so changing time never requires re-capturing a graph.
 import warp as wp
 
 from .contact import ParticleMotion
-from .coupling import drag_gamma, table_step
+from .coupling import FluidAtParticles, FluidForceLaw, drag_gamma
 from .neighbors import flag_rebuild
+
+
+@wp.struct
+class StepClock:
+    """The clock's arrays (warpdem.model.Clock): the step dt [s], the step index (int64), the time t
+    (float64) [s], the frame acceleration a_body [m/s^2] and its sinusoid (``accel_vectors`` [a_0, A]
+    [m/s^2], ``accel_scalars`` [omega [rad/s], phi [rad]]), the table's velocity V [m/s], its
+    acceleration's sinusoid (``table_vectors`` [b_0, B] [m/s^2], ``table_scalars`` [w [rad/s], psi
+    [rad]]; w = 0: no table motion) and its travel since t = 0 (float64) [m]."""
+
+    dt: wp.array(dtype=float)
+    step_index: wp.array(dtype=wp.int64)
+    time: wp.array(dtype=wp.float64)
+    body_acceleration: wp.array(dtype=wp.vec3)
+    accel_vectors: wp.array(dtype=wp.vec3)
+    accel_scalars: wp.array(dtype=wp.float64)
+    table_velocity: wp.array(dtype=wp.vec3)
+    table_vectors: wp.array(dtype=wp.vec3)
+    table_scalars: wp.array(dtype=wp.float64)
+    table_travel: wp.array(dtype=wp.vec3d)
 
 
 @wp.kernel
@@ -40,35 +60,25 @@ def integrate_particles(
     particle_fixed: wp.array(dtype=int),
     particle_prescribed_velocity: wp.array(dtype=wp.vec3),
     gravity: wp.vec3,
-    dt_in: wp.array(dtype=float),
     half_skin: float,
-    table_velocity: wp.array(dtype=wp.vec3),
     # State in:
+    clock: StepClock,
     particle_f: wp.array(dtype=wp.vec3),
     particle_torque: wp.array(dtype=wp.vec3),
-    body_acceleration: wp.array(dtype=wp.vec3),
     particle_x_ref: wp.array(dtype=wp.vec3),
-    coupled: int,
     particle_radius: wp.array(dtype=float),
-    drag_law: int,
-    fluid_density: float,
-    fluid_viscosity: float,
-    added_mass_coefficient: float,
-    buoyancy: int,
-    particle_pressure_force: wp.array(dtype=wp.vec3),
-    particle_fluid_velocity: wp.array(dtype=wp.vec3),
-    particle_fluid_acceleration: wp.array(dtype=wp.vec3),
-    particle_porosity: wp.array(dtype=float),
+    law: FluidForceLaw,
+    fluid: FluidAtParticles,
     # Out (updated in place):
     motion_inout: ParticleMotion,
     particle_exchange_impulse_inout: wp.array(dtype=wp.vec3),
     rebuild_flag_out: wp.array(dtype=int),
 ):
     i = wp.tid()
-    dt = dt_in[0]
+    dt = clock.dt[0]
     v = motion_inout.v[i]
-    g = gravity + body_acceleration[0]
-    if coupled == 0:
+    g = gravity + clock.body_acceleration[0]
+    if law.coupled == 0:
         if particle_fixed[i] == 0:
             v = v + dt * (particle_f[i] * particle_inv_mass[i] + g)
     else:
@@ -78,22 +88,17 @@ def integrate_particles(
         # (m + m_a + dt gamma) dv = dt (F_c + F_p + m_a Du_f/Dt + gamma (u_f - v) + m g)
         r = particle_radius[i]
         vol = 4.0 / 3.0 * wp.pi * r * r * r
-        u_f = particle_fluid_velocity[i]
-        a_f = particle_fluid_acceleration[i]
+        u_f = fluid.velocity[i]
+        a_f = fluid.acceleration[i]
+        rho_f = law.density
         gamma = drag_gamma(
-            drag_law,
-            particle_porosity[i],
-            wp.length(u_f - v),
-            2.0 * r,
-            vol,
-            fluid_density,
-            fluid_density * fluid_viscosity,
+            law.drag_law, fluid.porosity[i], wp.length(u_f - v), 2.0 * r, vol, rho_f, rho_f * law.viscosity
         )
-        m_a = added_mass_coefficient * fluid_density * vol
+        m_a = law.added_mass_coefficient * rho_f * vol
         v_old = v
         if particle_fixed[i] == 0:
             m = 1.0 / particle_inv_mass[i]
-            f_p = particle_pressure_force[i] - float(buoyancy) * vol * fluid_density * g
+            f_p = fluid.pressure_force[i] - float(law.buoyancy) * vol * rho_f * g
             f = particle_f[i] + f_p + m_a * a_f + gamma * (u_f - v) + m * g
             v = v + dt * f / (m + m_a + dt * gamma)
         # impulse of drag + added mass on the particle, returned to the fluid at its next step
@@ -102,7 +107,7 @@ def integrate_particles(
     if particle_fixed[i] == 0:
         motion_inout.omega[i] = motion_inout.omega[i] + dt * particle_torque[i] * particle_inv_inertia[i]
     else:
-        v = particle_prescribed_velocity[i] + table_velocity[0]
+        v = particle_prescribed_velocity[i] + clock.table_velocity[0]
     motion_inout.v[i] = v
     x_old = motion_inout.x[i]
     dx = dt * v + motion_inout.x_residual[i]
@@ -112,38 +117,46 @@ def integrate_particles(
     flag_rebuild(x, particle_x_ref[i], half_skin, rebuild_flag_out)
 
 
+@wp.func
+def table_step(dt: float, velocity: wp.vec3):
+    """The table's displacement over one step, dt V, in float64."""
+    return wp.float64(dt) * wp.vec3d(wp.float64(velocity[0]), wp.float64(velocity[1]), wp.float64(velocity[2]))
+
+
 @wp.kernel
-def advance_clock(
-    dt_in: wp.array(dtype=float),
-    accel_vectors: wp.array(dtype=wp.vec3),
-    accel_scalars: wp.array(dtype=wp.float64),
-    table_vectors: wp.array(dtype=wp.vec3),
-    table_scalars: wp.array(dtype=wp.float64),
-    # Out:
-    step_index_inout: wp.array(dtype=wp.int64),
-    sim_time_out: wp.array(dtype=wp.float64),
-    body_acceleration_out: wp.array(dtype=wp.vec3),
-    table_velocity_inout: wp.array(dtype=wp.vec3),
-    table_travel_inout: wp.array(dtype=wp.vec3d),
-):
+def advance_clock(clock_inout: StepClock):
     """step += 1; t = step dt (float64); a_body(t) = a_0 + A sin(omega t + phi) of the frame; the
     kinematic table velocity V(t) = b_0 t + (B / w)(cos psi - cos(w t + psi)), the integral from 0 of
     the table acceleration b_0 + B sin(w t + psi); the table's travel (float64) += dt V of the step
-    that ends here, the displacement ``integrate_particles`` gave the fixed particles.
-
-    accel_vectors = [a_0, A] [m/s^2], accel_scalars = [omega [rad/s], phi [rad]];
-    table_vectors = [b_0, B] [m/s^2], table_scalars = [w [rad/s], psi [rad]] (w = 0: no table motion).
-    """
-    n = step_index_inout[0] + wp.int64(1)
-    step_index_inout[0] = n
-    t = wp.float64(n) * wp.float64(dt_in[0])
-    sim_time_out[0] = t
-    s = wp.sin(accel_scalars[0] * t + accel_scalars[1])
-    body_acceleration_out[0] = accel_vectors[0] + float(s) * accel_vectors[1]
-    w = table_scalars[0]
+    that ends here, the displacement ``integrate_particles`` gave the fixed particles.  One thread."""
+    n = clock_inout.step_index[0] + wp.int64(1)
+    clock_inout.step_index[0] = n
+    t = wp.float64(n) * wp.float64(clock_inout.dt[0])
+    clock_inout.time[0] = t
+    s = wp.sin(clock_inout.accel_scalars[0] * t + clock_inout.accel_scalars[1])
+    clock_inout.body_acceleration[0] = clock_inout.accel_vectors[0] + float(s) * clock_inout.accel_vectors[1]
+    w = clock_inout.table_scalars[0]
     vel = wp.vec3(0.0)
     if w > wp.float64(0.0):
-        table_travel_inout[0] = table_travel_inout[0] + table_step(dt_in[0], table_velocity_inout[0])
-        c = (wp.cos(table_scalars[1]) - wp.cos(w * t + table_scalars[1])) / w
-        vel = float(t) * table_vectors[0] + float(c) * table_vectors[1]
-    table_velocity_inout[0] = vel
+        clock_inout.table_travel[0] = clock_inout.table_travel[0] + table_step(
+            clock_inout.dt[0], clock_inout.table_velocity[0]
+        )
+        cs = (wp.cos(clock_inout.table_scalars[1]) - wp.cos(w * t + clock_inout.table_scalars[1])) / w
+        vel = float(t) * clock_inout.table_vectors[0] + float(cs) * clock_inout.table_vectors[1]
+    clock_inout.table_velocity[0] = vel
+
+
+@wp.kernel
+def table_shift(
+    clock: StepClock,
+    # In/out: the table's travel at the last fluid step in, this one's out
+    travel_prev_inout: wp.array(dtype=wp.vec3d),
+    # Out:
+    shift_out: wp.array(dtype=wp.vec3d),
+):
+    """The table's displacement over the fluid interval that ends with this step's integration
+    (kinematic shaking): its travel so far (the clock's, which lacks this step's dt V until the clock
+    ticks) minus its travel at the last fluid step.  One thread."""
+    now = clock.table_travel[0] + table_step(clock.dt[0], clock.table_velocity[0])
+    shift_out[0] = now - travel_prev_inout[0]
+    travel_prev_inout[0] = now

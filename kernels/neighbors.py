@@ -55,27 +55,31 @@ def wrapped_cell(c: wp.vec3i, dim: int):
     return (ix * dim + iy) * dim + iz
 
 
+@wp.struct
+class CellSlots:
+    """The hashed cell list: cubes of edge 1 / inv_cell [m] on a dim^3 grid that wraps around; cell c's
+    count[c] particles in particles[c capacity ...]."""
+
+    inv_cell: float
+    dim: int
+    capacity: int
+    count: wp.array(dtype=int)
+    particles: wp.array(dtype=int)
+
+
 @wp.kernel
 def clear_cells(cell_count_out: wp.array(dtype=int)):
     cell_count_out[wp.tid()] = 0
 
 
 @wp.kernel
-def bin_particles(
-    particle_x: wp.array(dtype=wp.vec3),
-    inv_cell: float,
-    dim: int,
-    cell_capacity: int,
-    cell_count_out: wp.array(dtype=int),
-    cell_particles_out: wp.array(dtype=int),
-    overflow_out: wp.array(dtype=int),
-):
+def bin_particles(particle_x: wp.array(dtype=wp.vec3), cells_out: CellSlots, overflow_out: wp.array(dtype=int)):
     """Put particle i in its cell (a slot taken by an atomic increment); report a full cell."""
     i = wp.tid()
-    c = wrapped_cell(cell_coords(particle_x[i], inv_cell), dim)
-    slot = wp.atomic_add(cell_count_out, c, 1)
-    if slot < cell_capacity:
-        cell_particles_out[c * cell_capacity + slot] = i
+    c = wrapped_cell(cell_coords(particle_x[i], cells_out.inv_cell), cells_out.dim)
+    slot = wp.atomic_add(cells_out.count, c, 1)
+    if slot < cells_out.capacity:
+        cells_out.particles[c * cells_out.capacity + slot] = i
     else:
         wp.atomic_max(overflow_out, 2, slot + 1)
 
@@ -105,12 +109,7 @@ def build_neighbor_list(
     particle_fixed: wp.array(dtype=int),
     skin: float,
     capacity: int,
-    # Cell list (when not all_pairs):
-    inv_cell: float,
-    dim: int,
-    cell_capacity: int,
-    cell_count: wp.array(dtype=int),
-    cell_particles: wp.array(dtype=int),
+    cells: CellSlots,  # (when not all_pairs)
     # State in:
     particle_x: wp.array(dtype=wp.vec3),
     # Out:
@@ -135,13 +134,13 @@ def build_neighbor_list(
                 if j != i and wp.length(particle_x[j] - x_i) < r_i + particle_radius[j]:
                     count = list_partner(i, j, count, capacity, neighbor_list_inout)
         else:
-            home = cell_coords(x_i, inv_cell)
+            home = cell_coords(x_i, cells.inv_cell)
             for dx in range(-1, 2):
                 for dy in range(-1, 2):
                     for dz in range(-1, 2):
-                        c = wrapped_cell(home + wp.vec3i(dx, dy, dz), dim)
-                        for k in range(wp.min(cell_count[c], cell_capacity)):
-                            j = cell_particles[c * cell_capacity + k]
+                        c = wrapped_cell(home + wp.vec3i(dx, dy, dz), cells.dim)
+                        for k in range(wp.min(cells.count[c], cells.capacity)):
+                            j = cells.particles[c * cells.capacity + k]
                             if j != i and wp.length(particle_x[j] - x_i) < r_i + particle_radius[j]:
                                 count = list_partner(i, j, count, capacity, neighbor_list_inout)
             sort_list(i, count, capacity, neighbor_list_inout)

@@ -142,7 +142,15 @@ def _root(node) -> str | None:
 
 #: structs that hold evolving arrays (checked as an array is; other structs' arrays are tables built
 #: once at set-up and are not checked)
-STATE_STRUCTS = {"FaceField", "ParticleMotion", "NeighborSlots", "HistorySlots"}
+STATE_STRUCTS = {
+    "FaceField",
+    "ParticleMotion",
+    "NeighborSlots",
+    "HistorySlots",
+    "CellSlots",
+    "FluidAtParticles",
+    "StepClock",
+}
 
 
 def _is_array(arg: ast.arg) -> bool:

@@ -17,6 +17,7 @@ import numpy as np
 import warp as wp
 
 from . import ops
+from .dem import fluid_at_particles, step_clock
 from .errors import ConfigError, SimulationError, check_nonnegative, check_open_range
 from .kernels.coupling import (
     DRAG_DI_FELICE,
@@ -33,10 +34,10 @@ from .kernels.coupling import (
     porosity_from_solid,
     sample_fluid,
     scatter_exchange,
-    table_shift,
     vec5,
     vec5i,
 )
+from .kernels.integrate import table_shift
 from .kernels.porosity import SELECT_ALL, SELECT_MOVING, SELECT_STATIC, accumulate_solid_volume
 from .model import CouplingState
 from .precision import real, vec3
@@ -176,10 +177,18 @@ class Coupling:
             )
 
     # ------------------------------------------------------------------ stage 3
-    def kernel_constants(self) -> tuple:
-        """Constants of the per-step fluid forces in the integrator: drag law, rho_f, nu, C_M, buoyancy."""
+    def force_law(self) -> dict:
+        """The fields of the integrator's ``FluidForceLaw`` (kernels/coupling.py): drag law, rho_f, nu,
+        C_M, buoyancy."""
         f, cfg = self.fluid.config, self.config
-        return (DRAG_LAWS[cfg.drag], f.density, f.viscosity, cfg.added_mass_coefficient, int(cfg.pressure_force))
+        return dict(
+            coupled=1,
+            drag_law=DRAG_LAWS[cfg.drag],
+            density=f.density,
+            viscosity=f.viscosity,
+            added_mass_coefficient=cfg.added_mass_coefficient,
+            buoyancy=int(cfg.pressure_force),
+        )
 
     def _make_pad_maps(self, face_sizes: list[int], cell_size: int) -> PadMaps:
         """The gather tables of the pads (kernels/coupling.py: PadMaps), built once on the device."""
@@ -228,12 +237,7 @@ class Coupling:
                 faces(self.pressure_gradient_pad),
                 flat(self.porosity_pad),
             ],
-            outputs=[
-                state.particle_fluid_velocity,
-                state.particle_fluid_acceleration,
-                state.particle_pressure_force,
-                state.particle_porosity,
-            ],
+            outputs=[fluid_at_particles(state)],
             device=m.device,
         )
 
@@ -287,11 +291,10 @@ class Coupling:
         """cell_carried: the fixed particles' volume at the last fluid step (``cell_solid_static``, which
         ``update_solid_volume`` updates after this) plus the free particles moved back by the table's
         displacement over the interval."""
-        c = state.clock
         ops.launch(
             table_shift,
             dim=1,
-            inputs=[c.dt, c.table_velocity, c.table_travel],
+            inputs=[step_clock(state)],
             outputs=[state.coupling.table_travel_prev, self.table_shift],
             device=self.model.device,
         )

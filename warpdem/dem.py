@@ -22,15 +22,18 @@ from .kernels.contact import (
     eval_contacts,
     merge_contact_lanes,
 )
+from .kernels.coupling import FluidAtParticles, FluidForceLaw
 from .kernels.health import measure_state
-from .kernels.integrate import advance_clock, integrate_particles
-from .kernels.neighbors import bin_particles, build_neighbor_list, clear_cells
+from .kernels.integrate import StepClock, advance_clock, integrate_particles
+from .kernels.neighbors import CellSlots, bin_particles, build_neighbor_list, clear_cells
 from .precision import vec3
 
 #: Simulation(neighbor_search="auto") builds the list from all pairs up to this many particles
 ALL_PAIRS_MAX = 2048
 #: initial particles per cell of the cell list (grown on overflow)
 CELL_CAPACITY = 16
+#: the integrator's FluidForceLaw without a fluid
+NO_FLUID_FORCES = dict(coupled=0, drag_law=0, density=1.0, viscosity=0.0, added_mass_coefficient=0.0, buoyancy=0)
 
 
 # ---------------------------------------------------------------------- 1 neighbours
@@ -44,8 +47,8 @@ def build_neighbors(model, state):
         ops.launch(
             bin_particles,
             dim=model.particle_count,
-            inputs=[state.particle_x, 1.0 / neighbors.cell_size, cells.dim, cells.capacity],
-            outputs=[cells.count, cells.particles, overflow],
+            inputs=[state.particle_x],
+            outputs=[_cells(state), overflow],
             device=model.device,
         )
     ops.launch(
@@ -58,15 +61,24 @@ def build_neighbors(model, state):
             model.particle_fixed,
             neighbors.skin,
             neighbors.capacity,
-            1.0 / neighbors.cell_size,
-            cells.dim,
-            cells.capacity,
-            cells.count,
-            cells.particles,
+            _cells(state),
             state.particle_x,
         ],
         outputs=[neighbors.count, neighbors.indices, neighbors.x_ref, neighbors.rebuild_flag, overflow],
         device=model.device,
+    )
+
+
+def _cells(state) -> CellSlots:
+    n, c = state.neighbors, state.neighbors.cells
+    return ops.struct(
+        state.contacts.arguments,
+        CellSlots,
+        inv_cell=1.0 / n.cell_size,
+        dim=c.dim,
+        capacity=c.capacity,
+        count=c.count,
+        particles=c.particles,
     )
 
 
@@ -91,27 +103,30 @@ def contact_lane_buffers(particle_count: int, lanes: int, capacity: int, device)
 
 def contact_model(model, state) -> ContactModel:
     """The :class:`ContactModel` of ``model`` (the contact and health kernels' model argument)."""
-    m = model
-    return ops.struct(
-        state.contacts.arguments,
-        ContactModel,
-        particle_radius=m.particle_radius,
-        particle_inv_mass=m.particle_inv_mass,
-        particle_material=m.particle_material,
-        particle_fixed=m.particle_fixed,
-        material_pair=m.material_pair,
-        material_count=m.material_count,
-        plane_point=m.plane_point,
-        plane_normal=m.plane_normal,
-        plane_material=m.plane_material,
-        plane_count=m.plane_count,
-        particle_count=m.particle_count,
-    )
+    return ops.struct(state.contacts.arguments, ContactModel, model)
 
 
 def _motion(state) -> ParticleMotion:
     x, res, v, w = state.particle_x, state.particle_x_residual, state.particle_v, state.particle_omega
     return ops.struct(state.contacts.arguments, ParticleMotion, x=x, x_residual=res, v=v, omega=w)
+
+
+def step_clock(state) -> StepClock:
+    """The :class:`StepClock` of ``state.clock`` (the integrator's, the clock's and the table's kernels)."""
+    return ops.struct(state.contacts.arguments, StepClock, state.clock)
+
+
+def fluid_at_particles(state) -> FluidAtParticles:
+    """The :class:`FluidAtParticles` of ``state`` (written by the coupling's sampling, read by the integrator)."""
+    s = state
+    return ops.struct(
+        s.contacts.arguments,
+        FluidAtParticles,
+        velocity=s.particle_fluid_velocity,
+        acceleration=s.particle_fluid_acceleration,
+        pressure_force=s.particle_pressure_force,
+        porosity=s.particle_porosity,
+    )
 
 
 def _neighbors(state) -> NeighborSlots:
@@ -181,8 +196,8 @@ def eval_contact_forces(model, state, parity: int, cell_force=None):
 # ---------------------------------------------------------------------- 3 + 4 fluid forces, integration; the clock
 def integrate(model, state, gravity, coupling=None):
     """Launch the leapfrog update of every particle (with the fluid forces of ``coupling``, if any)."""
-    neighbors, clock = state.neighbors, state.clock
-    c = coupling.kernel_constants() if coupling is not None else (0, 1.0, 0.0, 0.0, 0)
+    neighbors = state.neighbors
+    law = coupling.force_law() if coupling is not None else NO_FLUID_FORCES
     ops.launch(
         integrate_particles,
         dim=model.particle_count,
@@ -192,20 +207,14 @@ def integrate(model, state, gravity, coupling=None):
             model.particle_fixed,
             model.particle_prescribed_velocity,
             gravity,
-            clock.dt,
             0.5 * neighbors.skin,
-            clock.table_velocity,
+            step_clock(state),
             state.particle_f,
             state.particle_torque,
-            clock.body_acceleration,
             neighbors.x_ref,
-            int(coupling is not None),
             model.particle_radius,
-            *c,
-            state.particle_pressure_force,
-            state.particle_fluid_velocity,
-            state.particle_fluid_acceleration,
-            state.particle_porosity,
+            ops.struct(state.contacts.arguments, FluidForceLaw, **law),
+            fluid_at_particles(state),
         ],
         outputs=[_motion(state), state.particle_exchange_impulse, neighbors.rebuild_flag],
         device=model.device,
@@ -214,14 +223,7 @@ def integrate(model, state, gravity, coupling=None):
 
 def tick(state):
     """Launch the one-thread update of ``state.clock`` at the end of a step."""
-    clock = state.clock
-    ops.launch(
-        advance_clock,
-        dim=1,
-        inputs=[clock.dt, clock.accel_vectors, clock.accel_scalars, clock.table_vectors, clock.table_scalars],
-        outputs=[clock.step_index, clock.time, clock.body_acceleration, clock.table_velocity, clock.table_travel],
-        device=clock.dt.device,
-    )
+    ops.launch(advance_clock, dim=1, outputs=[step_clock(state)], device=state.clock.dt.device)
 
 
 # ---------------------------------------------------------------------- the frames' health check

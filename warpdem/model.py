@@ -299,7 +299,7 @@ class ContactHistory:
     capacity      contact slots per particle (grown on overflow)
     lanes         scratch of the contact stage with several threads per particle (None: one thread)
     no_cell_force the stand-in for the per-cell contact-force sums when none are wanted
-    arguments     the contact kernels' struct arguments, made once per set of arrays (warpdem.ops.struct)
+    arguments     the DEM kernels' struct arguments, made once per set of arrays (warpdem.ops.struct)
     """
 
     capacity: int

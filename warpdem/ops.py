@@ -12,6 +12,7 @@ function directly.
 
 from __future__ import annotations
 
+import inspect
 import threading
 from contextlib import contextmanager
 
@@ -136,10 +137,13 @@ def capture_while(condition, body) -> None:
         stack[-1].append(While(condition, _nested(body)))
 
 
-def struct(cache: dict, cls, **fields):
+def struct(cache: dict, cls, source=None, **fields):
     """The Warp struct ``cls`` holding ``fields`` (a launch argument), kept in ``cache`` under its fields'
     identities: the same object at every launch of the same arrays (a struct is packed once, and the
-    persistent kernel's recording sees one argument), made again when an array is replaced."""
+    persistent kernel's recording sees one argument), made again when an array is replaced.  The fields
+    not given are ``source``'s attributes of the same names."""
+    if source is not None:
+        fields = {k: fields[k] if k in fields else getattr(source, k) for k in inspect.get_annotations(cls.cls)}
     key = (cls, *((k, id(v) if isinstance(v, wp.array) else v) for k, v in fields.items()))
     held = cache.get(key)
     if held is None:

@@ -59,15 +59,15 @@ def integrate_particles(
     particle_inv_inertia: wp.array(dtype=float),
     particle_fixed: wp.array(dtype=int),
     particle_prescribed_velocity: wp.array(dtype=wp.vec3),
+    particle_radius: wp.array(dtype=float),
     gravity: wp.vec3,
     half_skin: float,
+    law: FluidForceLaw,
     # State in:
     clock: StepClock,
     particle_f: wp.array(dtype=wp.vec3),
     particle_torque: wp.array(dtype=wp.vec3),
     particle_x_ref: wp.array(dtype=wp.vec3),
-    particle_radius: wp.array(dtype=float),
-    law: FluidForceLaw,
     fluid: FluidAtParticles,
     # Out (updated in place):
     motion_inout: ParticleMotion,

@@ -109,8 +109,8 @@ def build_neighbor_list(
     particle_fixed: wp.array(dtype=int),
     skin: float,
     capacity: int,
-    cells: CellSlots,  # (when not all_pairs)
     # State in:
+    cells: CellSlots,  # the particles binned (when not all_pairs)
     particle_x: wp.array(dtype=wp.vec3),
     # Out:
     neighbor_count_out: wp.array(dtype=int),

@@ -5,6 +5,8 @@ launch's indices in the same order), and for the barrier a two-stage kernel whos
 reads what other lanes wrote in the first.
 """
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import warp as wp
@@ -91,6 +93,24 @@ def test_steps_of_another_structure_get_their_own_code():
     plan.launch(2, 2)  # steps 2 and 3 of the pattern: a = i + 3 after step 3, b read from it
     np.testing.assert_array_equal(a.numpy(), np.arange(8) + 3)
     np.testing.assert_array_equal(b.numpy(), (np.arange(8) + 1) % 8 + 3)
+
+
+def test_cpu_builds_of_every_block_size_are_one_kernel():
+    """launch_bounds is a register hint for ptxas: the CPU build leaves it out, so blocks of any size
+    share one generated module (one compile); the build written for CUDA carries the block's bound."""
+    a = wp.zeros(8, dtype=int)
+
+    def launch_steps(count, first):
+        for k in range(first, first + count):
+            ops.launch(_write_index, dim=8, inputs=[a, k])
+
+    one, many = (PersistentSteps(launch_steps, 1, "cpu", block) for block in (1, 64))
+    assert one.module is many.module
+    cuda = PersistentSteps(launch_steps, 1, "cpu", 64, written_for="cuda")
+    assert "@wp.kernel(launch_bounds=(64, 1))" in Path(cuda.module.__file__).read_text()
+    assert "launch_bounds" not in Path(one.module.__file__).read_text()
+    with pytest.raises(ValueError, match="written_for = 'gpu'"):
+        PersistentSteps(launch_steps, 1, "cpu", 1, written_for="gpu")
 
 
 def test_profiling_build_stamps_every_operation_and_changes_no_result():

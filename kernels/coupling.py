@@ -305,7 +305,8 @@ def scatter_trilinear(field_pad_out: wp.array(dtype=float), base: int, stride: w
 class FluidForceLaw:
     """The constants of the fluid forces in the integrator: ``coupled`` (0: no fluid), the drag law
     (DRAG_*), the fluid density rho_f [kg/m^3], kinematic viscosity nu [m^2/s], the added-mass
-    coefficient C_M [-] and ``buoyancy`` (1: the pressure force and buoyancy act)."""
+    coefficient C_M [-] and ``buoyancy`` (1: buoyancy acts; set with the sampled pressure force,
+    ``CouplingConfig.pressure_force``)."""
 
     coupled: int
     drag_law: int

@@ -72,7 +72,7 @@ def build_neighbors(model, state):
 def _cells(state) -> CellSlots:
     n, c = state.neighbors, state.neighbors.cells
     return ops.struct(
-        state.contacts.arguments,
+        state.arguments,
         CellSlots,
         inv_cell=1.0 / n.cell_size,
         dim=c.dim,
@@ -103,24 +103,24 @@ def contact_lane_buffers(particle_count: int, lanes: int, capacity: int, device)
 
 def contact_model(model, state) -> ContactModel:
     """The :class:`ContactModel` of ``model`` (the contact and health kernels' model argument)."""
-    return ops.struct(state.contacts.arguments, ContactModel, model)
+    return ops.struct(state.arguments, ContactModel, model)
 
 
 def _motion(state) -> ParticleMotion:
     x, res, v, w = state.particle_x, state.particle_x_residual, state.particle_v, state.particle_omega
-    return ops.struct(state.contacts.arguments, ParticleMotion, x=x, x_residual=res, v=v, omega=w)
+    return ops.struct(state.arguments, ParticleMotion, x=x, x_residual=res, v=v, omega=w)
 
 
 def step_clock(state) -> StepClock:
     """The :class:`StepClock` of ``state.clock`` (the integrator's, the clock's and the table's kernels)."""
-    return ops.struct(state.contacts.arguments, StepClock, state.clock)
+    return ops.struct(state.arguments, StepClock, state.clock)
 
 
 def fluid_at_particles(state) -> FluidAtParticles:
     """The :class:`FluidAtParticles` of ``state`` (written by the coupling's sampling, read by the integrator)."""
     s = state
     return ops.struct(
-        s.contacts.arguments,
+        s.arguments,
         FluidAtParticles,
         velocity=s.particle_fluid_velocity,
         acceleration=s.particle_fluid_acceleration,
@@ -131,13 +131,11 @@ def fluid_at_particles(state) -> FluidAtParticles:
 
 def _neighbors(state) -> NeighborSlots:
     n = state.neighbors
-    return ops.struct(state.contacts.arguments, NeighborSlots, count=n.count, indices=n.indices)
+    return ops.struct(state.arguments, NeighborSlots, count=n.count, indices=n.indices)
 
 
 def _history(state, buffers) -> HistorySlots:
-    return ops.struct(
-        state.contacts.arguments, HistorySlots, count=buffers.count, partner=buffers.partner, xi=buffers.xi
-    )
+    return ops.struct(state.arguments, HistorySlots, count=buffers.count, partner=buffers.partner, xi=buffers.xi)
 
 
 def eval_contact_forces(model, state, parity: int, cell_force=None):
@@ -209,7 +207,7 @@ def integrate(model, state, gravity, coupling=None):
             model.particle_radius,
             gravity,
             0.5 * neighbors.skin,
-            ops.struct(state.contacts.arguments, FluidForceLaw, **law),
+            ops.struct(state.arguments, FluidForceLaw, **law),
             step_clock(state),
             state.particle_f,
             state.particle_torque,

@@ -299,14 +299,12 @@ class ContactHistory:
     capacity      contact slots per particle (grown on overflow)
     lanes         scratch of the contact stage with several threads per particle (None: one thread)
     no_cell_force the stand-in for the per-cell contact-force sums when none are wanted
-    arguments     the DEM kernels' struct arguments, made once per set of arrays (warpdem.ops.struct)
     """
 
     capacity: int
     buffers: list
     lanes: object
     no_cell_force: SimpleNamespace
-    arguments: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -451,6 +449,8 @@ class State:
     fluid: FluidState | None = field(default=None, init=False)
     coupling: CouplingState | None = field(default=None, init=False)
     cell_p_ex: wp.array | None = field(default=None, init=False)
+    #: the DEM launchers' struct arguments, made once per set of arrays (warpdem.ops.struct); not state
+    arguments: dict = field(default_factory=dict, init=False, repr=False)
 
     def arrays(self) -> dict[str, wp.array]:
         """Every evolving device array of the run, by the name a checkpoint stores it under."""

@@ -525,7 +525,7 @@ class Simulation:
     def _set_capacity(self, neighbor_capacity: int, contact_capacity: int, cell_capacity: int | None = None) -> None:
         n, dev = self.model.particle_count, self.device
         cells = self.neighbors.cells
-        self.contacts.arguments.clear()  # struct arguments of the arrays replaced here (made again at use)
+        self.state_data.arguments.clear()  # struct arguments of the arrays replaced here (made again at use)
         if cell_capacity is not None and cell_capacity != cells.capacity:
             log.info("particle slots per cell: %d -> %d", cells.capacity, cell_capacity)
             cells.capacity = cell_capacity

@@ -22,7 +22,9 @@ freezing, at the cost of one more vec3 per particle.
 
 The clock keeps the step index on the device (``int64``) and evaluates the
 frame (body) acceleration ``a_body(t) = a_0 + A sin(omega t + phi)`` for the
-next step, so changing time never requires re-capturing a graph.
+next step, so changing time never requires re-capturing a graph.  Its arrays reach the kernels as one
+``StepClock``; the shaking table's velocity and travel are the clock's too (``table_shift``: the
+table's displacement over a fluid interval, for the coupling's kinematic volume rule).
 """
 
 import warp as wp

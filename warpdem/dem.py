@@ -118,14 +118,13 @@ def step_clock(state) -> StepClock:
 
 def fluid_at_particles(state) -> FluidAtParticles:
     """The :class:`FluidAtParticles` of ``state`` (written by the coupling's sampling, read by the integrator)."""
-    s = state
     return ops.struct(
-        s.arguments,
+        state.arguments,
         FluidAtParticles,
-        velocity=s.particle_fluid_velocity,
-        acceleration=s.particle_fluid_acceleration,
-        pressure_force=s.particle_pressure_force,
-        porosity=s.particle_porosity,
+        velocity=state.particle_fluid_velocity,
+        acceleration=state.particle_fluid_acceleration,
+        pressure_force=state.particle_pressure_force,
+        porosity=state.particle_porosity,
     )
 
 

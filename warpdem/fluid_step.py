@@ -198,8 +198,10 @@ def measure_residual(solver, state) -> None:
             c.inverse_bulk_modulus,
             s.dt,
             s.face_field(state.face_velocity),
-        ]
-        + [s.face_field(state.face_porosity), flat(s.cell_source), flat(s.dp_step)],
+            s.face_field(state.face_porosity),
+            flat(s.cell_source),
+            flat(s.dp_step),
+        ],
         outputs=[s.residual_scratch],
         device=s.device,
     )

@@ -22,9 +22,9 @@ How -- the physics stays written once.  Nothing here knows what a step does:
    scalars and launch dimensions sit in three device tables (a struct of arrays and plain scalars,
    such as a FaceField, is built from its fields' entries; one with vector or matrix fields, such as
    MacGrid, is read from a per-world array of its values), so the kernel compiles once per step
-   *structure* and block size (``__launch_bounds__``; cached by Warp), not per scene.  Steps of one
-   period with the same structure (e.g. the two parities of the contact-history buffers) share their
-   code and differ by table offsets.
+   *structure* (and, on CUDA, block size: ``__launch_bounds__``; cached by Warp), not per scene.
+   Steps of one period with the same structure (e.g. the two parities of the contact-history buffers)
+   share their code and differ by table offsets.
 
 Order of work on the CPU: without ``wp.config.enable_cpu_blocks`` a block has one lane and the
 kernel runs every launch's indices in order, exactly as the captured graph does, so the two are

@@ -1,6 +1,6 @@
 """How much machine code one step of the persistent kernel runs through, per operation (no GPU needed).
 
-The step's kernel inlines every recorded launch's twin (``warpdem.persistent``), so one step walks
+The step's kernel calls every recorded launch's stage function (``warpdem.persistent``), so one step walks
 through a few hundred kB of sm_90 code once.  ``benchmarks/persistent_icache.py`` measured on the
 H200 what cold code costs inside such a kernel (~190 ns per 3 kB, ~62 ns per kB), so this static
 count bounds the step's instruction-fetch share without a GPU:
@@ -8,8 +8,8 @@ count bounds the step's instruction-fetch share without a GPU:
 * the generated kernel of the seed slab (or the 3-D case) for sm_<arch>: its size (.text of the
   cubin), registers, stack frame and spills (``ptxas -v``), for each ``--contact-lanes`` value;
 * each recorded operation of one step (in order, a device-side loop's body once) with the size of
-  its kernel compiled alone for the same arch (the graph path's kernel: the twin inlined in the
-  persistent kernel is the same body, so about the same size).
+  its kernel compiled alone for the same arch (the graph path's kernel: the stage it calls is the
+  one the persistent kernel calls, so about the same size).
 
 Warp's NVRTC writes PTX (no GPU needed) and the CUDA toolkit's ``ptxas`` assembles it, as in
 ``fluid_throughput.py --ptxas``.

@@ -1,16 +1,16 @@
 """Does the persistent step kernel wait on its own instructions?  A toy for the instruction cache.
 
-The persistent kernel inlines each recorded launch's twin at its own place, so a step of ~25
-operations is one long stretch of code (the seed slab's kernel is 470 kB of sm_90 code) that runs
-once per step, mostly without loops.  If that code does not stay in the SM's instruction caches,
-every step fetches it again from L2.
+The persistent kernel calls each recorded launch's stage function at its own place (the compiler
+inlines it there), so a step of ~25 operations is one long stretch of code (the seed slab's kernel
+is 470 kB of sm_90 code) that runs once per step, mostly without loops.  If that code does not stay
+in the SM's instruction caches, every step fetches it again from L2.
 
 The toy: a step of K one-thread operations, each ``STORES`` independent multiply-and-store pairs
 (~0.1 kB of code per pair, no chain of dependent loads).
 - "distinct": K different kernels, each inlined once: K times the code, run once per step;
 - "one, inlined": one kernel launched K times, each launch inlined (the same amount of code).
 If both cost the same per operation, a big step does not wait on fetching its distinct code.  (A
-third variant, the twin compiled once and called K times, was measured with a switch that the
+third variant, the function compiled once and called K times, was measured with a switch that the
 persistent kernel no longer has: docs/notes/results.md.)
 
     python benchmarks/persistent_icache.py --device cuda:0
@@ -34,9 +34,9 @@ STORES = 96
 
 
 def make_kernels(count: int, folder: Path):
-    lines = ["import warp as wp", ""]
+    lines = ["import warp as wp", "from warpdem.kernels.stage import stage", ""]
     for k in range(count):
-        lines += ["@wp.kernel", f"def big_{k}(v: float, out: wp.array(dtype=float)):"]
+        lines += ["@stage(indices=0)", f"def big_{k}(v: float, out: wp.array(dtype=float)):"]
         lines += [f"    out[{s}] = v * {1.0 + 1e-3 * (k * STORES + s)!r}" for s in range(STORES)]
         lines.append("")
     path = folder / "persistent_icache_kernels.py"

@@ -21,17 +21,17 @@ import time
 import warp as wp
 
 from warpdem import ops
+from warpdem.kernels.stage import stage
 from warpdem.persistent import PersistentSteps
 
 
-@wp.kernel
+@stage(indices=0)
 def bump(a: wp.array(dtype=float)):
     a[0] = a[0] + 1.0
 
 
-@wp.kernel
-def shift(a: wp.array(dtype=float), b: wp.array(dtype=float)):
-    i = wp.tid()
+@stage
+def shift(i: int, a: wp.array(dtype=float), b: wp.array(dtype=float)):
     b[i] = a[(i + 1) % a.shape[0]] + 1.0
 
 
@@ -49,7 +49,7 @@ LINE = 32  # ints per 128-byte line
 RING = 64  # lines of the ring
 
 
-@wp.kernel
+@stage(indices=0)
 def chase(a: wp.array(dtype=int), hops: int, out: wp.array(dtype=int)):
     j = int(0)  # noqa: UP018 (a dynamic Warp variable: the loop reassigns it)
     for _ in range(hops):
@@ -57,9 +57,8 @@ def chase(a: wp.array(dtype=int), hops: int, out: wp.array(dtype=int)):
     out[0] = j
 
 
-@wp.kernel
-def rewrite(a: wp.array(dtype=int)):
-    i = wp.tid()
+@stage
+def rewrite(i: int, a: wp.array(dtype=int)):
     a[i * LINE] = ((i + 1) % RING) * LINE
 
 

@@ -33,6 +33,8 @@ Equations (sources):
 
 import warp as wp
 
+from .stage import stage
+
 
 @wp.struct
 class ContactModel:
@@ -328,8 +330,9 @@ def particle_contacts(
     return out
 
 
-@wp.kernel
+@stage
 def eval_contacts(
+    i: int,
     # Model:
     model: ContactModel,
     dt_in: wp.array(dtype=float),
@@ -352,7 +355,6 @@ def eval_contacts(
     overflow_out: wp.array(dtype=int),
 ):
     """One thread per particle: all its contacts (:func:`particle_contacts`), written in place."""
-    i = wp.tid()
     f = wp.vec3(0.0)
     tau = wp.vec3(0.0)
     count = int(0)
@@ -376,8 +378,9 @@ def eval_contacts(
     particle_overlap_inout[i] = max_overlap
 
 
-@wp.kernel
+@stage
 def eval_contact_lanes(
+    t: int,
     # Model:
     model: ContactModel,
     dt_in: wp.array(dtype=float),
@@ -402,7 +405,6 @@ def eval_contact_lanes(
     (L lanes per particle, the launch is over L n threads): partial sums and its own history slots.
     :data:`merge_contact_lanes` adds the lanes up.  For tiny scenes run by one block, where a thread
     per particle leaves most of the block idle and each thread walks ~10 slots in a row."""
-    t = wp.tid()
     n = model.particle_count
     i = t % n
     r = ContactSum()
@@ -419,8 +421,9 @@ def eval_contact_lanes(
     lane_sum_out[t] = r
 
 
-@wp.kernel
+@stage
 def merge_contact_lanes(
+    i: int,
     particle_count: int,
     contact_capacity: int,
     lane_partner: wp.array(dtype=int),
@@ -434,7 +437,6 @@ def merge_contact_lanes(
     overflow_out: wp.array(dtype=int),
 ):
     """Particle i: the sums of its lanes (in lane order) and its history, lane after lane."""
-    i = wp.tid()
     lanes = lane_sum.shape[0] // particle_count
     f = wp.vec3(0.0)
     tau = wp.vec3(0.0)

@@ -51,6 +51,7 @@ from .fluid_bc import (
     wrap,
 )
 from .pore_pressure import contact_gate
+from .stage import stage
 
 DRAG_ERGUN_WEN_YU = wp.constant(0)
 DRAG_DI_FELICE = wp.constant(1)
@@ -172,10 +173,9 @@ def pad_entry(grid: MacGrid, maps: PadMaps, t: int):
     return seg, idx
 
 
-@wp.kernel
-def build_pad_maps(grid: MacGrid, maps: PadMaps):
+@stage
+def build_pad_maps(t: int, grid: MacGrid, maps: PadMaps):
     """Fill ``maps`` from the generic boundary resolvers (set-up, once)."""
-    t = wp.tid()
     seg, idx = pad_entry(grid, maps, t)
     if seg == 3:
         m = wp.vec3i(0, 0, 0)
@@ -201,8 +201,9 @@ def build_pad_maps(grid: MacGrid, maps: PadMaps):
     maps.weight[t] = vec5(scale, offset, sh * inv, sl * inv, (oh - ol) * inv)
 
 
-@wp.kernel
+@stage
 def pad_fields(
+    t: int,
     grid: MacGrid,
     maps: PadMaps,
     # State in (flat):
@@ -218,7 +219,6 @@ def pad_fields(
     """Face velocities, gradients of the pressure the particles feel (the fluid's relative pressure plus
     the paper's separate p_ex, zero in the other pore-pressure models) and cell porosity with their
     ghost layer (one launch over every pad entry; :class:`PadMaps`)."""
-    t = wp.tid()
     c, begin = pad_segment(maps, t)
     e = maps.index[t]
     if c == 3:
@@ -328,8 +328,9 @@ class FluidAtParticles:
     porosity: wp.array(dtype=float)
 
 
-@wp.kernel
+@stage
 def sample_fluid(
+    i: int,
     # Model:
     grid: MacGrid,
     origin: wp.vec3,
@@ -347,7 +348,6 @@ def sample_fluid(
 ):
     """After each fluid step, the fluid state seen by every particle for the next interval: u_f, eps,
     the relative-pressure force -V_p grad p and Du_f/Dt = (u_f - u_f of the last sample) / dt_f."""
-    i = wp.tid()
     x = particle_x[i]
     r = particle_radius[i]
     bu, su, tu = pad_stencil(grid, origin, x, 0)
@@ -371,8 +371,9 @@ def sample_fluid(
     at_particles_inout.porosity[i] = trilinear(porosity_pad, bc, sc, tc)
 
 
-@wp.kernel
+@stage
 def scatter_exchange(
+    i: int,
     # Model:
     grid: MacGrid,
     origin: wp.vec3,
@@ -387,7 +388,6 @@ def scatter_exchange(
     """Return minus each particle's exchanged impulse J [N s] to the faces of its stencil, with the
     interpolation's own weights:  S_a += -w J_a / (rho_f V_cell dt_f)  [m/s^2]  (into the pads;
     :func:`fold_exchange` moves them onto the faces)."""
-    i = wp.tid()
     x = particle_x[i]
     J = particle_impulse_inout[i]
     vol = grid.spacing[0] * grid.spacing[1] * grid.spacing[2]
@@ -401,8 +401,9 @@ def scatter_exchange(
     particle_impulse_inout[i] = wp.vec3(0.0)
 
 
-@wp.kernel
+@stage
 def fold_exchange(
+    t: int,
     maps: PadMaps,
     # In/out (flat views): the exchange pads, emptied
     source_pad_inout: FaceField,
@@ -411,7 +412,6 @@ def fold_exchange(
 ):
     """Fold each face pad entry onto its face (:class:`PadMaps`: the nearest in-range face, or the
     periodic image, whose twin face receives the same share) and empty the pad."""
-    t = wp.tid()
     c, begin = pad_segment(maps, t)
     s = face_load(source_pad_inout, c, t - begin)
     if s != 0.0:
@@ -427,8 +427,11 @@ SOURCE_GATED = wp.constant(1)  # only where the contact-force sum rose ("gated")
 SOURCE_NONE = wp.constant(2)  # no volume source ("none")
 
 
-@wp.kernel
+@stage(indices=3)
 def porosity_from_solid(
+    i: int,
+    j: int,
+    k: int,
     # Model:
     cell_volume: wp.float64,
     porosity_floor: float,
@@ -478,7 +481,6 @@ def porosity_from_solid(
     rule's premise: the free particles ride with the table; one that stays behind (a bead suspended
     in the water) counts its motion relative to the table as gated, and the same motion with the
     opposite sign as transport."""
-    i, j, k = wp.tid()
     solid = cell_solid[i, j, k]
     prev = cell_solid_prev_inout[i, j, k]
     carried = cell_carried[i, j, k]
@@ -519,8 +521,9 @@ def face_porosity(grid: MacGrid, cell_porosity: wp.array(dtype=float), comp: int
     return 0.5 * (cell_porosity[cell_flat(grid, lo)] + cell_porosity[cell_flat(grid, hi)])
 
 
-@wp.kernel
+@stage
 def face_porosity_from_cells(
+    tid: int,
     grid: MacGrid,
     cell_porosity: wp.array(dtype=float),
     # Out (flat):
@@ -530,7 +533,7 @@ def face_porosity_from_cells(
     """The face porosities of all three components (:func:`face_porosity`), and the faces' momentum
     sources cleared for :func:`fold_exchange`; launched over the (n_x + 1)(n_y + 1)(n_z + 1) nodes."""
     nx, ny, nz = grid.shape[0], grid.shape[1], grid.shape[2]
-    idx = unravel(wp.tid(), ny + 1, nz + 1)
+    idx = unravel(tid, ny + 1, nz + 1)
     i, j, k = idx[0], idx[1], idx[2]
     if j < ny and k < nz:
         f = face_flat(grid, 0, idx)

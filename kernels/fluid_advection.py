@@ -60,6 +60,7 @@ from .fluid_bc import (
     face_store,
     shifted,
 )
+from .stage import stage
 
 # nothing here is differentiated: skip the adjoint code (halves the compile time)
 wp.set_module_options({"enable_backward": False})
@@ -218,8 +219,11 @@ def predict_face(
         wp.atomic_max(max_speed_bits_out, a, wp.cast(speed, wp.int32))
 
 
-@wp.kernel
+@stage(indices=3)
 def predict_interior(
+    t: int,
+    j: int,
+    k: int,
     # Model:
     grid: MacGrid,
     maps: GhostMaps,
@@ -245,7 +249,6 @@ def predict_interior(
     Launched over (3 box_x, n_y - 3, n_z - 3), box_x = n_x - 3: thread (t, j, k) takes component
     a = t // box_x at (2 + t % box_x, 2 + j, 2 + k), if that face's stencil is inside.
     """
-    t, j, k = wp.tid()
     a = t // box_x
     idx = wp.vec3i(2 + t - a * box_x, 2 + j, 2 + k)
     dt = dt_in[0]
@@ -269,8 +272,9 @@ def predict_interior(
             )  # fmt: skip
 
 
-@wp.kernel
+@stage
 def predict_listed(
+    tid: int,
     # Model:
     grid: MacGrid,
     maps: GhostMaps,
@@ -292,7 +296,7 @@ def predict_listed(
     max_speed_bits_out: wp.array(dtype=wp.int32),
 ):
     """Ghost path: u* on the listed free faces (component, i, j, k), boundary ghosts resolved per stencil point."""
-    f = faces[wp.tid()]
+    f = faces[tid]
     idx = wp.vec3i(f[1], f[2], f[3])
     dt = dt_in[0]
     if f[0] == 0:

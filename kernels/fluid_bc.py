@@ -36,6 +36,8 @@ velocity boundary faces keep their prescribed normal velocity.
 
 import warp as wp
 
+from .stage import stage
+
 BC_VELOCITY = wp.constant(0)
 BC_FREE_SLIP = wp.constant(1)
 BC_PRESSURE = wp.constant(2)
@@ -190,10 +192,9 @@ class GhostMaps:
     cell_offset: wp.array(dtype=float)  # 2 p_0 [Pa] of a pressure outlet (times outlet_weight), else 0
 
 
-@wp.kernel
-def build_ghost_maps(grid: MacGrid, maps: GhostMaps):
+@stage
+def build_ghost_maps(t: int, grid: MacGrid, maps: GhostMaps):
     """Fill ``maps`` from the generic resolvers; launched over 9 span entries (the first 3 span do the cells)."""
-    t = wp.tid()
     cb = t // maps.span
     x = t - cb * maps.span - GHOST_REACH
     c = cb // 3

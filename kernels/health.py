@@ -9,10 +9,12 @@ frames to decide whether the run may go on.
 import warp as wp
 
 from .contact import ContactModel, NeighborSlots, ParticleMotion
+from .stage import stage
 
 
-@wp.kernel
+@stage
 def measure_state(
+    i: int,
     # Model:
     model: ContactModel,
     # State in:
@@ -23,7 +25,6 @@ def measure_state(
     overlap_out: wp.array(dtype=float),
     finite_out: wp.array(dtype=int),
 ):
-    i = wp.tid()
     x = motion.x[i]
     v = motion.v[i]
     w = motion.omega[i]

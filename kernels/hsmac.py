@@ -67,6 +67,7 @@ from .fluid_bc import (
     face_weight_at,
     unravel,
 )
+from .stage import stage
 
 # nothing here is differentiated: skip the adjoint code (halves the compile time)
 wp.set_module_options({"enable_backward": False})
@@ -211,8 +212,9 @@ def correct_faces(
             add_face(vel_inout, a, lo[a] + stride - n * stride, w_hi[a] * du[a])
 
 
-@wp.kernel
+@stage
 def hsmac_begin(
+    t: int,
     # Model:
     grid: MacGrid,
     slots: int,
@@ -235,7 +237,6 @@ def hsmac_begin(
     cell of its index where they exist.  The residual accumulator is 0 here (every check resets it).
     """
     nx, ny, nz = grid.shape[0], grid.shape[1], grid.shape[2]
-    t = wp.tid()
     idx = unravel(t, ny + 1, nz + 1)
     i, j, k = idx[0], idx[1], idx[2]
     if j < ny and k < nz and face_free_at(grid, 0, i):
@@ -258,8 +259,9 @@ def hsmac_begin(
         stats_out[STAT_LAST_ITERATIONS] = 0
 
 
-@wp.kernel
+@stage
 def hsmac_cell_jacobi(
+    c: int,
     # Model:
     grid: MacGrid,
     relaxation: float,
@@ -276,7 +278,6 @@ def hsmac_cell_jacobi(
 ):
     """Jacobi pass 1: dp_c = -omega R_c / (dR_c/dp_c) of every cell from the same velocities (launched
     over the cells, flat index c)."""
-    c = wp.tid()
     idx = unravel(c, grid.shape[1], grid.shape[2])
     dp_cell = dp_step_inout[c]
     r, diagonal, eps_mean = continuity_balance(
@@ -307,8 +308,9 @@ def jacobi_face(
     add_face(velocity_inout, a, face_flat(grid, a, idx), scale * grid.inv_spacing[a] * (dp_lo - dp_hi))
 
 
-@wp.kernel
+@stage
 def hsmac_face_jacobi(
+    tid: int,
     # Model:
     grid: MacGrid,
     maps: GhostMaps,
@@ -324,7 +326,7 @@ def hsmac_face_jacobi(
     Launched over the (n_x + 1)(n_y + 1)(n_z + 1) nodes: each thread takes the u, v, w faces of its index.
     """
     nx, ny, nz = grid.shape[0], grid.shape[1], grid.shape[2]
-    idx = unravel(wp.tid(), ny + 1, nz + 1)
+    idx = unravel(tid, ny + 1, nz + 1)
     i, j, k = idx[0], idx[1], idx[2]
     scale = dt_in[0] / density
     if j < ny and k < nz:
@@ -335,8 +337,9 @@ def hsmac_face_jacobi(
         jacobi_face(grid, maps, 2, idx, scale, dp_in, velocity_inout)
 
 
-@wp.kernel
+@stage
 def hsmac_cell_red_black(
+    tid: int,
     # Model:
     grid: MacGrid,
     color: int,
@@ -355,7 +358,7 @@ def hsmac_cell_red_black(
 
     Launched over ceil(n_x / 2) n_y n_z threads; thread (h, j, k) takes i = 2 h + (j + k + color) % 2.
     """
-    hjk = unravel(wp.tid(), grid.shape[1], grid.shape[2])
+    hjk = unravel(tid, grid.shape[1], grid.shape[2])
     j, k = hjk[1], hjk[2]
     i = 2 * hjk[0] + (j + k + color) % 2
     if i >= grid.shape[0]:
@@ -374,8 +377,9 @@ def hsmac_cell_red_black(
     correct_faces(grid, idx, du, velocity_inout)
 
 
-@wp.kernel
+@stage
 def hsmac_residual(
+    c: int,
     # Model:
     grid: MacGrid,
     slots: int,
@@ -392,7 +396,6 @@ def hsmac_residual(
 ):
     """residual = max_c |R_c| / eps_c (non-finite values count as NONFINITE_RESIDUAL); launched over the
     cells, flat index c."""
-    c = wp.tid()
     idx = unravel(c, grid.shape[1], grid.shape[2])
     r, diagonal, eps_mean = continuity_balance(
         grid, inv_bulk, density, dt_in[0], velocity_in, eps, cell_source[c], dp_step[c], idx
@@ -400,7 +403,7 @@ def hsmac_residual(
     record_residual(residual_norm(r, eps_mean), residual_bits_inout, c, slots)
 
 
-@wp.kernel
+@stage(indices=0)
 def hsmac_check(
     # Model:
     tolerance: float,
@@ -439,8 +442,9 @@ def hsmac_check(
     condition_out[0] = go
 
 
-@wp.kernel
+@stage
 def hsmac_finish(
+    tid: int,
     # Model:
     grid: MacGrid,
     commit_porosity: int,
@@ -454,7 +458,7 @@ def hsmac_finish(
     """p^{n+1} = p^n + (accumulated increment of the solve); with ``commit_porosity`` (the end of a fluid
     step) also eps_prev = eps on every face.  Launched over the (n_x + 1)(n_y + 1)(n_z + 1) nodes."""
     nx, ny, nz = grid.shape[0], grid.shape[1], grid.shape[2]
-    idx = unravel(wp.tid(), ny + 1, nz + 1)
+    idx = unravel(tid, ny + 1, nz + 1)
     i, j, k = idx[0], idx[1], idx[2]
     if i < nx and j < ny and k < nz:
         c = cell_flat(grid, idx)

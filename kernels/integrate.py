@@ -32,6 +32,7 @@ import warp as wp
 from .contact import ParticleMotion
 from .coupling import FluidAtParticles, FluidForceLaw, drag_gamma
 from .neighbors import flag_rebuild
+from .stage import stage
 
 
 @wp.struct
@@ -54,8 +55,9 @@ class StepClock:
     table_travel: wp.array(dtype=wp.vec3d)
 
 
-@wp.kernel
+@stage
 def integrate_particles(
+    i: int,
     # Model:
     particle_inv_mass: wp.array(dtype=float),
     particle_inv_inertia: wp.array(dtype=float),
@@ -76,7 +78,6 @@ def integrate_particles(
     particle_exchange_impulse_inout: wp.array(dtype=wp.vec3),
     rebuild_flag_out: wp.array(dtype=int),
 ):
-    i = wp.tid()
     dt = clock.dt[0]
     v = motion_inout.v[i]
     g = gravity + clock.body_acceleration[0]
@@ -125,7 +126,7 @@ def table_step(dt: float, velocity: wp.vec3):
     return wp.float64(dt) * wp.vec3d(wp.float64(velocity[0]), wp.float64(velocity[1]), wp.float64(velocity[2]))
 
 
-@wp.kernel
+@stage(indices=0)
 def advance_clock(clock_inout: StepClock):
     """step += 1; t = step dt (float64); a_body(t) = a_0 + A sin(omega t + phi) of the frame; the
     kinematic table velocity V(t) = b_0 t + (B / w)(cos psi - cos(w t + psi)), the integral from 0 of
@@ -148,7 +149,7 @@ def advance_clock(clock_inout: StepClock):
     clock_inout.table_velocity[0] = vel
 
 
-@wp.kernel
+@stage(indices=0)
 def table_shift(
     clock: StepClock,
     # In/out: the table's travel at the last fluid step in, this one's out

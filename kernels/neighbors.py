@@ -21,6 +21,8 @@ through ``overflow_out[2]`` and the host grows the cells and repeats the call, a
 
 import warp as wp
 
+from .stage import stage
+
 
 @wp.func
 def list_partner(i: int, j: int, count: int, capacity: int, neighbor_list_out: wp.array(dtype=int)):
@@ -67,15 +69,14 @@ class CellSlots:
     particles: wp.array(dtype=int)
 
 
-@wp.kernel
-def clear_cells(cell_count_out: wp.array(dtype=int)):
-    cell_count_out[wp.tid()] = 0
+@stage
+def clear_cells(tid: int, cell_count_out: wp.array(dtype=int)):
+    cell_count_out[tid] = 0
 
 
-@wp.kernel
-def bin_particles(particle_x: wp.array(dtype=wp.vec3), cells_out: CellSlots, overflow_out: wp.array(dtype=int)):
+@stage
+def bin_particles(i: int, particle_x: wp.array(dtype=wp.vec3), cells_out: CellSlots, overflow_out: wp.array(dtype=int)):
     """Put particle i in its cell (a slot taken by an atomic increment); report a full cell."""
-    i = wp.tid()
     c = wrapped_cell(cell_coords(particle_x[i], cells_out.inv_cell), cells_out.dim)
     slot = wp.atomic_add(cells_out.count, c, 1)
     if slot < cells_out.capacity:
@@ -100,8 +101,9 @@ def sort_list(i: int, count: int, capacity: int, neighbor_list_inout: wp.array(d
         neighbor_list_inout[base + b + 1] = key
 
 
-@wp.kernel
+@stage
 def build_neighbor_list(
+    i: int,
     # Model:
     all_pairs: int,
     particle_count: int,
@@ -121,7 +123,6 @@ def build_neighbor_list(
 ):
     """Particle i's partners j with |x_j - x_i| < r_i + r_j + skin, in increasing j: candidates from the
     27 cells around i's (binned beforehand), or with ``all_pairs`` every particle in increasing index."""
-    i = wp.tid()
     x_i = particle_x[i]
     particle_x_ref_out[i] = x_i
     if i == 0:

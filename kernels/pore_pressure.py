@@ -21,6 +21,8 @@ The gate itself (:func:`contact_gate`) is evaluated in the porosity stage (kerne
 
 import warp as wp
 
+from .stage import stage
+
 wp.set_module_options({"enable_backward": False})
 
 
@@ -33,8 +35,11 @@ def contact_gate(force: wp.float64, force_prev: wp.float64):
     return int(0)
 
 
-@wp.kernel
+@stage(indices=3)
 def generate_excess_pressure(
+    i: int,
+    j: int,
+    k: int,
     # Model:
     bulk_modulus: wp.float64,
     # State in:
@@ -44,5 +49,4 @@ def generate_excess_pressure(
     cell_p_ex_out: wp.array3d(dtype=float),
 ):
     """The paper's p_ex of the interval: p_ex = -K_w G d(eps) [Pa] (compaction, d(eps) < 0, gives p_ex > 0)."""
-    i, j, k = wp.tid()
     cell_p_ex_out[i, j, k] = float(-bulk_modulus * wp.float64(cell_gate[i, j, k]) * cell_delta_porosity[i, j, k])

@@ -36,6 +36,7 @@ Pa the porosity noise is far below a pascal.
 import warp as wp
 
 from .fluid_bc import wrap
+from .stage import stage
 
 SELECT_ALL = wp.constant(0)  # every particle
 SELECT_STATIC = wp.constant(1)  # fixed particles with no prescribed velocity (their volume never changes)
@@ -79,8 +80,9 @@ def axis_range(n: int, periodic: int, origin: wp.float64, inv_h: wp.float64, c: 
     return wp.vec2i(lo, hi)
 
 
-@wp.kernel
+@stage
 def accumulate_solid_volume(
+    p: int,
     # Model:
     grid_origin: wp.vec3d,
     grid_spacing: wp.vec3d,
@@ -101,7 +103,6 @@ def accumulate_solid_volume(
     # Out (accumulated; zero it first):
     cell_solid_out: wp.array3d(dtype=wp.float64),
 ):
-    p = wp.tid()
     if select != SELECT_ALL:
         static = int(0)
         if particle_fixed[p] != 0:

@@ -8,10 +8,11 @@ state array holds a whole number of 32-bit words (float32, int32, vec3, float64,
 
 import warp as wp
 
+from .stage import stage
 
-@wp.kernel
-def copy_words(table: wp.array(dtype=wp.uint64), words: wp.array(dtype=int), lanes: int):
-    k, j = wp.tid()
+
+@stage(indices=2)
+def copy_words(k: int, j: int, table: wp.array(dtype=wp.uint64), words: wp.array(dtype=int), lanes: int):
     n = words[k]
     src = wp.array(ptr=table[2 * k], shape=(n,), dtype=wp.uint32)
     dst = wp.array(ptr=table[2 * k + 1], shape=(n,), dtype=wp.uint32)

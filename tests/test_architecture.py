@@ -123,7 +123,7 @@ ATOMICS = {f"atomic_{op}" for op in ("add", "sub", "max", "min", "cas", "exch", 
 def _decorated(fn: ast.FunctionDef) -> bool:
     for d in fn.decorator_list:
         t = d.func if isinstance(d, ast.Call) else d
-        if (t.attr if isinstance(t, ast.Attribute) else getattr(t, "id", "")) in ("kernel", "func"):
+        if (t.attr if isinstance(t, ast.Attribute) else getattr(t, "id", "")) in ("kernel", "func", "stage"):
             return True
     return False
 
@@ -284,7 +284,7 @@ def misordered_parameters(sources: list[str]) -> list[str]:
         for node in ast.parse(src).body:
             if not (isinstance(node, ast.FunctionDef) and _decorated(node)):
                 continue
-            if not any(ast.unparse(d).split("(")[0].endswith("kernel") for d in node.decorator_list):
+            if not any(ast.unparse(d).split("(")[0].endswith(("kernel", "stage")) for d in node.decorator_list):
                 continue
             names = [a.arg for a in node.args.args]
             written = [i for i, n in enumerate(names) if n.endswith(("_out", "_inout"))]
@@ -322,11 +322,10 @@ def test_parameter_check_sees_stores_and_reads_through_functions():
 def bump(a: wp.array(dtype=float), i: int):
     a[i] += 1.0
 
-@wp.kernel
-def k(x: wp.array(dtype=float), y_out: wp.array(dtype=float), z_out: wp.array(dtype=float),
+@stage
+def k(i: int, x: wp.array(dtype=float), y_out: wp.array(dtype=float), z_out: wp.array(dtype=float),
       w: wp.array(dtype=float), n_out: wp.array(dtype=int), s_inout: wp.array(dtype=float),
       q_out: wp.array(dtype=float)):
-    i = wp.tid()
     put(y_out, i, x[i])
     z_out[i] = z_out[i] + 1.0
     put(w, i, 0.0)
@@ -407,7 +406,9 @@ def test_the_step_launches_through_warpdem_ops():
 
 # ------------------------------------------------------------------ kernels/ holds device code only
 #: what a module of kernels/ may define at its top level, besides constants: Warp's device code
-DEVICE_DECORATORS = {"wp.kernel", "wp.func", "wp.func_native", "wp.struct"}
+DEVICE_DECORATORS = {"stage", "wp.func", "wp.func_native", "wp.struct"}
+#: the module of kernels/ that defines how a kernel is declared (``@stage``), itself no device code
+STAGE_MODULE = "stage.py"
 
 
 def host_code(source: str) -> list[str]:
@@ -428,17 +429,22 @@ def host_code(source: str) -> list[str]:
 
 def test_kernels_hold_device_code_only():
     """The launchers (the host side of each stage) live in warpdem/ (dem.py, fluid_step.py, coupling.py,
-    pore_pressure.py); kernels/ holds the kernels, their functions and structs, and constants."""
-    found = {p.name: host_code(p.read_text()) for p in sorted(ROOT.glob("kernels/*.py"))}
+    pore_pressure.py); kernels/ holds the kernels, their functions and structs, and constants.  Every
+    kernel is a ``@stage`` (kernels/stage.py), whose function the persistent step kernel calls: a plain
+    ``@wp.kernel`` is reported as well."""
+    found = {p.name: host_code(p.read_text()) for p in sorted(ROOT.glob("kernels/*.py")) if p.name != STAGE_MODULE}
     assert {k: v for k, v in found.items() if v} == {}
+    declaring = [f.split(": ", 1)[1] for f in host_code((ROOT / "kernels" / STAGE_MODULE).read_text())]
+    assert declaring == ["import inspect", "stage"]  # the decorator alone
     made_up = (
         "import warp as wp\nimport numpy as np\nfrom warpdem import ops\nfrom .fluid_bc import MacGrid\n"
-        "@wp.kernel\ndef k(a: int):\n    pass\n@wp.func(inline=True)\ndef f(a: int):\n    return a\n"
-        "def launch(m):\n    pass\nclass Holder:\n    pass\n"
+        "@stage(indices=2)\ndef k(i: int, j: int):\n    pass\n@wp.func(inline=True)\ndef f(a: int):\n    return a\n"
+        "def launch(m):\n    pass\nclass Holder:\n    pass\n@wp.kernel\ndef plain(a: int):\n    pass\n"
     )
     assert host_code(made_up) == [
         "line 2: import numpy",
         "line 3: from warpdem",
         "line 11: launch",
         "line 13: Holder",
+        "line 16: plain",
     ]

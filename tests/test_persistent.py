@@ -15,41 +15,58 @@ from conftest import assert_same_state
 import warpdem as wd
 from warpdem import ops
 from warpdem.errors import ConfigError
-from warpdem.persistent import PersistentSteps, UnsupportedStep, _twin
+from warpdem.kernels.stage import stage
+from warpdem.persistent import PersistentSteps, UnsupportedStep
 from warpdem.scenes import seed_shaking
 from warpdem.simulation import PERSISTENT_CPU_MIN_STEPS
 
 
-@wp.kernel
-def _write_index(a: wp.array(dtype=int), offset: int):
-    i = wp.tid()
+@stage
+def _write_index(i: int, a: wp.array(dtype=int), offset: int):
     a[i] = i + offset
 
 
-@wp.kernel
-def _read_neighbour(a: wp.array(dtype=int), b: wp.array(dtype=int)):
-    i = wp.tid()
+@stage
+def _read_neighbour(i: int, a: wp.array(dtype=int), b: wp.array(dtype=int)):
     b[i] = a[(i + 1) % a.shape[0]]
 
 
-@wp.kernel
+@stage(indices=0)
 def _count_down(flag: wp.array(dtype=int), counter: wp.array(dtype=int)):
     counter[0] = counter[0] + 1
     if counter[0] >= 5:
         flag[0] = 0
 
 
-@wp.kernel
-def _grid_index(g: wp.array(dtype=int, ndim=2)):
-    i, j = wp.tid()
+@stage(indices=2)
+def _grid_index(i: int, j: int, g: wp.array(dtype=int, ndim=2)):
     g[i, j] = 100 * i + j
 
 
-def test_twin_replaces_the_thread_index():
-    name, source, names, ndim = _twin(_grid_index)
-    assert name == "_grid_index__twin" and ndim == 2
-    assert "i = _t0" in source and "j = _t1" in source and "wp.tid" not in source
-    assert "@wp.func" in source
+@wp.kernel
+def _plain_kernel(a: wp.array(dtype=int)):
+    a[wp.tid()] = 1
+
+
+def test_a_stage_is_a_kernel_and_the_function_it_calls():
+    """The kernel's thread (i, j) runs the stage's body at (i, j): the same array as NumPy's; the
+    kernel takes the stage's parameters less its indices; index counts outside 0..3 are refused."""
+    g = wp.zeros((3, 7), dtype=int)
+    wp.launch(_grid_index, dim=(3, 7), inputs=[g])
+    np.testing.assert_array_equal(g.numpy(), 100 * np.arange(3)[:, None] + np.arange(7)[None, :])
+    assert _grid_index.key == "_grid_index" and _grid_index.indices == 2
+    assert isinstance(_grid_index.stage, wp.Function) and list(_grid_index.arg_indices) == ["g"]
+    assert _count_down.indices == 0 and list(_count_down.arg_indices) == ["flag", "counter"]
+    with pytest.raises(ValueError, match="indices = 4 must be 0, 1, 2 or 3"):
+        stage(indices=4)
+    with pytest.raises(TypeError, match="1 parameters, fewer than its 2 indices"):
+        stage(lambda i: None, indices=2)
+
+
+def test_a_kernel_that_is_not_a_stage_is_refused():
+    a = wp.zeros(4, dtype=int)
+    with pytest.raises(UnsupportedStep, match="kernel _plain_kernel is not a stage"):
+        PersistentSteps(lambda count, first: ops.launch(_plain_kernel, dim=4, inputs=[a]), 1, "cpu", 1)
 
 
 @pytest.mark.parametrize("lanes", [1, 64])

@@ -13,16 +13,17 @@ How -- the physics stays written once.  Nothing here knows what a step does:
    :func:`warpdem.ops.recording`: the step launches, copies, zeroes, fills and branches through
    :mod:`warpdem.ops`, which then appends each operation with its arguments instead of running it
    (both branches of a conditional and the body of a device-side loop included).
-2. *Twin functions.*  Each recorded kernel gets a ``wp.func`` twin generated from its own source:
-   the same body, with ``wp.tid()`` replaced by index parameters (``<cache>/persistent/``).
-3. *One kernel.*  A generated kernel walks the recorded operations: a launch of dimension n becomes
-   ``for x in range(lane, n, block_dim)`` around the twin, then a barrier; a conditional reads its
-   flag, waits, and branches (every lane takes the same branch); a ``capture_while`` becomes a
-   ``while`` on its flag.  Arguments are not baked into the source: array pointers and shapes,
-   scalars and launch dimensions sit in three device tables (a struct of arrays and plain scalars,
-   such as a FaceField, is built from its fields' entries; one with vector or matrix fields, such as
-   MacGrid, is read from a per-world array of its values), so the kernel compiles once per step
-   *structure* (and, on CUDA, block size: ``__launch_bounds__``; cached by Warp), not per scene.
+2. *Stages.*  Every kernel is a stage (:mod:`warpdem.kernels.stage`): a ``wp.func`` of the thread
+   index, which its kernel calls with ``wp.tid()``.  The recorded launches name the functions to call.
+3. *One kernel.*  A generated kernel (``<cache>/persistent/``) walks the recorded operations: a launch
+   of dimension n becomes ``for x in range(lane, n, block_dim)`` around a call of the stage, then a
+   barrier; a conditional reads its flag, waits, and branches (every lane takes the same branch); a
+   ``capture_while`` becomes a ``while`` on its flag.  Arguments are not baked into the source:
+   array pointers and shapes, scalars and launch dimensions sit in three device tables (a struct of
+   arrays and plain scalars, such as a FaceField, is built from its fields' entries; one with vector
+   or matrix fields, such as MacGrid, is read from a per-world array of its values), so the kernel
+   compiles once per step *structure* (and, on CUDA, block size: ``__launch_bounds__``; cached by
+   Warp), not per scene.
    Steps of one period with the same structure (e.g. the two parities of the contact-history buffers)
    share their code and differ by table offsets.
 
@@ -35,13 +36,11 @@ in another order, as they do across launches anyway.
 
 from __future__ import annotations
 
-import ast
 import hashlib
 import importlib.util
 import inspect
 import logging
 import sys
-import textwrap
 
 import numpy as np
 import warp as wp
@@ -69,72 +68,19 @@ def record(launch_steps, count: int) -> list[list]:
     return steps
 
 
-# ---------------------------------------------------------------------------- 2. twin functions
-def _is_tid(node) -> bool:
-    return (
-        isinstance(node, ast.Call)
-        and not node.args
-        and isinstance(node.func, ast.Attribute)
-        and node.func.attr == "tid"
-        and isinstance(node.func.value, ast.Name)
-        and node.func.value.id == "wp"
-    )
-
-
-class _TidToParameters(ast.NodeTransformer):
-    """``i = wp.tid()`` -> ``i = _t0``; ``i, j, k = wp.tid()`` -> ``i = _t0; j = _t1; k = _t2``."""
-
-    def __init__(self) -> None:
-        self.ndim = None
-
-    def visit_Assign(self, node):
-        if _is_tid(node.value):
-            target = node.targets[0]
-            names = target.elts if isinstance(target, ast.Tuple) else [target]
-            if self.ndim not in (None, len(names)):
-                raise UnsupportedStep("wp.tid() unpacked into different numbers of indices in one kernel")
-            self.ndim = len(names)
-            return [ast.Assign(targets=[t], value=ast.Name(id=f"_t{k}", ctx=ast.Load())) for k, t in enumerate(names)]
-        return self.generic_visit(node)
-
-    def visit_Call(self, node):
-        if _is_tid(node):
-            if self.ndim not in (None, 1):
-                raise UnsupportedStep("wp.tid() used both as one index and as several")
-            self.ndim = 1
-            return ast.Name(id="_t0", ctx=ast.Load())
-        return self.generic_visit(node)
-
-
+# ---------------------------------------------------------------------------- 2. the stages
 #: the Python scalar annotations of a kernel parameter and the Warp types they stand for (Warp's rule)
 _PYTHON_SCALARS = {int: wp.int32, float: wp.float32, bool: wp.bool}
 
 
-def _function_def(func) -> ast.FunctionDef | None:
-    """The ``def`` of a kernel's or wp.func's Python function, parsed from its source."""
-    fn = ast.parse(textwrap.dedent(inspect.getsource(func))).body[0]
-    return fn if isinstance(fn, ast.FunctionDef) else None
-
-
-def _twin(kernel) -> tuple[str, str, set[str], int]:
-    """(function name, source of the wp.func twin, global names it uses, index count) of ``kernel``."""
-    func = kernel.func
-    if func.__closure__:
-        raise UnsupportedStep(f"kernel {kernel.key} is built in a closure; its twin would lose the closure")
-    fn = _function_def(func)
-    if fn is None:
-        raise UnsupportedStep(f"kernel {kernel.key}: unexpected source")
-    tid = _TidToParameters()
-    fn.body = [tid.visit(s) for s in fn.body]
-    fn.body = [s for b in fn.body for s in (b if isinstance(b, list) else [b])]
-    ndim = tid.ndim or 1
-    fn.name = f"{func.__name__}__twin"
-    fn.decorator_list = [ast.Attribute(value=ast.Name(id="wp", ctx=ast.Load()), attr="func", ctx=ast.Load())]
-    index = [ast.arg(arg=f"_t{k}", annotation=ast.Name(id="int", ctx=ast.Load())) for k in range(ndim)]
-    fn.args.args = index + fn.args.args
-    used = {n.id for n in ast.walk(fn) if isinstance(n, ast.Name)}
-    names = {n for n in used if n in func.__globals__ and n != "wp"}
-    return fn.name, ast.unparse(ast.fix_missing_locations(fn)), names, ndim
+def _stages(kernels) -> dict:
+    """{kernel: (module, name, index count)}: where each recorded kernel's stage function is imported from."""
+    out = {}
+    for k in kernels:
+        if getattr(k, "stage", None) is None:
+            raise UnsupportedStep(f"kernel {k.key} is not a stage (warpdem.kernels.stage): it has no function to call")
+        out[k] = (k.func.__module__, k.func.__name__, k.indices)
+    return out
 
 
 def _import(prefix: str, text: str):
@@ -147,29 +93,6 @@ def _import(prefix: str, text: str):
     sys.modules[name] = module
     spec.loader.exec_module(module)
     return module
-
-
-def _twin_modules(kernels) -> dict:
-    """{kernel: (module, twin name, index count)}: one generated module per source module."""
-    by_module: dict[str, list] = {}
-    for k in kernels:
-        by_module.setdefault(k.func.__module__, []).append(k)
-    out = {}
-    for modname in sorted(by_module):
-        ks = sorted(by_module[modname], key=lambda k: k.func.__name__)
-        twins = [_twin(k) for k in ks]
-        names = sorted(set().union(*(t[2] for t in twins)))
-        header = (
-            f"# Generated by warpdem.persistent from {modname}: wp.func twins of its kernels (wp.tid() -> _t0..).\n"
-            "# Do not edit; edit the kernels.\n"
-            "import warp as wp\n"
-        )
-        imports = "".join(f"from {modname} import {n}\n" for n in names)
-        text = header + imports + "\n\n" + "\n\n\n".join(t[1] for t in twins) + "\n"
-        module = _import("_warpdem_twins_" + modname.rsplit(".", 1)[-1], text)
-        for k, t in zip(ks, twins, strict=True):
-            out[k] = (module, t[0], t[3])
-    return out
 
 
 # ---------------------------------------------------------------------------- 3. the kernel
@@ -214,8 +137,8 @@ def _composite(t) -> tuple[str, tuple[int, ...], type] | None:
 class _Generator:
     """Writes the kernel source and fills the tables (P: uint64 pointers, I: int32, F: float64)."""
 
-    def __init__(self, twins: dict, profile: bool = False, struct_at_use: bool = False) -> None:
-        self.twins = twins
+    def __init__(self, stages: dict, profile: bool = False, struct_at_use: bool = False) -> None:
+        self.stages = stages
         self.profile = profile
         self.struct_at_use = struct_at_use  # struct arguments read at each use (CUDA) or once at the top
         self.sites: list[str] = ["step start"]  # profiling: what ends at each clock site
@@ -253,9 +176,10 @@ class _Generator:
 
     def kernel_alias(self, kernel) -> str:
         if kernel not in self.kernel_aliases:
-            module, name, _ndim = self.twins[kernel]
+            module, name, _ndim = self.stages[kernel]
             alias = self.kernel_aliases[kernel] = f"_k{len(self.kernel_aliases)}"
-            self.imports.append(f"from {module.__name__} import {name} as {alias}")
+            self.imports.append(f"from {module} import {name} as _K{alias[2:]}")
+            self.imports.append(f"{alias} = _K{alias[2:]}.stage")
         return self.kernel_aliases[kernel]
 
 
@@ -385,8 +309,6 @@ class _StepWriter:
     # the tables' entries of the operation are taken (and its arrays' lines emitted) when it is called.
     def part_launch(self, depth: int, op: Launch):
         kernel = op.kernel
-        if kernel not in self.gen.twins:
-            raise UnsupportedStep(f"kernel {kernel.key} has no twin")
         params = list(inspect.signature(kernel.func).parameters.values())  # (annotations: Warp types)
         if len(params) != len(op.args):
             raise UnsupportedStep(f"kernel {kernel.key}: {len(op.args)} arguments for {len(params)} parameters")
@@ -402,16 +324,16 @@ class _StepWriter:
                 args.append(self.flat_struct(depth, value, t))
             else:
                 args.append(self.scalar(value, t))
-        _module, _name, ndim = self.gen.twins[kernel]
+        _module, _name, ndim = self.gen.stages[kernel]
         u = self.fresh()
         dims = [self.i(d) for d in op.dim]
-        if ndim not in (1, len(dims)):
+        if ndim not in (0, 1, len(dims)):
             raise UnsupportedStep(f"kernel {kernel.key} unpacks {ndim} indices from a {len(dims)}-d launch")
         self.emit(depth, f"_n@@_{u} = {' * '.join(dims)}")
         alias = self.gen.kernel_alias(kernel)
 
         def body(d: int, x: str) -> None:
-            index = [x]
+            index = [x][:ndim]
             if ndim > 1:  # row-major unravel, the last index fastest (as wp.tid())
                 index = []
                 self.emit(d, f"_r@@_{u}_0 = {x}")
@@ -537,13 +459,13 @@ class _WorldPlan:
 
 
 def _plan_worlds(worlds, period, profile, struct_at_use=False) -> list:
-    """A :class:`_WorldPlan` per world (``launch_steps`` callables), their kernels' twins made once."""
+    """A :class:`_WorldPlan` per world (``launch_steps`` callables)."""
     recorded = [record(f, period) for f in worlds]
     kernels: dict = {}
     for steps in recorded:
         _kernels([op for s in steps for op in s], kernels)
-    twins = _twin_modules(list(kernels))
-    return [_WorldPlan(steps, _Generator(twins, profile, struct_at_use), period) for steps in recorded]
+    stages = _stages(list(kernels))
+    return [_WorldPlan(steps, _Generator(stages, profile, struct_at_use), period) for steps in recorded]
 
 
 def batched_steps(worlds, period: int, device, block_dim: int) -> list[tuple[list[int], PersistentSteps]]:
@@ -576,7 +498,7 @@ class PersistentSteps:
     :meth:`launch` runs any number of steps from any phase in one kernel launch, world w in block w.
     The worlds' blocks share nothing: world w's results are those of its launch alone, bit for bit.
 
-    ``profile_steps`` > 0 builds a profiling twin (benchmarks only, one world): after every barrier,
+    ``profile_steps`` > 0 builds a profiling variant (benchmarks only, one world): after every barrier,
     lane 0 writes the SM's cycle counter into a table of ``profile_steps`` rows, one per step of a launch
     (so a launch may then run at most that many steps); :meth:`profile` turns it into cycles per
     operation.  The stamps are stores only, so they lengthen no chain of dependent loads.

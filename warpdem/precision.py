@@ -87,10 +87,13 @@ def _is_wp(node: ast.AST, names: set[str]) -> bool:
 
 
 def _warp_decorated(node: ast.AST) -> bool:
-    """A function or class under ``@wp.func``, ``@wp.kernel(...)``, ``@wp.struct`` and the like."""
+    """A function or class under ``@wp.func``, ``@wp.kernel(...)``, ``@wp.struct`` and the like, or
+    ``@stage`` (a kernel and its function, :mod:`warpdem.kernels.stage`)."""
     for d in getattr(node, "decorator_list", []):
         target = d.func if isinstance(d, ast.Call) else d
         if _is_wp(target, {"func", "kernel", "struct", "func_native", "func_grad", "func_replay"}):
+            return True
+        if isinstance(target, ast.Name) and target.id == "stage":
             return True
     return False
 

@@ -18,7 +18,10 @@ the launch's indices, so the body of every stage is written once, for both.
 
 The kernel is made with Warp's public :class:`warp.Kernel`, from a three-line function written out
 of the stage's signature (its parameters, their annotations and the call), in the stage's module,
-so it shares the module's options and its cache.
+so it shares the module's options and its cache.  The function is force-inlined: left to the
+compiler, the CPU build called some stages out of line (``build_neighbor_list``, ``predict_listed``),
+copying their struct arguments at every thread; inlined, a kernel runs the code a kernel with the
+body written inside it would.
 """
 
 import inspect
@@ -38,7 +41,7 @@ def stage(fn=None, *, indices: int = 1):
         params = list(inspect.signature(fn).parameters)
         if len(params) < indices:
             raise TypeError(f"stage {fn.__name__}: {len(params)} parameters, fewer than its {indices} indices")
-        func = wp.func(fn, name=f"{fn.__name__}_stage")
+        func = wp.func(fn, name=f"{fn.__name__}_stage", inline=True)
         names = params[indices:]
         index = _INDEX_NAMES[:indices]
         text = f"def {fn.__name__}({', '.join(names)}):\n"

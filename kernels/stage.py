@@ -20,8 +20,9 @@ The kernel is made with Warp's public :class:`warp.Kernel`, from a three-line fu
 of the stage's signature (its parameters, their annotations and the call), in the stage's module,
 so it shares the module's options and its cache.  The function is force-inlined: left to the
 compiler, the CPU build called some stages out of line (``build_neighbor_list``, ``predict_listed``),
-copying their struct arguments at every thread; inlined, a kernel runs the code a kernel with the
-body written inside it would.
+copying their struct arguments at every thread.  (For sm_90, 20 of the 30 kernels compile to the
+same code as with the body written inside the kernel, the others to 1--2 kB more:
+``docs/notes/results.md``.)
 """
 
 import inspect

@@ -21,7 +21,7 @@ of the stage's signature (its parameters, their annotations and the call), in th
 so it shares the module's options and its cache.  The function is force-inlined: left to the
 compiler, the CPU build called some stages out of line (``build_neighbor_list``, ``predict_listed``),
 copying their struct arguments at every thread.  (For sm_90, 20 of the 30 kernels compile to the
-same code as with the body written inside the kernel, the others to 1--2 kB more:
+same code as with the body written inside the kernel; the other ten differ by -0.2 to +2.4 kB:
 ``docs/notes/results.md``.)
 """
 

@@ -63,10 +63,17 @@ def test_a_stage_is_a_kernel_and_the_function_it_calls():
         stage(lambda i: None, indices=2)
 
 
-def test_a_kernel_that_is_not_a_stage_is_refused():
+def test_a_kernel_that_is_not_a_stage_or_not_importable_is_refused():
     a = wp.zeros(4, dtype=int)
     with pytest.raises(UnsupportedStep, match="kernel _plain_kernel is not a stage"):
         PersistentSteps(lambda count, first: ops.launch(_plain_kernel, dim=4, inputs=[a]), 1, "cpu", 1)
+
+    @stage
+    def local(i: int, a: wp.array(dtype=int)):
+        a[i] = 2
+
+    with pytest.raises(UnsupportedStep, match="stage local is not a top-level name of its module"):
+        PersistentSteps(lambda count, first: ops.launch(local, dim=4, inputs=[a]), 1, "cpu", 1)
 
 
 @pytest.mark.parametrize("lanes", [1, 64])

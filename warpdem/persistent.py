@@ -79,7 +79,12 @@ def _stages(kernels) -> dict:
     for k in kernels:
         if getattr(k, "stage", None) is None:
             raise UnsupportedStep(f"kernel {k.key} is not a stage (warpdem.kernels.stage): it has no function to call")
-        out[k] = (k.func.__module__, k.func.__name__, k.indices)
+        module, name = k.func.__module__, k.func.__name__
+        if getattr(sys.modules.get(module), name, None) is not k:
+            raise UnsupportedStep(
+                f"stage {k.key} is not a top-level name of its module {module}: it cannot be imported"
+            )
+        out[k] = (module, name, k.indices)
     return out
 
 

@@ -62,9 +62,6 @@ from .fluid_bc import (
 )
 from .stage import stage
 
-# nothing here is differentiated: skip the adjoint code (halves the compile time)
-wp.set_module_options({"enable_backward": False})
-
 SCHEME_UPWIND = wp.constant(0)
 SCHEME_TVD = wp.constant(1)
 

@@ -69,9 +69,6 @@ from .fluid_bc import (
 )
 from .stage import stage
 
-# nothing here is differentiated: skip the adjoint code (halves the compile time)
-wp.set_module_options({"enable_backward": False})
-
 #: residuals at or above this are treated as non-finite
 NONFINITE_RESIDUAL = wp.constant(1.0e30)
 

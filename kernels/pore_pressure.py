@@ -23,8 +23,6 @@ import warp as wp
 
 from .stage import stage
 
-wp.set_module_options({"enable_backward": False})
-
 
 @wp.func
 def contact_gate(force: wp.float64, force_prev: wp.float64):

@@ -18,7 +18,9 @@ the launch's indices, so the body of every stage is written once, for both.
 
 The kernel is made with Warp's public :class:`warp.Kernel`, from a three-line function written out
 of the stage's signature (its parameters, their annotations and the call), in the stage's module,
-so it shares the module's options and its cache.  The function is force-inlined: left to the
+so it shares the module's options and its cache.  The kernel is forward-only (nothing in warpdem
+is differentiated): Warp writes no adjoint code for it or for the functions it calls, which halves
+the compile time.  The function is force-inlined: left to the
 compiler, the CPU build called some stages out of line (``build_neighbor_list``, ``predict_listed``),
 copying their struct arguments at every thread.  (For sm_90, 20 of the 30 kernels compile to the
 same code as with the body written inside the kernel; the other ten differ by -0.2 to +2.4 kB:
@@ -55,7 +57,8 @@ def stage(fn=None, *, indices: int = 1):
         annotations = inspect.get_annotations(fn, eval_str=True)
         launcher.__annotations__ = {n: annotations[n] for n in names}
         launcher.__module__, launcher.__qualname__, launcher.__doc__ = fn.__module__, fn.__qualname__, fn.__doc__
-        kernel = wp.Kernel(launcher, key=fn.__name__, module=wp.get_module(fn.__module__), source=text)
+        module = wp.get_module(fn.__module__)
+        kernel = wp.Kernel(launcher, key=fn.__name__, module=module, options={"enable_backward": False}, source=text)
         kernel.stage, kernel.indices, kernel.__doc__ = func, indices, fn.__doc__
         return kernel
 

@@ -332,7 +332,7 @@ def particle_contacts(
 
 @stage
 def eval_contacts(
-    i: int,
+    i: int,  # particle
     # Model:
     model: ContactModel,
     dt_in: wp.array(dtype=float),
@@ -380,7 +380,7 @@ def eval_contacts(
 
 @stage
 def eval_contact_lanes(
-    t: int,
+    t: int,  # thread g n + i: lane g of particle i
     # Model:
     model: ContactModel,
     dt_in: wp.array(dtype=float),
@@ -423,7 +423,7 @@ def eval_contact_lanes(
 
 @stage
 def merge_contact_lanes(
-    i: int,
+    i: int,  # particle
     particle_count: int,
     contact_capacity: int,
     lane_partner: wp.array(dtype=int),

@@ -203,7 +203,7 @@ def build_pad_maps(t: int, grid: MacGrid, maps: PadMaps):
 
 @stage
 def pad_fields(
-    t: int,
+    t: int,  # pad entry
     grid: MacGrid,
     maps: PadMaps,
     # State in (flat):
@@ -330,7 +330,7 @@ class FluidAtParticles:
 
 @stage
 def sample_fluid(
-    i: int,
+    i: int,  # particle
     # Model:
     grid: MacGrid,
     origin: wp.vec3,
@@ -373,7 +373,7 @@ def sample_fluid(
 
 @stage
 def scatter_exchange(
-    i: int,
+    i: int,  # particle
     # Model:
     grid: MacGrid,
     origin: wp.vec3,
@@ -403,7 +403,7 @@ def scatter_exchange(
 
 @stage
 def fold_exchange(
-    t: int,
+    t: int,  # pad entry
     maps: PadMaps,
     # In/out (flat views): the exchange pads, emptied
     source_pad_inout: FaceField,
@@ -429,7 +429,7 @@ SOURCE_NONE = wp.constant(2)  # no volume source ("none")
 
 @stage(indices=3)
 def porosity_from_solid(
-    i: int,
+    i: int,  # cell (i, j, k)
     j: int,
     k: int,
     # Model:
@@ -523,7 +523,7 @@ def face_porosity(grid: MacGrid, cell_porosity: wp.array(dtype=float), comp: int
 
 @stage
 def face_porosity_from_cells(
-    tid: int,
+    tid: int,  # node, flat
     grid: MacGrid,
     cell_porosity: wp.array(dtype=float),
     # Out (flat):

@@ -218,7 +218,7 @@ def predict_face(
 
 @stage(indices=3)
 def predict_interior(
-    t: int,
+    t: int,  # component a and x index: t = a box_x + x - 2
     j: int,
     k: int,
     # Model:
@@ -271,7 +271,7 @@ def predict_interior(
 
 @stage
 def predict_listed(
-    tid: int,
+    tid: int,  # listed face
     # Model:
     grid: MacGrid,
     maps: GhostMaps,

@@ -14,7 +14,7 @@ from .stage import stage
 
 @stage
 def measure_state(
-    i: int,
+    i: int,  # particle
     # Model:
     model: ContactModel,
     # State in:

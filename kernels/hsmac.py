@@ -211,7 +211,7 @@ def correct_faces(
 
 @stage
 def hsmac_begin(
-    t: int,
+    t: int,  # node, flat
     # Model:
     grid: MacGrid,
     slots: int,
@@ -258,7 +258,7 @@ def hsmac_begin(
 
 @stage
 def hsmac_cell_jacobi(
-    c: int,
+    c: int,  # cell, flat
     # Model:
     grid: MacGrid,
     relaxation: float,
@@ -307,7 +307,7 @@ def jacobi_face(
 
 @stage
 def hsmac_face_jacobi(
-    tid: int,
+    tid: int,  # node, flat
     # Model:
     grid: MacGrid,
     maps: GhostMaps,
@@ -336,7 +336,7 @@ def hsmac_face_jacobi(
 
 @stage
 def hsmac_cell_red_black(
-    tid: int,
+    tid: int,  # (h, j, k), flat
     # Model:
     grid: MacGrid,
     color: int,
@@ -376,7 +376,7 @@ def hsmac_cell_red_black(
 
 @stage
 def hsmac_residual(
-    c: int,
+    c: int,  # cell, flat
     # Model:
     grid: MacGrid,
     slots: int,
@@ -441,7 +441,7 @@ def hsmac_check(
 
 @stage
 def hsmac_finish(
-    tid: int,
+    tid: int,  # node, flat
     # Model:
     grid: MacGrid,
     commit_porosity: int,

@@ -57,7 +57,7 @@ class StepClock:
 
 @stage
 def integrate_particles(
-    i: int,
+    i: int,  # particle
     # Model:
     particle_inv_mass: wp.array(dtype=float),
     particle_inv_inertia: wp.array(dtype=float),

@@ -103,7 +103,7 @@ def sort_list(i: int, count: int, capacity: int, neighbor_list_inout: wp.array(d
 
 @stage
 def build_neighbor_list(
-    i: int,
+    i: int,  # particle
     # Model:
     all_pairs: int,
     particle_count: int,

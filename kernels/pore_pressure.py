@@ -35,7 +35,7 @@ def contact_gate(force: wp.float64, force_prev: wp.float64):
 
 @stage(indices=3)
 def generate_excess_pressure(
-    i: int,
+    i: int,  # cell (i, j, k)
     j: int,
     k: int,
     # Model:

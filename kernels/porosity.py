@@ -82,7 +82,7 @@ def axis_range(n: int, periodic: int, origin: wp.float64, inv_h: wp.float64, c: 
 
 @stage
 def accumulate_solid_volume(
-    p: int,
+    p: int,  # particle
     # Model:
     grid_origin: wp.vec3d,
     grid_spacing: wp.vec3d,

@@ -20,10 +20,12 @@ The kernel is made with Warp's public :class:`warp.Kernel`, from a three-line fu
 of the stage's signature (its parameters, their annotations and the call), in the stage's module,
 so it shares the module's options and its cache.  The kernel is forward-only (nothing in warpdem
 is differentiated): Warp writes no adjoint code for it or for the functions it calls, which halves
-the compile time.  The function is force-inlined: left to the
-compiler, the CPU build called some stages out of line (``build_neighbor_list``, ``predict_listed``),
-copying their struct arguments at every thread.  (For sm_90, 20 of the 30 kernels compile to the
-same code as with the body written inside the kernel; the other ten differ by -0.2 to +2.4 kB:
+the compile time.  The kernel calls a force-inlined copy of the function (left to the compiler, the
+CPU build called ``build_neighbor_list``'s and ``predict_listed``'s out of line, copying their
+struct arguments at every thread); the persistent kernel calls ``kernel.stage``, left to the
+compiler (forced, the CPU compile of the seed's persistent kernel took 71 s instead of 18 s).
+Warp compiles only the copy a module calls.  (For sm_90, 20 of the 30 kernels compile to the same
+code as with the body written inside the kernel; the other ten differ by -0.2 to +2.4 kB:
 ``docs/notes/results.md``.)
 """
 
@@ -44,14 +46,15 @@ def stage(fn=None, *, indices: int = 1):
         params = list(inspect.signature(fn).parameters)
         if len(params) < indices:
             raise TypeError(f"stage {fn.__name__}: {len(params)} parameters, fewer than its {indices} indices")
-        func = wp.func(fn, name=f"{fn.__name__}_stage", inline=True)
+        func = wp.func(fn, name=f"{fn.__name__}_stage")
+        inlined = wp.func(fn, name=f"{fn.__name__}_inlined", inline=True)
         names = params[indices:]
         index = _INDEX_NAMES[:indices]
         text = f"def {fn.__name__}({', '.join(names)}):\n"
         if indices:
             text += f"    {', '.join(index)} = wp.tid()\n"
         text += f"    _stage({', '.join([*index, *names])})\n"
-        scope = {"wp": wp, "_stage": func}
+        scope = {"wp": wp, "_stage": inlined}
         exec(compile(text, f"<stage {fn.__module__}.{fn.__name__}>", "exec"), scope)  # noqa: S102
         launcher = scope[fn.__name__]
         annotations = inspect.get_annotations(fn, eval_str=True)

@@ -70,8 +70,8 @@ class CellSlots:
 
 
 @stage
-def clear_cells(tid: int, cell_count_out: wp.array(dtype=int)):
-    cell_count_out[tid] = 0
+def clear_cells(c: int, cell_count_out: wp.array(dtype=int)):
+    cell_count_out[c] = 0
 
 
 @stage

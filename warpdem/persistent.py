@@ -23,9 +23,8 @@ How -- the physics stays written once.  Nothing here knows what a step does:
    arrays and plain scalars, such as a FaceField, is built from its fields' entries; one with vector
    or matrix fields, such as MacGrid, is read from a per-world array of its values), so the kernel
    compiles once per step *structure* (and, on CUDA, block size: ``__launch_bounds__``; cached by
-   Warp), not per scene.
-   Steps of one period with the same structure (e.g. the two parities of the contact-history buffers)
-   share their code and differ by table offsets.
+   Warp), not per scene.  Steps of one period with the same structure (e.g. the two parities of the
+   contact-history buffers) share their code and differ by table offsets.
 
 Order of work on the CPU: without ``wp.config.enable_cpu_blocks`` a block has one lane and the
 kernel runs every launch's indices in order, exactly as the captured graph does, so the two are
@@ -73,9 +72,8 @@ def record(launch_steps, count: int) -> list[list]:
 _PYTHON_SCALARS = {int: wp.int32, float: wp.float32, bool: wp.bool}
 
 
-def _stages(kernels) -> dict:
-    """{kernel: (module, name, index count)}: where each recorded kernel's stage function is imported from."""
-    out = {}
+def _check_stages(kernels) -> None:
+    """Every recorded kernel is a stage the generated kernel can import (from its module, by its name)."""
     for k in kernels:
         if getattr(k, "stage", None) is None:
             raise UnsupportedStep(f"kernel {k.key} is not a stage (warpdem.kernels.stage): it has no function to call")
@@ -84,8 +82,6 @@ def _stages(kernels) -> dict:
             raise UnsupportedStep(
                 f"stage {k.key} is not a top-level name of its module {module}: it cannot be imported"
             )
-        out[k] = (module, name, k.indices)
-    return out
 
 
 def _import(prefix: str, text: str):
@@ -142,8 +138,7 @@ def _composite(t) -> tuple[str, tuple[int, ...], type] | None:
 class _Generator:
     """Writes the kernel source and fills the tables (P: uint64 pointers, I: int32, F: float64)."""
 
-    def __init__(self, stages: dict, profile: bool = False, struct_at_use: bool = False) -> None:
-        self.stages = stages
+    def __init__(self, profile: bool = False, struct_at_use: bool = False) -> None:
         self.profile = profile
         self.struct_at_use = struct_at_use  # struct arguments read at each use (CUDA) or once at the top
         self.sites: list[str] = ["step start"]  # profiling: what ends at each clock site
@@ -181,10 +176,10 @@ class _Generator:
 
     def kernel_alias(self, kernel) -> str:
         if kernel not in self.kernel_aliases:
-            module, name, _ndim = self.stages[kernel]
-            alias = self.kernel_aliases[kernel] = f"_k{len(self.kernel_aliases)}"
-            self.imports.append(f"from {module} import {name} as _K{alias[2:]}")
-            self.imports.append(f"{alias} = _K{alias[2:]}.stage")
+            n = len(self.kernel_aliases)
+            alias = self.kernel_aliases[kernel] = f"_k{n}"
+            self.imports.append(f"from {kernel.func.__module__} import {kernel.func.__name__} as _K{n}")
+            self.imports.append(f"{alias} = _K{n}.stage")
         return self.kernel_aliases[kernel]
 
 
@@ -329,7 +324,7 @@ class _StepWriter:
                 args.append(self.flat_struct(depth, value, t))
             else:
                 args.append(self.scalar(value, t))
-        _module, _name, ndim = self.gen.stages[kernel]
+        ndim = kernel.indices
         u = self.fresh()
         dims = [self.i(d) for d in op.dim]
         if ndim not in (0, 1, len(dims)):
@@ -469,8 +464,8 @@ def _plan_worlds(worlds, period, profile, struct_at_use=False) -> list:
     kernels: dict = {}
     for steps in recorded:
         _kernels([op for s in steps for op in s], kernels)
-    stages = _stages(list(kernels))
-    return [_WorldPlan(steps, _Generator(stages, profile, struct_at_use), period) for steps in recorded]
+    _check_stages(kernels)
+    return [_WorldPlan(steps, _Generator(profile, struct_at_use), period) for steps in recorded]
 
 
 def batched_steps(worlds, period: int, device, block_dim: int) -> list[tuple[list[int], PersistentSteps]]:

@@ -25,12 +25,12 @@ import numpy as np
 
 import warpdem as wd
 from warpdem import precision
-from warpdem.errors import ConfigError, check_nonnegative, check_positive
+from warpdem.errors import ConfigError
 from warpdem.figures import pyplot, save_figure
 from warpdem.files import differences, load_checked_npz, save_checked_npz
 from warpdem.geometry import container_particles, loose_array
 from warpdem.runner import History, run_scene_frames
-from warpdem.scene import param, scene_entry, source_digest
+from warpdem.scene import check_params, param, scene_entry, source_digest
 from warpdem.usd import UsdWriter, write_particle_frame
 
 DESCRIPTION = "rain the seed case's 49 particles into its 20 mm container of fixed particles (slab; dry or in water)"
@@ -42,50 +42,40 @@ PACKING_FORMAT = 3
 
 @dataclass(frozen=True)
 class Params:
-    particle_count: int = param(49, "number of free particles [-]")
-    diameter: float = param(2.0e-3, "mean particle diameter [m]")
-    diameter_spread: float = param(0.2e-3, "half-width of the uniform diameter distribution [m]")
-    density: float = param(2740.0, "particle density [kg/m^3]")
-    young: float = param(1.0e11, "Young's modulus [Pa]")
+    particle_count: int = param(49, "number of free particles [-]", ge=1)
+    diameter: float = param(2.0e-3, "mean particle diameter [m]", gt=0)
+    diameter_spread: float = param(0.2e-3, "half-width of the uniform diameter distribution [m]", ge=0)
+    density: float = param(2740.0, "particle density [kg/m^3]", gt=0)
+    young: float = param(1.0e11, "Young's modulus [Pa]", gt=0)
     poisson: float = param(0.26, "Poisson's ratio [-]")
     friction: float = param(0.25, "inter-particle friction coefficient [-]")
     damping_ratio: float = param(1.0, "damping ratio h [-]")
-    container_width: float = param(20.0e-3, "inner width (and depth in 3-D) of the container [m]")
-    container_height: float = param(20.0e-3, "inner height of the container [m]")
-    wall_diameter: float = param(2.0e-3, "diameter of the container's fixed particles [m]")
-    domain_width: float = param(50.0e-3, "width (and depth in 3-D) of the domain the container is centred in [m]")
-    domain_height: float = param(50.0e-3, "height of the domain (the fluid grid) [m]")
+    container_width: float = param(20.0e-3, "inner width (and depth in 3-D) of the container [m]", gt=0)
+    container_height: float = param(20.0e-3, "inner height of the container [m]", gt=0)
+    wall_diameter: float = param(2.0e-3, "diameter of the container's fixed particles [m]", gt=0)
+    domain_width: float = param(50.0e-3, "width (and depth in 3-D) of the domain the container is centred in [m]", gt=0)
+    domain_height: float = param(50.0e-3, "height of the domain (the fluid grid) [m]", gt=0)
     slab: bool = param(True, "quasi-2-D slab between flat frictionless walls (false: full 3-D)")
-    slab_gap: float = param(1.05, "slab thickness / largest particle diameter [-]")
-    dt: float = param(1.0e-6, "time step [s]")
-    gravity: float = param(9.81, "gravitational acceleration [m/s^2]")
-    max_duration: float = param(1.0, "longest deposition time [s]")
-    settle_speed: float = param(2.0e-3, "settled when every free particle is slower than this [m/s]")
-    frame_interval: float = param(5.0e-3, "time between output frames [s]")
+    slab_gap: float = param(1.05, "slab thickness / largest particle diameter [-]", gt=1)
+    dt: float = param(1.0e-6, "time step [s]", gt=0)
+    gravity: float = param(9.81, "gravitational acceleration [m/s^2]", ge=0)
+    max_duration: float = param(1.0, "longest deposition time [s]", gt=0)
+    settle_speed: float = param(2.0e-3, "settled when every free particle is slower than this [m/s]", gt=0)
+    frame_interval: float = param(5.0e-3, "time between output frames [s]", gt=0)
     seed: int = param(1, "random seed of diameters and release positions [-]")
     water: bool = param(False, "deposit in water (coupled fluid, closed domain) instead of dry")
-    fluid_density: float = param(1000.0, "water density [kg/m^3]")
-    fluid_viscosity: float = param(1.0e-6, "kinematic viscosity of water [m^2/s]")
-    cell_size: float = param(10.0e-3, "fluid cell size in x and z (and y in 3-D) [m]")
+    fluid_density: float = param(1000.0, "water density [kg/m^3]", gt=0)
+    fluid_viscosity: float = param(1.0e-6, "kinematic viscosity of water [m^2/s]", gt=0)
+    cell_size: float = param(10.0e-3, "fluid cell size in x and z (and y in 3-D) [m]", gt=0)
 
     def validate(self) -> None:
-        if self.particle_count < 1:
-            raise ConfigError(f"particle_count = {self.particle_count} must be >= 1")
-        for name in ("diameter", "density", "young", "container_width", "container_height", "wall_diameter"):
-            check_positive(name, getattr(self, name))
-        for name in ("domain_width", "domain_height", "dt", "max_duration", "settle_speed", "frame_interval"):
-            check_positive(name, getattr(self, name))
-        for name in ("fluid_density", "fluid_viscosity", "cell_size"):
-            check_positive(name, getattr(self, name))
+        check_params(self)
         for name, length in (("domain_width", self.domain_width), ("domain_height", self.domain_height)):
             cells = length / self.cell_size
             if abs(cells - round(cells)) > 1e-6 * cells:
                 raise ConfigError(f"{name} = {length} m must be a whole number of cell_size = {self.cell_size} m")
-        check_nonnegative("gravity", self.gravity)
-        if not 0.0 <= self.diameter_spread < self.diameter:
+        if not self.diameter_spread < self.diameter:
             raise ConfigError(f"diameter_spread = {self.diameter_spread} m must lie in [0, diameter)")
-        if self.slab_gap <= 1.0:
-            raise ConfigError(f"slab_gap = {self.slab_gap} must be > 1 (thickness / largest diameter)")
         if self.domain_width < self.container_width + 2.0 * self.wall_diameter:
             raise ConfigError(f"domain_width = {self.domain_width} m must hold the container and its walls")
         particle_material(self)  # young, poisson, friction, damping_ratio: refused by name before any run

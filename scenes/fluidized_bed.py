@@ -72,11 +72,11 @@ import numpy as np
 
 import warpdem as wd
 from warpdem.coupling import CouplingConfig
-from warpdem.errors import ConfigError, check_positive
+from warpdem.errors import ConfigError
 from warpdem.figures import pyplot, save_figure
 from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid
 from warpdem.runner import History, run_frames
-from warpdem.scene import atomic_write_text, param, scene_entry
+from warpdem.scene import atomic_write_text, check_params, param, scene_entry
 from warpdem.usd import UsdWriter, write_frame
 
 DESCRIPTION = "fluidised bed in a 1 x 1 x nz column: rising inflow, pressure-drop plateau and U_mf vs Ergun"
@@ -85,67 +85,46 @@ log = logging.getLogger("warpdem")
 
 @dataclass(frozen=True)
 class Params:
-    particle_count: int = param(300, "number of free particles [-]")
-    diameter: float = param(1.0e-3, "particle diameter d [m]")
-    particle_density: float = param(2500.0, "particle density rho_p [kg/m^3]")
-    fluid_density: float = param(1000.0, "fluid density rho_f [kg/m^3]")
-    viscosity: float = param(1.0e-5, "kinematic viscosity of the fluid nu [m^2/s]")
-    gravity: float = param(9.81, "gravitational acceleration [m/s^2]")
-    young: float = param(1.0e8, "Young's modulus of the particles [Pa] (soft: see the module docstring)")
+    particle_count: int = param(300, "number of free particles [-]", ge=1)
+    diameter: float = param(1.0e-3, "particle diameter d [m]", gt=0)
+    particle_density: float = param(2500.0, "particle density rho_p [kg/m^3]", gt=0)
+    fluid_density: float = param(1000.0, "fluid density rho_f [kg/m^3]", gt=0)
+    viscosity: float = param(1.0e-5, "kinematic viscosity of the fluid nu [m^2/s]", gt=0)
+    gravity: float = param(9.81, "gravitational acceleration [m/s^2]", gt=0)
+    young: float = param(1.0e8, "Young's modulus of the particles [Pa] (soft: see the module docstring)", gt=0)
     poisson: float = param(0.3, "Poisson's ratio [-]")
     friction: float = param(0.25, "inter-particle friction coefficient [-] (walls are frictionless)")
     damping_ratio: float = param(0.5, "damping ratio h [-]")
-    cell_ratio: float = param(4.0, "column width (one cell across) / particle diameter [-]")
-    layer_ratio: float = param(1.0, "cell height / particle diameter [-], adjusted so the bed surface is on a face")
-    cells_below: int = param(1, "clear-water cells below the distributor [-]")
-    headroom: float = param(0.5, "clear column above the settled bed up to the outlet / bed height [-]")
-    levels: int = param(12, "inflow steps from velocity_max / levels up to velocity_max [-]")
-    velocity_max: float = param(0.0, "largest superficial velocity [m/s]; 0: 2.5 x the predicted U_mf")
-    level_duration: float = param(0.02, "time each inflow level is held [s]")
-    relax_duration: float = param(0.02, "time the immersed bed rests at U = 0 before the ramp [s]")
-    dt: float = param(4.0e-6, "DEM time step [s]")
-    fluid_substeps: int = param(5, "advance the fluid every N DEM steps [-]")
-    deposit_gravity: float = param(
-        0.0, "gravity of the dry deposition [m/s^2]; 0: g (1 - rho_f/rho_p), so the immersed bed starts at rest"
+    cell_ratio: float = param(
+        4.0, "column width (one cell across) / particle diameter [-] (unresolved coupling)", ge=1.5
     )
-    deposit_duration: float = param(0.4, "longest dry deposition [s]")
-    settle_speed: float = param(2.0e-3, "the dry bed is settled when every particle is slower [m/s]")
-    frame_interval: float = param(1.0e-3, "time between pressure samples and output frames [s]")
-    fixed_fraction: float = param(0.8, "fixed-bed points: dP below this fraction of the plateau [-]")
+    layer_ratio: float = param(
+        1.0, "cell height / particle diameter [-], adjusted so the bed surface is on a face", gt=0
+    )
+    cells_below: int = param(1, "clear-water cells below the distributor [-]", ge=1)
+    headroom: float = param(0.5, "clear column above the settled bed up to the outlet / bed height [-]")
+    levels: int = param(12, "inflow steps from velocity_max / levels up to velocity_max [-]", ge=3)
+    velocity_max: float = param(0.0, "largest superficial velocity [m/s]; 0: 2.5 x the predicted U_mf", ge=0)
+    level_duration: float = param(0.02, "time each inflow level is held [s]", gt=0)
+    relax_duration: float = param(0.02, "time the immersed bed rests at U = 0 before the ramp [s]", ge=0)
+    dt: float = param(4.0e-6, "DEM time step [s]", gt=0)
+    fluid_substeps: int = param(5, "advance the fluid every N DEM steps [-]", ge=1)
+    deposit_gravity: float = param(
+        0.0, "gravity of the dry deposition [m/s^2]; 0: g (1 - rho_f/rho_p), so the immersed bed starts at rest", ge=0
+    )
+    deposit_duration: float = param(0.4, "longest dry deposition [s]", gt=0)
+    settle_speed: float = param(2.0e-3, "the dry bed is settled when every particle is slower [m/s]", gt=0)
+    frame_interval: float = param(1.0e-3, "time between pressure samples and output frames [s]", gt=0)
+    fixed_fraction: float = param(0.8, "fixed-bed points: dP below this fraction of the plateau [-]", gt=0, lt=1)
     seed: int = param(1, "random seed of the release positions [-]")
     usd: bool = param(True, "write fluidized_bed.usdc")
 
     def validate(self) -> None:
-        for name in (
-            "diameter",
-            "particle_density",
-            "fluid_density",
-            "viscosity",
-            "gravity",
-            "young",
-            "cell_ratio",
-            "layer_ratio",
-            "level_duration",
-            "dt",
-            "deposit_duration",
-            "settle_speed",
-            "frame_interval",
-        ):
-            check_positive(name, getattr(self, name))
+        check_params(self)
         if self.particle_density <= self.fluid_density:
             raise ConfigError(
                 f"particle_density = {self.particle_density} must exceed fluid_density = {self.fluid_density}"
             )
-        if self.particle_count < 1 or self.levels < 3 or self.cells_below < 1:
-            raise ConfigError("particle_count >= 1, levels >= 3 and cells_below >= 1 are required")
-        if self.cell_ratio < 1.5:
-            raise ConfigError(f"cell_ratio = {self.cell_ratio} must be >= 1.5 (unresolved coupling)")
-        if self.velocity_max < 0.0 or self.relax_duration < 0.0 or self.deposit_gravity < 0.0:
-            raise ConfigError("velocity_max, relax_duration and deposit_gravity must be >= 0")
-        if not 0.0 < self.fixed_fraction < 1.0:
-            raise ConfigError(f"fixed_fraction = {self.fixed_fraction} must lie in (0, 1)")
-        if self.fluid_substeps < 1:
-            raise ConfigError(f"fluid_substeps = {self.fluid_substeps} must be >= 1")
 
     @property
     def width(self) -> float:

@@ -34,11 +34,10 @@ from pathlib import Path
 
 import numpy as np
 
-from warpdem.errors import ConfigError, check_positive
 from warpdem.figures import pyplot, save_figure
 from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid, stable_time_step
 from warpdem.runner import run_frames
-from warpdem.scene import atomic_write_text, param, scene_entry
+from warpdem.scene import atomic_write_text, check_params, param, scene_entry
 from warpdem.simulation import fluid_simulation
 
 DESCRIPTION = "lid-driven cavity (2-D slab, fluid only) to steady state, compared with Ghia, Ghia & Shin (1982)"
@@ -50,27 +49,22 @@ GHIA_RE100 = Path(__file__).resolve().parents[1] / "tests" / "data" / "ghia_re10
 
 @dataclass(frozen=True)
 class Params:
-    re: float = param(100.0, "Reynolds number U L / nu [-]")
-    n: int = param(64, "cells along each side of the cavity [-]")
-    lid_speed: float = param(1.0, "lid speed U [m/s]")
-    size: float = param(1.0, "cavity side L [m]")
-    advection: str = param("tvd", "advection scheme: upwind | tvd")
-    sweep: str = param("red_black", "HSMAC sweep order: red_black | jacobi")
-    tolerance_rel: float = param(1.0e-6, "HSMAC tolerance max|D| relative to U / h [-]")
-    dt_safety: float = param(0.9, "fluid step as a fraction of the stable step [-]")
-    steady_tol: float = param(1.0e-5, "steady when max |du/dt| L / U^2 is below this [-]")
-    frame_interval: float = param(1.0, "time between steady-state checks and USD frames [s] (L/U = 1 s)")
-    max_duration: float = param(100.0, "longest run [s]")
+    re: float = param(100.0, "Reynolds number U L / nu [-]", gt=0)
+    n: int = param(64, "cells along each side of the cavity [-]", ge=4)
+    lid_speed: float = param(1.0, "lid speed U [m/s]", gt=0)
+    size: float = param(1.0, "cavity side L [m]", gt=0)
+    advection: str = param("tvd", "advection scheme", choices=("upwind", "tvd"))
+    sweep: str = param("red_black", "HSMAC sweep order", choices=("red_black", "jacobi"))
+    tolerance_rel: float = param(1.0e-6, "HSMAC tolerance max|D| relative to U / h [-]", gt=0)
+    dt_safety: float = param(0.9, "fluid step as a fraction of the stable step [-]", gt=0, le=1)
+    steady_tol: float = param(1.0e-5, "steady when max |du/dt| L / U^2 is below this [-]", gt=0)
+    frame_interval: float = param(1.0, "time between steady-state checks and USD frames [s] (L/U = 1 s)", gt=0)
+    max_duration: float = param(100.0, "longest run [s]", gt=0)
     usd: bool = param(True, "write cavity.usdc")
     ghia: str = param("", "Ghia table CSV (default: tests/data/ghia_re100.csv; only for Re = 100)")
 
     def validate(self) -> None:
-        for name in ("re", "lid_speed", "size", "tolerance_rel", "steady_tol", "frame_interval", "max_duration"):
-            check_positive(name, getattr(self, name))
-        if self.n < 4:
-            raise ConfigError(f"n = {self.n} must be >= 4")
-        if not 0.0 < self.dt_safety <= 1.0:
-            raise ConfigError(f"dt_safety = {self.dt_safety} must lie in (0, 1]")
+        check_params(self)
 
 
 def cavity_setup(p: Params) -> tuple[FluidGrid, FluidConfig]:

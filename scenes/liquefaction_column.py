@@ -25,13 +25,13 @@ import numpy as np
 
 import warpdem as wd
 from warpdem.coupling import CouplingConfig
-from warpdem.errors import ConfigError, check_positive
+from warpdem.errors import ConfigError
 from warpdem.figures import pyplot, save_figure
 from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid
 from warpdem.geometry import loose_array
 from warpdem.pore_pressure import MODELS, PorePressureConfig
 from warpdem.runner import History, run_frames, run_scene_frames
-from warpdem.scene import atomic_save_npz, param, scene_entry
+from warpdem.scene import atomic_save_npz, check_params, param, scene_entry
 from warpdem.scenes import deposit
 from warpdem.scenes.seed_shaking import effective_stress
 from warpdem.usd import UsdWriter, write_particle_frame
@@ -45,45 +45,35 @@ CUDA_PRECISION = "float64"  # on CUDA, as the seed case (scenes/seed_shaking.py)
 
 @dataclass(frozen=True)
 class Params:
-    particle_count: int = param(10_000, "number of beads [-]")
-    diameter: float = param(2.0e-3, "mean bead diameter [m]")
-    diameter_spread: float = param(0.2e-3, "half-width of the uniform diameter distribution [m]")
-    density: float = param(2650.0, "bead density [kg/m^3]")
-    young: float = param(1.0e9, "Young's modulus [Pa] (softer than glass: resolvable with dt below)")
+    particle_count: int = param(10_000, "number of beads [-]", ge=1)
+    diameter: float = param(2.0e-3, "mean bead diameter [m]", gt=0)
+    diameter_spread: float = param(0.2e-3, "half-width of the uniform diameter distribution [m]", ge=0)
+    density: float = param(2650.0, "bead density [kg/m^3]", gt=0)
+    young: float = param(1.0e9, "Young's modulus [Pa] (softer than glass: resolvable with dt below)", gt=0)
     poisson: float = param(0.3, "Poisson's ratio [-]")
     friction: float = param(0.5, "inter-particle friction [-]")
     damping_ratio: float = param(0.5, "damping ratio h [-]")
-    width: float = param(40.0e-3, "inner width and depth of the column [m]")
-    height: float = param(120.0e-3, "height of the water column (the fluid grid) [m]")
-    cell_size: float = param(5.0e-3, "fluid cell size [m]")
-    fluid_density: float = param(1000.0, "water density [kg/m^3]")
-    fluid_viscosity: float = param(1.0e-6, "kinematic viscosity [m^2/s]")
-    bulk_modulus: float = param(2.04e9, "bulk modulus of water K_w [Pa]")
-    pore_pressure: str = param(
-        "conservative", "excess pore pressure model: conservative | paper | gated_storage (warpdem/pore_pressure.py)"
-    )
-    amplitude: float = param(2.0, "table acceleration amplitude [m/s^2]")
-    frequency: float = param(5.0, "shaking frequency [Hz]")
-    duration: float = param(1.0, "shaking time [s]")
-    settle_time: float = param(0.3, "shortest deposition time in water before shaking [s]")
-    settle_speed: float = param(0.01, "the deposit is at rest when no bead moves faster [m/s]")
+    width: float = param(40.0e-3, "inner width and depth of the column [m]", gt=0)
+    height: float = param(120.0e-3, "height of the water column (the fluid grid) [m]", gt=0)
+    cell_size: float = param(5.0e-3, "fluid cell size [m]", gt=0)
+    fluid_density: float = param(1000.0, "water density [kg/m^3]", gt=0)
+    fluid_viscosity: float = param(1.0e-6, "kinematic viscosity [m^2/s]", gt=0)
+    bulk_modulus: float = param(2.04e9, "bulk modulus of water K_w [Pa]", gt=0)
+    pore_pressure: str = param("conservative", "excess pore pressure model (warpdem/pore_pressure.py)", choices=MODELS)
+    amplitude: float = param(2.0, "table acceleration amplitude [m/s^2]", ge=0)
+    frequency: float = param(5.0, "shaking frequency [Hz]", gt=0)
+    duration: float = param(1.0, "shaking time [s]", gt=0)
+    settle_time: float = param(0.3, "shortest deposition time in water before shaking [s]", gt=0)
+    settle_speed: float = param(0.01, "the deposit is at rest when no bead moves faster [m/s]", gt=0)
     max_settle_time: float = param(2.0, "longest deposition time: not at rest by then is an error [s]")
-    dt: float = param(4.0e-6, "time step [s]")
-    fluid_substeps: int = param(1, "advance the fluid every N DEM steps")
-    gravity: float = param(9.81, "gravitational acceleration [m/s^2]")
-    frame_interval: float = param(5.0e-3, "time between output frames [s]")
+    dt: float = param(4.0e-6, "time step [s]", gt=0)
+    fluid_substeps: int = param(1, "advance the fluid every N DEM steps", ge=1)
+    gravity: float = param(9.81, "gravitational acceleration [m/s^2]", ge=0)
+    frame_interval: float = param(5.0e-3, "time between output frames [s]", gt=0)
     seed: int = param(3, "random seed [-]")
 
     def validate(self) -> None:
-        if self.particle_count < 1:
-            raise ConfigError(f"particle_count = {self.particle_count} must be >= 1")
-        for name in ("diameter", "density", "young", "width", "height", "cell_size", "fluid_density", "dt"):
-            check_positive(name, getattr(self, name))
-        for name in ("fluid_viscosity", "bulk_modulus", "frequency", "duration", "frame_interval", "settle_time"):
-            check_positive(name, getattr(self, name))
-        check_positive("settle_speed", self.settle_speed, "m/s")
-        if self.pore_pressure not in MODELS:
-            raise ConfigError(f"pore_pressure = {self.pore_pressure!r} must be one of {MODELS}")
+        check_params(self)
         if not self.max_settle_time >= self.settle_time:
             raise ConfigError(
                 f"max_settle_time = {self.max_settle_time} s must be >= settle_time = {self.settle_time} s"

@@ -41,10 +41,10 @@ import numpy as np
 
 import warpdem as wd
 from warpdem.coupling import CouplingConfig
-from warpdem.errors import ConfigError, check_positive
+from warpdem.errors import ConfigError
 from warpdem.figures import pyplot, save_figure
 from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid
-from warpdem.scene import atomic_write_text, param, scene_entry
+from warpdem.scene import atomic_write_text, check_params, param, scene_entry
 from warpdem.usd import UsdWriter, write_frame
 
 DESCRIPTION = "water through a column of fixed spheres: pressure drop (Pa, Pa/m) against Ergun (1952)"
@@ -53,34 +53,29 @@ log = logging.getLogger("warpdem")
 
 @dataclass(frozen=True)
 class Params:
-    diameter: float = param(0.999e-3, "sphere diameter d [m]")
-    lattice_spacing: float = param(1.0e-3, "spacing s of the simple cubic lattice [m] (>= d; sets the porosity)")
-    per_cell: int = param(4, "spheres across a cell (cell side h = per_cell x s) [-]")
-    bed_cells: int = param(8, "cells of the column filled with spheres [-]")
-    cells_below: int = param(3, "clear-water cells below the bed [-]")
-    cells_above: int = param(3, "clear-water cells above the bed [-]")
-    particle_density: float = param(2500.0, "sphere density [kg/m^3] (fixed spheres: only for the material)")
-    fluid_density: float = param(1000.0, "fluid density rho_f [kg/m^3]")
-    viscosity: float = param(1.0e-6, "kinematic viscosity nu [m^2/s]")
+    diameter: float = param(0.999e-3, "sphere diameter d [m]", gt=0)
+    lattice_spacing: float = param(1.0e-3, "spacing s of the simple cubic lattice [m] (>= d; sets the porosity)", gt=0)
+    per_cell: int = param(4, "spheres across a cell (cell side h = per_cell x s) [-]", ge=1)
+    bed_cells: int = param(8, "cells of the column filled with spheres [-]", ge=3)
+    cells_below: int = param(3, "clear-water cells below the bed [-]", ge=1)
+    cells_above: int = param(3, "clear-water cells above the bed [-]", ge=1)
+    particle_density: float = param(2500.0, "sphere density [kg/m^3] (fixed spheres: only for the material)", gt=0)
+    fluid_density: float = param(1000.0, "fluid density rho_f [kg/m^3]", gt=0)
+    viscosity: float = param(1.0e-6, "kinematic viscosity nu [m^2/s]", gt=0)
     superficial_velocities: tuple = param(
-        (1.0e-4, 3.0e-4, 1.0e-3, 3.0e-3, 1.0e-2, 3.0e-2), "superficial inflow velocities U [m/s]"
+        (1.0e-4, 3.0e-4, 1.0e-3, 3.0e-3, 1.0e-2, 3.0e-2), "superficial inflow velocities U [m/s]", gt=0
     )
-    steady_tol: float = param(1.0e-4, "steady when the gradient changes by less than this fraction per check [-]")
-    check_steps: int = param(50, "steps between steady-state checks [-]")
-    max_checks: int = param(30, "most checks per velocity [-]")
+    steady_tol: float = param(1.0e-4, "steady when the gradient changes by less than this fraction per check [-]", gt=0)
+    check_steps: int = param(50, "steps between steady-state checks [-]", ge=1)
+    max_checks: int = param(30, "most checks per velocity [-]", ge=1)
     usd: bool = param(True, "write packed_bed.usdc")
 
     def validate(self) -> None:
-        for name in ("diameter", "lattice_spacing", "particle_density", "fluid_density", "viscosity", "steady_tol"):
-            check_positive(name, getattr(self, name))
+        check_params(self)
         if self.lattice_spacing < self.diameter:
             raise ConfigError(f"lattice_spacing = {self.lattice_spacing} m must be >= diameter = {self.diameter} m")
-        if self.per_cell < 1 or self.bed_cells < 3 or self.cells_below < 1 or self.cells_above < 1:
-            raise ConfigError("per_cell >= 1, bed_cells >= 3, cells_below >= 1 and cells_above >= 1 are required")
-        if self.check_steps < 1 or self.max_checks < 1:
-            raise ConfigError("check_steps and max_checks must be >= 1")
-        if not self.superficial_velocities or min(self.superficial_velocities) <= 0.0:
-            raise ConfigError(f"superficial_velocities = {self.superficial_velocities} must be > 0")
+        if not self.superficial_velocities:
+            raise ConfigError("superficial_velocities = () must name at least one velocity")
 
     @property
     def cell(self) -> float:

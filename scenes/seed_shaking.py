@@ -45,7 +45,7 @@ import warp as wp
 import warpdem as wd
 from warpdem import paper_metrics as pm
 from warpdem.coupling import DRAG_LAWS, CouplingConfig, compute_solid_volume
-from warpdem.errors import ConfigError, check_finite, check_nonnegative, check_positive
+from warpdem.errors import ConfigError
 from warpdem.figures import pyplot, save_figure
 from warpdem.files import CorruptFile, move_aside
 from warpdem.pore_pressure import MODELS, PorePressureConfig
@@ -77,55 +77,42 @@ ENSEMBLE_HISTORY = ("history.csv", ("max_abs_p_ex", "mean_p_ex"))
 @dataclass(frozen=True)
 class Params(deposit.Params):
     water: bool = param(True, "deposit the packing in water (as the paper's loose saturated packing)")
-    duration: float = param(1.0, "shaking time [s]")
-    amplitude: float = param(2.0, "table acceleration amplitude [m/s^2] (200 gal)")
-    frequency: float = param(5.0, "shaking frequency [Hz]")
-    bulk_modulus: float = param(2.04e9, "bulk modulus of water K_w [Pa]")
-    pore_pressure: str = param(
-        "paper", "excess pore pressure model: paper | conservative | gated_storage (warpdem/pore_pressure.py)"
-    )
+    duration: float = param(1.0, "shaking time [s]", gt=0)
+    amplitude: float = param(2.0, "table acceleration amplitude [m/s^2] (200 gal)", ge=0)
+    frequency: float = param(5.0, "shaking frequency [Hz]", gt=0)
+    bulk_modulus: float = param(2.04e9, "bulk modulus of water K_w [Pa]", gt=0)
+    pore_pressure: str = param("paper", "excess pore pressure model (warpdem/pore_pressure.py)", choices=MODELS)
     preparation_friction: float = param(
-        0.5, "inter-particle friction while the packing is deposited [-] (shaking uses friction)"
+        0.5, "inter-particle friction while the packing is deposited [-] (shaking uses friction)", ge=0
     )
     open_top: bool = param(False, "free water surface on top (p_ex = 0) instead of the paper's closed domain")
-    shaking: str = param("frame", "'frame' (body force -a(t) in the table frame) or 'kinematic' (move the container)")
+    shaking: str = param(
+        "frame",
+        "frame: body force -a(t) in the table frame; kinematic: move the container",
+        choices=("frame", "kinematic"),
+    )
     phase: float = param(
         np.pi, "phase of the table acceleration a(t) = A sin(2 pi f t + phase) [rad] (pi: displacement X sin 2 pi f t)"
     )
-    drag: str = param("ergun_wen_yu", "drag law: ergun_wen_yu | di_felice")
+    drag: str = param("ergun_wen_yu", "drag law", choices=sorted(DRAG_LAWS))
     pressure_gradient_force: bool = param(
         True, "push the particles by -V_p grad p of p_ex and the dynamic pressure (false: buoyancy alone, a diagnostic)"
     )
-    fluid_substeps: int = param(1, "advance the fluid every N DEM steps (1 reproduces the paper)")
+    fluid_substeps: int = param(1, "advance the fluid every N DEM steps (1 reproduces the paper)", ge=1)
     step_kernel: str = param(
         "auto", "auto | graph | persistent: how steps are launched (auto: Simulation's, given the run's steps)"
     )
     block_dim: int = param(256, "threads of the persistent step kernel's block (1..1024)")
-    contact_lanes: int = param(1, "threads per particle in the contact stage (1..64, Simulation contact_lanes)")
-    shake_frame_interval: float = param(1.0e-3, "time between output frames while shaking [s]")
+    contact_lanes: int = param(1, "threads per particle in the contact stage (Simulation contact_lanes)", ge=1, le=64)
+    shake_frame_interval: float = param(1.0e-3, "time between output frames while shaking [s]", gt=0)
     figure_times: tuple = param((0.06, 0.116, 0.122), "times of the paper's Fig. 1 and 2 [s]")
     packing: str = param("", "settled packing to start from (.npz); empty: the cached deposition")
 
     def validate(self) -> None:
-        super().validate()
-        for name in ("duration", "frequency", "bulk_modulus", "shake_frame_interval"):
-            check_positive(name, getattr(self, name))
-        if self.pore_pressure not in MODELS:
-            raise ConfigError(f"pore_pressure = {self.pore_pressure!r} must be one of {MODELS}")
-        check_nonnegative("preparation_friction", self.preparation_friction)
-        check_nonnegative("amplitude", self.amplitude, "m/s^2")
-        check_finite("phase", self.phase)
-        if self.drag not in DRAG_LAWS:
-            raise ConfigError(f"drag = {self.drag!r} must be one of {sorted(DRAG_LAWS)}")
-        if self.shaking not in ("frame", "kinematic"):
-            raise ConfigError(f"shaking = {self.shaking!r} must be 'frame' or 'kinematic'")
+        super().validate()  # check_params(self) first: every field of this class too
         if self.shaking == "kinematic":
             self.check_table_travel()
-        if self.fluid_substeps < 1:
-            raise ConfigError(f"fluid_substeps = {self.fluid_substeps} must be >= 1")
         check_step_kernel(self.step_kernel, self.block_dim)  # before the deposition, not after it
-        if not 1 <= self.contact_lanes <= 64:
-            raise ConfigError(f"contact_lanes = {self.contact_lanes} must be in 1..64 (threads per particle)")
         for t in self.figure_times:
             if not 0.0 <= t <= self.duration:
                 raise ConfigError(f"figure_times entry {t} s must lie in [0, duration = {self.duration} s]")

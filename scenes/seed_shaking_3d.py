@@ -26,7 +26,7 @@ CUDA_PRECISION = "float64"  # on CUDA, as the slab (scenes/seed_shaking.py)
 
 @dataclass(frozen=True)
 class Params(seed_shaking.Params):
-    particle_count: int = param(343, "number of free particles [-]")
+    particle_count: int = param(343, "number of free particles [-]", ge=1)
     slab: bool = param(False, "quasi-2-D slab (false: full 3-D)")
 
 

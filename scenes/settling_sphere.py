@@ -36,11 +36,11 @@ import numpy as np
 
 import warpdem as wd
 from warpdem.coupling import CouplingConfig
-from warpdem.errors import ConfigError, check_nonnegative, check_positive
+from warpdem.errors import ConfigError
 from warpdem.figures import pyplot, save_figure
 from warpdem.fluid import FluidConfig, FluidGrid
 from warpdem.runner import History, run_scene_frames
-from warpdem.scene import param, scene_entry
+from warpdem.scene import check_params, param, scene_entry
 from warpdem.usd import UsdWriter, write_frame
 
 DESCRIPTION = "a sphere settling from rest in still fluid, against the Schiller-Naumann drag ODE and v_t"
@@ -52,41 +52,40 @@ GRID_XY = (4, 4)
 
 @dataclass(frozen=True)
 class Params:
-    diameter: float = param(0.8e-3, "sphere diameter d [m]")
-    particle_density: float = param(2500.0, "sphere density rho_p [kg/m^3]")
-    fluid_density: float = param(1000.0, "fluid density rho_f [kg/m^3]")
-    viscosity: float = param(1.0e-6, "kinematic viscosity nu [m^2/s]")
-    gravity: float = param(9.81, "gravitational acceleration [m/s^2]")
-    added_mass_coefficient: float = param(0.5, "added-mass coefficient C_M [-]")
-    young: float = param(1.0e7, "Young's modulus of the sphere [Pa] (no contact: it only sets the reported steps)")
-    cell_ratio: float = param(10.0, "cell side / sphere diameter [-]")
+    diameter: float = param(0.8e-3, "sphere diameter d [m]", gt=0)
+    particle_density: float = param(2500.0, "sphere density rho_p [kg/m^3]", gt=0)
+    fluid_density: float = param(1000.0, "fluid density rho_f [kg/m^3]", gt=0)
+    viscosity: float = param(1.0e-6, "kinematic viscosity nu [m^2/s]", gt=0)
+    gravity: float = param(9.81, "gravitational acceleration [m/s^2]", gt=0)
+    added_mass_coefficient: float = param(0.5, "added-mass coefficient C_M [-]", ge=0)
+    young: float = param(
+        1.0e7, "Young's modulus of the sphere [Pa] (no contact: it only sets the reported steps)", gt=0
+    )
+    cell_ratio: float = param(
+        10.0, "cell side / sphere diameter [-] (unresolved coupling: cells wider than the sphere)", ge=2
+    )
     release: tuple = param((2.013, 1.979), "release point across the box in cell units (x, y) [-]")
     release_depth: float = param(1.4, "release point below the top of the box in cells [-]")
-    box_cells: int = param(0, "cells of the box in z; 0: the most of 6 and the fall over duration + 1 cell")
-    steps_per_tau: int = param(40, "DEM steps per response time tau (dt = tau / steps_per_tau) [-]")
-    fluid_substeps: int = param(4, "advance the fluid every N DEM steps [-]")
-    duration: float = param(0.0, "simulated time [s]; 0: the longer of 15 tau and one cell's fall h / v_t")
-    frame_interval: float = param(0.0, "time between output frames [s]; 0: tau / 4")
+    box_cells: int = param(0, "cells of the box in z; 0: the most of 6 and the fall over duration + 1 cell", ge=0)
+    steps_per_tau: int = param(40, "DEM steps per response time tau (dt = tau / steps_per_tau) [-]", ge=4)
+    fluid_substeps: int = param(4, "advance the fluid every N DEM steps [-]", ge=1)
+    duration: float = param(0.0, "simulated time [s]; 0: the longer of 15 tau and one cell's fall h / v_t", ge=0)
+    frame_interval: float = param(0.0, "time between output frames [s]; 0: tau / 4", ge=0)
     usd: bool = param(True, "write settling_sphere.usdc")
 
     def validate(self) -> None:
-        for name in ("diameter", "particle_density", "fluid_density", "viscosity", "gravity", "young", "cell_ratio"):
-            check_positive(name, getattr(self, name))
-        for name in ("added_mass_coefficient", "duration", "frame_interval"):
-            check_nonnegative(name, getattr(self, name))
+        check_params(self)
         if self.particle_density <= self.fluid_density:
             raise ConfigError(
                 f"particle_density = {self.particle_density} must exceed fluid_density = {self.fluid_density}"
             )
-        if self.cell_ratio < 2.0:
-            raise ConfigError(f"cell_ratio = {self.cell_ratio} must be >= 2 (unresolved coupling)")
-        if self.steps_per_tau < 4 or self.fluid_substeps < 1:
-            raise ConfigError("steps_per_tau must be >= 4 and fluid_substeps >= 1")
         for a, (c, n) in enumerate(zip(self.release, GRID_XY, strict=True)):
             if not 0.5 / self.cell_ratio < c < n - 0.5 / self.cell_ratio:
                 raise ConfigError(f"release[{a}] = {c} cells must lie inside the box (0 .. {n})")
-        if not 0.5 / self.cell_ratio < self.release_depth or self.box_cells < 0:
-            raise ConfigError("release_depth must put the sphere inside the box and box_cells must be >= 0")
+        if not 0.5 / self.cell_ratio < self.release_depth:
+            raise ConfigError(
+                f"release_depth = {self.release_depth} cells must put the sphere inside the box (> 0.5 / cell_ratio)"
+            )
 
     @property
     def cell(self) -> float:

@@ -40,7 +40,6 @@ FLAGS = [
     (["run", "seed_shaking", "--set", "contact_lanes=0"], "contact_lanes"),
     (["run", "seed_shaking", "--set", "fluid_substeps=0"], "fluid_substeps"),
     (["run", "seed_shaking", "--set", "drag=stokes"], "drag = 'stokes' must be one of"),
-    (["run", "deposit", "--set", "dt=-1e-6"], "dt"),
     (["run", "deposit", "--set", "dt=0"], "dt"),
     (["run", "deposit", "--set", "particle_count=2.5"], "particle_count = '2.5' is not a valid int"),
     (["run", "deposit", "--set", "particle_count=many"], "particle_count"),
@@ -51,6 +50,13 @@ FLAGS = [
     (["run", "deposit", "--set", "diameter_spread=0.01"], "diameter_spread"),
     (["run", "deposit", "--set", "domain_width=0.055"], "domain_width"),
     (["run", "deposit", "--set", "particle_count=100000"], "particle_count = 100000"),
+    (["run", "deposit", "--set", "slab_gap=1.0"], "slab_gap = 1.0 must be > 1"),
+    (["run", "deposit", "--set", "dt=-1e-6"], "dt = -1e-06 s must be > 0"),
+    (["run", "liquefaction_column", "--set", "amplitude=nan"], "amplitude = nan is not a finite number"),
+    (["run", "lid_driven_cavity", "--set", "dt_safety=1.5"], "dt_safety = 1.5 must be in (0, 1]"),
+    (["run", "lid_driven_cavity", "--set", "sweep=sor"], "sweep = 'sor' must be one of ('red_black', 'jacobi')"),
+    (["run", "packed_bed", "--set", "superficial_velocities=1e-3,-1e-3,1e-2,2e-2,3e-2,4e-2"], "[1] = -0.001 m/s"),
+    (["run", "seed_shaking", "--set", "contact_lanes=65"], "contact_lanes = 65 must be in [1, 64]"),
     (["run", "deposit", "--duration", "-1"], "max_duration"),
     (["run", "deposit", "--duration", "nan"], "max_duration"),
     (["run", "packed_bed", "--duration", "1"], "--duration: scene packed_bed has no duration parameter"),
@@ -89,6 +95,18 @@ def test_bad_flag_or_value(tmp_path, capsys, argv, needle):
     assert needle in err, err
     assert err.strip().count("\n") == 0, err  # one line
     _no_half_written(out)
+
+
+def test_help_states_what_each_parameter_allows(capsys):
+    """A scene's --help shows each declared range next to the unit: the bounds the checks above enforce."""
+    from warpdem.scene import scene_main
+    from warpdem.scenes import deposit
+
+    with pytest.raises(SystemExit):
+        scene_main(deposit, "deposit", ["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "slab thickness / largest particle diameter [-] (> 1)" in text
+    assert "number of free particles [-] (>= 1)" in text
 
 
 # ---------------------------------------------------------------------------- config files

@@ -25,18 +25,50 @@ def check_finite(name: str, value: float, allowed: str = "a finite number") -> f
     return value
 
 
-def check_positive(name: str, value: float, unit: str = "") -> float:
-    value = check_finite(name, value, f"a finite number > 0{' ' + unit if unit else ''}")
-    if not value > 0.0:
-        raise ConfigError(f"{name} = {value!r}{' ' + unit if unit else ''} must be > 0")
+def range_text(
+    gt: float | None = None, ge: float | None = None, lt: float | None = None, le: float | None = None
+) -> str:
+    """The values bounds allow, as an error message says them: '> 0', '>= 1', 'in (0, 1]', ... ('' if none)."""
+    lo = (">", "(", gt) if gt is not None else (">=", "[", ge) if ge is not None else None
+    hi = ("<", ")", lt) if lt is not None else ("<=", "]", le) if le is not None else None
+    if lo and hi:
+        return f"in {lo[1]}{lo[2]:g}, {hi[2]:g}{hi[1]}"
+    bound = lo or hi
+    return f"{bound[0]} {bound[2]:g}" if bound else ""
+
+
+def check_range(
+    name: str,
+    value: float,
+    unit: str = "",
+    *,
+    gt: float | None = None,
+    ge: float | None = None,
+    lt: float | None = None,
+    le: float | None = None,
+) -> float:
+    """``value`` (finite, unless an int) within the bounds: > gt, >= ge, < lt, <= le (each optional)."""
+    allowed = range_text(gt, ge, lt, le)
+    u = f" {unit}" if unit else ""
+    if not isinstance(value, int) or isinstance(value, bool):
+        value = check_finite(name, value, f"a finite number {allowed}{u}" if allowed else "a finite number")
+    inside = (
+        (gt is None or value > gt)
+        and (ge is None or value >= ge)
+        and (lt is None or value < lt)
+        and (le is None or value <= le)
+    )
+    if not inside:
+        raise ConfigError(f"{name} = {value!r}{u} must be {allowed}")
     return value
+
+
+def check_positive(name: str, value: float, unit: str = "") -> float:
+    return float(check_range(name, float(value), unit, gt=0.0))
 
 
 def check_nonnegative(name: str, value: float, unit: str = "") -> float:
-    value = check_finite(name, value, f"a finite number >= 0{' ' + unit if unit else ''}")
-    if value < 0.0:
-        raise ConfigError(f"{name} = {value!r}{' ' + unit if unit else ''} must be >= 0")
-    return value
+    return float(check_range(name, float(value), unit, ge=0.0))
 
 
 def check_open_range(name: str, value: float, lo: float, hi: float) -> float:

@@ -1,7 +1,8 @@
 """Scene plumbing: typed parameters from flags / ``--set`` / TOML, output folders, atomic files.
 
-A scene module defines ``DESCRIPTION`` (one line), a dataclass ``Params`` (every field
-with a default and its SI unit in the field's ``metadata["help"]``) and
+A scene module defines ``DESCRIPTION`` (one line), a dataclass ``Params`` (every field a
+:func:`param`: its default, a help text naming its SI unit, and the values it may take; its
+``validate()`` calls :func:`check_params`, then checks what ties parameters together) and
 ``run(params, out, device, quiet) -> dict`` (the summary).  :func:`scene_main` gives it
 a command line; the ``warpdem`` CLI runs the same function.
 """
@@ -14,6 +15,7 @@ import difflib
 import json
 import logging
 import os
+import re
 import sys
 import tempfile
 import time
@@ -23,17 +25,51 @@ from typing import Any
 import tomllib
 
 from . import precision
-from .errors import ConfigError
+from .errors import ConfigError, check_range, range_text
 from .files import atomic_save_npz, atomic_write_text, json_default, write_json  # noqa: F401 - re-exported
 
 log = logging.getLogger("warpdem")
 
 
-def param(default, help: str):  # noqa: A002 - mirrors argparse
-    """A scene parameter with its default and a help text that names its unit."""
+def param(default, help: str, *, gt=None, ge=None, lt=None, le=None, choices=None):  # noqa: A002 - mirrors argparse
+    """A scene parameter: its default, a help text that names its SI unit (in brackets), and the values it
+    may take -- bounds ``gt``/``ge``/``lt``/``le`` on a number (on each number of a tuple) or ``choices``
+    of a string -- which :func:`check_params` checks."""
+    bounds = {k: v for k, v in (("gt", gt), ("ge", ge), ("lt", lt), ("le", le)) if v is not None}
+    meta = {"help": help, "bounds": bounds, "choices": tuple(choices) if choices is not None else None}
     if isinstance(default, list | tuple):
-        return dataclasses.field(default_factory=lambda: tuple(default), metadata={"help": help})
-    return dataclasses.field(default=default, metadata={"help": help})
+        return dataclasses.field(default_factory=lambda: tuple(default), metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def param_unit(f: dataclasses.Field) -> str:
+    """The SI unit a parameter's help text names in brackets ('' for none or [-])."""
+    unit = re.search(r"\[([^\]]*)\]", f.metadata.get("help", ""))
+    return unit.group(1) if unit and unit.group(1) != "-" else ""
+
+
+def param_help(f: dataclasses.Field) -> str:
+    """A parameter's help text with the values it may take."""
+    allowed = range_text(**f.metadata.get("bounds", {}))
+    if f.metadata.get("choices"):
+        allowed = "one of " + ", ".join(f.metadata["choices"])
+    return f.metadata.get("help", "") + (f" ({allowed})" if allowed else "")
+
+
+def check_params(params) -> None:
+    """Every parameter of a scene's ``params`` against what its :func:`param` allows: a float (each float
+    of a tuple) finite, a number within its bounds, a string one of its choices; the first that is not
+    raises ConfigError naming it, its value and what is allowed."""
+    for f in dataclasses.fields(params):
+        value = getattr(params, f.name)
+        choices = f.metadata.get("choices")
+        if choices is not None and value not in choices:
+            raise ConfigError(f"{f.name} = {value!r} must be one of {choices}")
+        bounds = f.metadata.get("bounds", {})
+        items = [(f"{f.name}[{k}]", v) for k, v in enumerate(value)] if isinstance(value, tuple) else [(f.name, value)]
+        for name, v in items:
+            if isinstance(v, float) or (bounds and isinstance(v, int) and not isinstance(v, bool)):
+                check_range(name, v, param_unit(f), **bounds)
 
 
 def _field_types(cls) -> dict[str, dataclasses.Field]:
@@ -127,7 +163,7 @@ def params_to_toml(scene: str, params, extra: dict[str, Any] | None = None) -> s
     lines.append("")
     lines.append("[params]")
     for f in dataclasses.fields(params):
-        lines.append(f"{f.name} = {_toml_value(getattr(params, f.name))}  # {f.metadata.get('help', '')}")
+        lines.append(f"{f.name} = {_toml_value(getattr(params, f.name))}  # {param_help(f)}")
     return "\n".join(lines) + "\n"
 
 
@@ -304,7 +340,7 @@ def scene_main(module, name: str, argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog=name, description=module.DESCRIPTION)
     add_common_arguments(ap)
     for f in dataclasses.fields(module.Params):
-        ap.add_argument("--" + f.name.replace("_", "-"), dest="p_" + f.name, default=None, help=f.metadata.get("help"))
+        ap.add_argument("--" + f.name.replace("_", "-"), dest="p_" + f.name, default=None, help=param_help(f))
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="%(levelname)s %(message)s")
     try:

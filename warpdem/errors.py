@@ -7,6 +7,7 @@ never fixes a bad value silently.
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 
 
@@ -50,7 +51,7 @@ def check_range(
     """``value`` (finite, unless an int) within the bounds: > gt, >= ge, < lt, <= le (each optional)."""
     allowed = range_text(gt, ge, lt, le)
     u = f" {unit}" if unit else ""
-    if not isinstance(value, int) or isinstance(value, bool):
+    if not isinstance(value, numbers.Integral) or isinstance(value, bool):
         value = check_finite(name, value, f"a finite number {allowed}{u}" if allowed else "a finite number")
     inside = (
         (gt is None or value > gt)

@@ -14,6 +14,7 @@ import dataclasses
 import difflib
 import json
 import logging
+import numbers
 import os
 import re
 import sys
@@ -68,7 +69,8 @@ def check_params(params) -> None:
         bounds = f.metadata.get("bounds", {})
         items = [(f"{f.name}[{k}]", v) for k, v in enumerate(value)] if isinstance(value, tuple) else [(f.name, value)]
         for name, v in items:
-            if isinstance(v, float) or (bounds and isinstance(v, int) and not isinstance(v, bool)):
+            number = isinstance(v, numbers.Real) and not isinstance(v, bool)
+            if number and (bounds or not isinstance(v, numbers.Integral)):
                 check_range(name, v, param_unit(f), **bounds)
 
 

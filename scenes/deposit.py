@@ -29,6 +29,7 @@ from warpdem.errors import ConfigError
 from warpdem.figures import pyplot, save_figure
 from warpdem.files import differences, load_checked_npz, save_checked_npz
 from warpdem.geometry import container_particles, loose_array
+from warpdem.materials import MATERIAL_BOUNDS
 from warpdem.runner import History, run_scene_frames
 from warpdem.scene import check_params, param, scene_entry, source_digest
 from warpdem.usd import UsdWriter, write_particle_frame
@@ -45,11 +46,11 @@ class Params:
     particle_count: int = param(49, "number of free particles [-]", ge=1)
     diameter: float = param(2.0e-3, "mean particle diameter [m]", gt=0)
     diameter_spread: float = param(0.2e-3, "half-width of the uniform diameter distribution [m]", ge=0)
-    density: float = param(2740.0, "particle density [kg/m^3]", gt=0)
-    young: float = param(1.0e11, "Young's modulus [Pa]", gt=0)
-    poisson: float = param(0.26, "Poisson's ratio [-]")
-    friction: float = param(0.25, "inter-particle friction coefficient [-]")
-    damping_ratio: float = param(1.0, "damping ratio h [-]")
+    density: float = param(2740.0, "particle density [kg/m^3]", **MATERIAL_BOUNDS["density"])
+    young: float = param(1.0e11, "Young's modulus [Pa]", **MATERIAL_BOUNDS["young"])
+    poisson: float = param(0.26, "Poisson's ratio [-]", **MATERIAL_BOUNDS["poisson"])
+    friction: float = param(0.25, "inter-particle friction coefficient [-]", **MATERIAL_BOUNDS["friction"])
+    damping_ratio: float = param(1.0, "damping ratio h [-]", **MATERIAL_BOUNDS["damping_ratio"])
     container_width: float = param(20.0e-3, "inner width (and depth in 3-D) of the container [m]", gt=0)
     container_height: float = param(20.0e-3, "inner height of the container [m]", gt=0)
     wall_diameter: float = param(2.0e-3, "diameter of the container's fixed particles [m]", gt=0)
@@ -78,7 +79,6 @@ class Params:
             raise ConfigError(f"diameter_spread = {self.diameter_spread} m must lie in [0, diameter)")
         if self.domain_width < self.container_width + 2.0 * self.wall_diameter:
             raise ConfigError(f"domain_width = {self.domain_width} m must hold the container and its walls")
-        particle_material(self)  # young, poisson, friction, damping_ratio: refused by name before any run
 
     @property
     def radius_max(self) -> float:

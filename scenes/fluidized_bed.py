@@ -75,6 +75,7 @@ from warpdem.coupling import CouplingConfig
 from warpdem.errors import ConfigError
 from warpdem.figures import pyplot, save_figure
 from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid
+from warpdem.materials import MATERIAL_BOUNDS
 from warpdem.runner import History, run_frames
 from warpdem.scene import atomic_write_text, check_params, param, scene_entry
 from warpdem.usd import UsdWriter, write_frame
@@ -87,14 +88,18 @@ log = logging.getLogger("warpdem")
 class Params:
     particle_count: int = param(300, "number of free particles [-]", ge=1)
     diameter: float = param(1.0e-3, "particle diameter d [m]", gt=0)
-    particle_density: float = param(2500.0, "particle density rho_p [kg/m^3]", gt=0)
+    particle_density: float = param(2500.0, "particle density rho_p [kg/m^3]", **MATERIAL_BOUNDS["density"])
     fluid_density: float = param(1000.0, "fluid density rho_f [kg/m^3]", gt=0)
     viscosity: float = param(1.0e-5, "kinematic viscosity of the fluid nu [m^2/s]", gt=0)
     gravity: float = param(9.81, "gravitational acceleration [m/s^2]", gt=0)
-    young: float = param(1.0e8, "Young's modulus of the particles [Pa] (soft: see the module docstring)", gt=0)
-    poisson: float = param(0.3, "Poisson's ratio [-]")
-    friction: float = param(0.25, "inter-particle friction coefficient [-] (walls are frictionless)")
-    damping_ratio: float = param(0.5, "damping ratio h [-]")
+    young: float = param(
+        1.0e8, "Young's modulus of the particles [Pa] (soft: see the module docstring)", **MATERIAL_BOUNDS["young"]
+    )
+    poisson: float = param(0.3, "Poisson's ratio [-]", **MATERIAL_BOUNDS["poisson"])
+    friction: float = param(
+        0.25, "inter-particle friction coefficient [-] (walls are frictionless)", **MATERIAL_BOUNDS["friction"]
+    )
+    damping_ratio: float = param(0.5, "damping ratio h [-]", **MATERIAL_BOUNDS["damping_ratio"])
     cell_ratio: float = param(
         4.0, "column width (one cell across) / particle diameter [-] (unresolved coupling)", ge=1.5
     )

@@ -29,6 +29,7 @@ from warpdem.errors import ConfigError
 from warpdem.figures import pyplot, save_figure
 from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid
 from warpdem.geometry import loose_array
+from warpdem.materials import MATERIAL_BOUNDS
 from warpdem.pore_pressure import MODELS, PorePressureConfig
 from warpdem.runner import History, run_frames, run_scene_frames
 from warpdem.scene import atomic_save_npz, check_params, param, scene_entry
@@ -48,11 +49,13 @@ class Params:
     particle_count: int = param(10_000, "number of beads [-]", ge=1)
     diameter: float = param(2.0e-3, "mean bead diameter [m]", gt=0)
     diameter_spread: float = param(0.2e-3, "half-width of the uniform diameter distribution [m]", ge=0)
-    density: float = param(2650.0, "bead density [kg/m^3]", gt=0)
-    young: float = param(1.0e9, "Young's modulus [Pa] (softer than glass: resolvable with dt below)", gt=0)
-    poisson: float = param(0.3, "Poisson's ratio [-]")
-    friction: float = param(0.5, "inter-particle friction [-]")
-    damping_ratio: float = param(0.5, "damping ratio h [-]")
+    density: float = param(2650.0, "bead density [kg/m^3]", **MATERIAL_BOUNDS["density"])
+    young: float = param(
+        1.0e9, "Young's modulus [Pa] (softer than glass: resolvable with dt below)", **MATERIAL_BOUNDS["young"]
+    )
+    poisson: float = param(0.3, "Poisson's ratio [-]", **MATERIAL_BOUNDS["poisson"])
+    friction: float = param(0.5, "inter-particle friction [-]", **MATERIAL_BOUNDS["friction"])
+    damping_ratio: float = param(0.5, "damping ratio h [-]", **MATERIAL_BOUNDS["damping_ratio"])
     width: float = param(40.0e-3, "inner width and depth of the column [m]", gt=0)
     height: float = param(120.0e-3, "height of the water column (the fluid grid) [m]", gt=0)
     cell_size: float = param(5.0e-3, "fluid cell size [m]", gt=0)

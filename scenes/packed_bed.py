@@ -44,6 +44,7 @@ from warpdem.coupling import CouplingConfig
 from warpdem.errors import ConfigError
 from warpdem.figures import pyplot, save_figure
 from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid
+from warpdem.materials import MATERIAL_BOUNDS
 from warpdem.scene import atomic_write_text, check_params, param, scene_entry
 from warpdem.usd import UsdWriter, write_frame
 
@@ -59,7 +60,9 @@ class Params:
     bed_cells: int = param(8, "cells of the column filled with spheres [-]", ge=3)
     cells_below: int = param(3, "clear-water cells below the bed [-]", ge=1)
     cells_above: int = param(3, "clear-water cells above the bed [-]", ge=1)
-    particle_density: float = param(2500.0, "sphere density [kg/m^3] (fixed spheres: only for the material)", gt=0)
+    particle_density: float = param(
+        2500.0, "sphere density [kg/m^3] (fixed spheres: only for the material)", **MATERIAL_BOUNDS["density"]
+    )
     fluid_density: float = param(1000.0, "fluid density rho_f [kg/m^3]", gt=0)
     viscosity: float = param(1.0e-6, "kinematic viscosity nu [m^2/s]", gt=0)
     superficial_velocities: tuple = param(

@@ -48,6 +48,7 @@ from warpdem.coupling import DRAG_LAWS, CouplingConfig, compute_solid_volume
 from warpdem.errors import ConfigError
 from warpdem.figures import pyplot, save_figure
 from warpdem.files import CorruptFile, move_aside
+from warpdem.materials import MATERIAL_BOUNDS
 from warpdem.pore_pressure import MODELS, PorePressureConfig
 from warpdem.precision import cache_root, np_real, real
 from warpdem.runner import FrameRecord, History, run_scene_frames
@@ -83,7 +84,9 @@ class Params(deposit.Params):
     bulk_modulus: float = param(2.04e9, "bulk modulus of water K_w [Pa]", gt=0)
     pore_pressure: str = param("paper", "excess pore pressure model (warpdem/pore_pressure.py)", choices=MODELS)
     preparation_friction: float = param(
-        0.5, "inter-particle friction while the packing is deposited [-] (shaking uses friction)", ge=0
+        0.5,
+        "inter-particle friction while the packing is deposited [-] (shaking uses friction)",
+        **MATERIAL_BOUNDS["friction"],
     )
     open_top: bool = param(False, "free water surface on top (p_ex = 0) instead of the paper's closed domain")
     shaking: str = param(

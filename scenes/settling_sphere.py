@@ -39,6 +39,7 @@ from warpdem.coupling import CouplingConfig
 from warpdem.errors import ConfigError
 from warpdem.figures import pyplot, save_figure
 from warpdem.fluid import FluidConfig, FluidGrid
+from warpdem.materials import MATERIAL_BOUNDS
 from warpdem.runner import History, run_scene_frames
 from warpdem.scene import check_params, param, scene_entry
 from warpdem.usd import UsdWriter, write_frame
@@ -53,13 +54,15 @@ GRID_XY = (4, 4)
 @dataclass(frozen=True)
 class Params:
     diameter: float = param(0.8e-3, "sphere diameter d [m]", gt=0)
-    particle_density: float = param(2500.0, "sphere density rho_p [kg/m^3]", gt=0)
+    particle_density: float = param(2500.0, "sphere density rho_p [kg/m^3]", **MATERIAL_BOUNDS["density"])
     fluid_density: float = param(1000.0, "fluid density rho_f [kg/m^3]", gt=0)
     viscosity: float = param(1.0e-6, "kinematic viscosity nu [m^2/s]", gt=0)
     gravity: float = param(9.81, "gravitational acceleration [m/s^2]", gt=0)
     added_mass_coefficient: float = param(0.5, "added-mass coefficient C_M [-]", ge=0)
     young: float = param(
-        1.0e7, "Young's modulus of the sphere [Pa] (no contact: it only sets the reported steps)", gt=0
+        1.0e7,
+        "Young's modulus of the sphere [Pa] (no contact: it only sets the reported steps)",
+        **MATERIAL_BOUNDS["young"],
     )
     cell_ratio: float = param(
         10.0, "cell side / sphere diameter [-] (unresolved coupling: cells wider than the sphere)", ge=2

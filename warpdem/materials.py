@@ -4,7 +4,19 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .errors import check_nonnegative, check_open_range, check_positive
+from .errors import check_range
+
+#: the values each property may take (bounds of :func:`warpdem.errors.check_range`) and its unit: one
+#: home for :class:`Material`'s checks and for the scene parameters that set a material
+#: (``warpdem.scene.param(..., **MATERIAL_BOUNDS["poisson"])``)
+MATERIAL_BOUNDS = {
+    "young": {"gt": 0.0},
+    "poisson": {"gt": -1.0, "lt": 0.5},
+    "density": {"gt": 0.0},
+    "friction": {"ge": 0.0},
+    "damping_ratio": {"ge": 0.0},
+}
+MATERIAL_UNITS = {"young": "Pa", "density": "kg/m^3"}
 
 
 @dataclass(frozen=True)
@@ -25,11 +37,8 @@ class Material:
     damping_ratio: float = 0.0
 
     def __post_init__(self) -> None:
-        check_positive("Material.young", self.young, "Pa")
-        check_open_range("Material.poisson", self.poisson, -1.0, 0.5)
-        check_positive("Material.density", self.density, "kg/m^3")
-        check_nonnegative("Material.friction", self.friction)
-        check_nonnegative("Material.damping_ratio", self.damping_ratio)
+        for name, bounds in MATERIAL_BOUNDS.items():
+            check_range(f"Material.{name}", float(getattr(self, name)), MATERIAL_UNITS.get(name, ""), **bounds)
 
     @property
     def shear_modulus(self) -> float:

@@ -65,11 +65,11 @@ def check_range(
 
 
 def check_positive(name: str, value: float, unit: str = "") -> float:
-    return float(check_range(name, float(value), unit, gt=0.0))
+    return check_range(name, float(value), unit, gt=0.0)
 
 
 def check_nonnegative(name: str, value: float, unit: str = "") -> float:
-    return float(check_range(name, float(value), unit, ge=0.0))
+    return check_range(name, float(value), unit, ge=0.0)
 
 
 def check_open_range(name: str, value: float, lo: float, hi: float) -> float:

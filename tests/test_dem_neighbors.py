@@ -241,3 +241,30 @@ def test_unknown_neighbor_search_is_refused():
     b.add_particles(np.zeros((1, 3)), np.array([1e-3]), material=SOFT)
     with pytest.raises(wd.ConfigError, match="neighbor_search = 'octree' must be one of"):
         wd.Simulation(b.finalize(device="cpu"), dt=1e-5, neighbor_search="octree")
+
+
+@pytest.mark.parametrize("lanes", [1, 7, 256])
+def test_overflow_snapshot_copy_with_many_lanes(device, lanes):
+    """The overflow snapshot's one-launch copy (kernels/spans.py) takes one lane on the CPU and up to
+    2^18 on CUDA (simulation.copy_lanes); run here with several lane counts on spans shorter than,
+    equal to and many times the lanes: every destination equals its source bit for bit, and the word
+    after each destination keeps its guard value (nothing written past a span)."""
+    import warp as wp
+
+    from warpdem.kernels.spans import copy_words
+
+    rng = np.random.default_rng(3)
+    lengths = [1, 6, 7, 256, 1000, 4099]
+    src = [wp.array(rng.integers(0, 2**32, n, dtype=np.uint32), dtype=wp.uint32, device=device) for n in lengths]
+    dst = [wp.full(n + 1, 0xDEADBEEF, dtype=wp.uint32, device=device) for n in lengths]  # one guard word
+    table = np.array([[s.ptr, d.ptr] for s, d in zip(src, dst, strict=True)], np.uint64).reshape(-1)
+    wp.launch(
+        copy_words,
+        dim=(len(lengths), lanes),
+        inputs=[wp.array(table, dtype=wp.uint64, device=device), wp.array(lengths, dtype=int, device=device), lanes],
+        device=device,
+    )
+    for s, d, n in zip(src, dst, lengths, strict=True):
+        out = d.numpy()
+        np.testing.assert_array_equal(out[:n], s.numpy(), err_msg=f"span of {n} words, {lanes} lanes")
+        assert out[n] == 0xDEADBEEF, f"span of {n} words, {lanes} lanes: the guard word was overwritten"

@@ -54,6 +54,19 @@ def check_step_kernel(step_kernel: str, block_dim: int) -> int:
     return block_dim
 
 
+def copy_lanes(longest: int, cuda: bool) -> int:
+    """Threads per span of a ``copy_words`` launch (kernels/spans.py) whose longest span is ``longest``
+    32-bit words.  On the CPU one: a thread is a loop there.  On CUDA enough that a thread copies about
+    64 words of the longest span, in multiples of 256 (a block), at least 256 and at most 2^18 (2^18
+    threads keep 1 MB of loads in flight, what the copy bandwidth needs): a lane's words are one load
+    and one store after another, so a span's copy runs at its lanes' latency-bound rate (with 256
+    lanes, each thread would make 1.9e5 such round trips through the 4.8e7 words of the contact
+    springs of 10^6 particles).  A span shorter than the lanes leaves the rest idle."""
+    if not cuda:
+        return 1
+    return max(256, min(1 << 18, -(-longest // (64 * 256)) * 256))
+
+
 @dataclass(frozen=True)
 class Sinusoid:
     """A frame (body) acceleration a(t) = offset + amplitude sin(2 pi frequency t + phase) direction.
@@ -593,7 +606,7 @@ class Simulation:
             words = np.array([d.capacity // 4 for d, _s in pairs], np.int32)
             table = np.array([[s.ptr, d.ptr] for d, s in pairs], np.uint64).reshape(-1)
             dev = self.device
-            lanes = 256 if wp.get_device(dev).is_cuda else 1
+            lanes = copy_lanes(int(words.max()) if len(words) else 0, wp.get_device(dev).is_cuda)
             plan = (wp.array(table, dtype=wp.uint64, device=dev), wp.array(words, dtype=int, device=dev), lanes)
             if len(self._copy_plans) > 8:
                 self._copy_plans.clear()

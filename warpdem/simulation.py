@@ -58,8 +58,8 @@ def copy_lanes(longest: int, cuda: bool) -> int:
     """Threads per span of a ``copy_words`` launch (kernels/spans.py) whose longest span is ``longest``
     32-bit words.  On the CPU one: a thread is a loop there.  On CUDA enough that a thread copies about
     64 words of the longest span, in multiples of 256 (a block), at least 256 and at most 2^18 (2^18
-    threads keep 1 MB of loads in flight, about what the copy bandwidth needs): a lane's words are one load
-    and one store after another, so a span's copy runs at its lanes' latency-bound rate (with 256
+    threads keep 1 MB of loads in flight, about what the copy bandwidth needs): a lane's words are one
+    load and one store after another, so a span's copy runs at its lanes' latency-bound rate (with 256
     lanes, each thread would make 1.9e5 such round trips through the 4.8e7 words of the contact
     springs of 10^6 particles).  A span shorter than the lanes leaves the rest idle."""
     if not cuda:

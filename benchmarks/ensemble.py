@@ -47,13 +47,13 @@ def seed_worlds(module, count: int, packings: list[dict], device: str, block_dim
     return sims
 
 
-def measure_worlds(args, module, packings) -> list[dict]:
-    rows = []
-    for block_dim in args.block_dim:
+def measure_worlds(args, module, packings, out: dict) -> list[dict]:
+    rows = out["worlds"] = []
+    for kernel, block_dim in [(k, b) for k in args.kernel for b in (args.block_dim if k == "persistent" else [0])]:
         for m in args.worlds:
             t0 = time.perf_counter()
-            sims = seed_worlds(module, m, packings, args.device, block_dim)
-            batch = Batch(sims)
+            sims = seed_worlds(module, m, packings, args.device, block_dim or 256)
+            batch = Batch(sims, kernel=kernel)
             build = time.perf_counter() - t0
             t0 = time.perf_counter()
             batch.step(args.warmup)  # records the worlds, writes the tables, compiles (cached) and loads
@@ -66,6 +66,7 @@ def measure_worlds(args, module, packings) -> list[dict]:
             rate = m * args.steps / wall
             row = {
                 "worlds": m,
+                "kernel": kernel,
                 "block_dim": block_dim,
                 "world_steps_per_s": rate,
                 "us_per_step": 1e6 * wall / args.steps,
@@ -75,12 +76,28 @@ def measure_worlds(args, module, packings) -> list[dict]:
             }
             rows.append(row)
             print(
-                f"{m:>6} {block_dim:>5} {rate:>14,.0f} {row['us_per_step']:>10.1f} "
+                f"{kernel:>10} {m:>6} {block_dim or '-':>5} {rate:>14,.0f} {row['us_per_step']:>10.1f} "
                 f"{row['one_s_case_all_worlds_s']:>12.1f} {build:>8.1f} {setup:>8.1f}",
                 flush=True,
             )
+            if kernel == "wide" and m in args.wide_profile and wp.get_device(args.device).is_cuda:
+                row["profile"] = profile_wide(batch, args)
+            if args.json:  # after every row: a run cut short keeps what it measured
+                with open(args.json, "w") as f:
+                    json.dump(out, f, indent=2)
             del batch, sims
     return rows
+
+
+def profile_wide(batch, args) -> list[dict]:
+    """The wide launches' kernels by total time over ``--profile-steps`` steps (Warp's CUDA timing)."""
+    (worlds, plan), *_ = batch.launches()
+    rows = plan.profile(worlds[0].step_count, args.profile_steps)
+    total = sum(ms for _name, ms, _n in rows)
+    print(f"  wide, {len(worlds)} worlds: {total / args.profile_steps * 1e3:.1f} us of kernels per step")
+    for name, ms, n in rows[:20]:
+        print(f"  {name[:48]:>48} {ms:>9.2f} ms {100 * ms / total:>5.1f} % {n:>7} x {1e3 * ms / n:>8.2f} us")
+    return [{"name": name, "ms": ms, "launches": n} for name, ms, n in rows]
 
 
 def profile_column(args) -> dict:
@@ -133,7 +150,14 @@ def main() -> None:
     ap.add_argument("--precision", default=None, choices=precision.CHOICES, help="build of the kernels")
     ap.add_argument("--case", choices=("slab", "3d"), default="slab")
     ap.add_argument("--worlds", type=int, nargs="*", default=[1, 16, 64], help="the values of M")
-    ap.add_argument("--block-dim", type=int, nargs="+", default=[256], help="threads per world's block")
+    ap.add_argument("--block-dim", type=int, nargs="+", default=[256], help="threads per world's block (persistent)")
+    ap.add_argument(
+        "--kernel",
+        nargs="+",
+        default=["persistent"],
+        choices=("persistent", "wide"),
+        help="how the batch is launched (warpdem.ensemble.Batch): a block per world, or launches over (world, index)",
+    )
     ap.add_argument("--packings", type=int, default=4, help="distinct packings (seeds 1..K) dealt out to the worlds")
     ap.add_argument(
         "--packing-files",
@@ -143,6 +167,8 @@ def main() -> None:
     )
     ap.add_argument("--steps", type=int, default=2000, help="timed steps")
     ap.add_argument("--warmup", type=int, default=200, help="steps before the timing")
+    ap.add_argument("--wide-profile", type=int, nargs="*", default=[], help="M of the wide rows to profile per kernel")
+    ap.add_argument("--profile-steps", type=int, default=20, help="steps of a --wide-profile")
     ap.add_argument("--column", action="store_true", help="also profile the liquefaction column (one world)")
     ap.add_argument("--column-steps", type=int, default=200)
     ap.add_argument("--json", default=None)
@@ -168,9 +194,9 @@ def main() -> None:
             for seed in range(1, 0 if packings else args.packings + 1):
                 p = dataclasses.replace(module.Params(), seed=seed)
                 packings.append(seed_shaking.settled_packing(p, Path(tmp) / f"s{seed}", args.device, quiet=True)[0])
-        print(f"{'worlds':>6} {'block':>5} {'world-steps/s':>14} {'us/step':>10} {'1-s case [s]':>12} "
+        print(f"{'kernel':>10} {'worlds':>6} {'block':>5} {'world-steps/s':>14} {'us/step':>10} {'1-s case [s]':>12} "
               f"{'build':>8} {'first':>8}")  # fmt: skip
-        out["worlds"] = measure_worlds(args, module, packings)
+        measure_worlds(args, module, packings, out)
     if args.column:
         out["column"] = profile_column(args)
     if args.json:

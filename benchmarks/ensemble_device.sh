@@ -1,8 +1,11 @@
 #!/usr/bin/env bash
-# The GPU figures of docs/notes/results.md, "Ensembles" (one GPU, float64: the seed scenes' build on
-# CUDA), from the repository root with warpdem importable.  Settled packings (.npz of scenes/deposit.py)
-# in $PACKINGS/slab and $PACKINGS/3d if there are any (else the benchmark deposits 4 on the device
-# first, a minute or more each); JSON results in $RESULTS.
+# The GPU figures of the ensembles (docs/performance.md, docs/notes/results.md "Ensembles"): one GPU,
+# float64 (the seed scenes' build on CUDA), from the repository root with warpdem importable, in
+# about 8 minutes.  Settled packings (.npz of scenes/deposit.py) in $PACKINGS/slab and $PACKINGS/3d
+# (else the benchmark deposits 4 on the device first, a minute or more each); JSON and text results
+# in $RESULTS.  PART=curve (the slab's curve both ways) or PART=profile (the 3-D case and the Nsight
+# Compute profile of the persistent kernel) runs one half, in about 5 minutes each; PART=all (default)
+# both.
 set -u
 PACKINGS=${PACKINGS:-runs/devcache}
 RESULTS=${RESULTS:-runs/ensemble-gpu}
@@ -10,14 +13,28 @@ mkdir -p "$RESULTS"
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv
 B="python3 benchmarks/ensemble.py --device cuda:0 --precision float64"
 files() { ls "$PACKINGS/$1"/*.npz >/dev/null 2>&1 && echo --packing-files "$PACKINGS/$1"/*.npz; }
-# the curve: world-steps/s against M, one world per block of 64 threads
-timeout 250 $B --worlds 1 16 64 256 1024 4096 --block-dim 64 --steps 2000 \
-  $(files slab) --json "$RESULTS/slab.json"
-# the liquefaction column: one world, per-kernel profile and captured-graph steps/s
-timeout 110 $B --worlds --column --column-steps 200 --json "$RESULTS/column.json"
-# the block size at M = 1024
-timeout 120 $B --worlds 1024 --block-dim 32 128 --steps 2000 \
-  $(files slab) --json "$RESULTS/slab-blocks.json"
-# the 3-D case (343 beads, 125 cells)
-timeout 100 $B --case 3d --worlds 1 16 64 --block-dim 128 --steps 1000 \
+PART=${PART:-all}
+if [ "$PART" != profile ]; then
+# the curve: world-steps/s against M, launched wide (every operation over (world, index)), with the
+# kernels of the wide step at M = 1024 by time
+timeout 300 $B --kernel wide --worlds 256 1024 4096 --steps 1000 --warmup 200 --wide-profile 1024 \
+  $(files slab) --json "$RESULTS/slab-wide.json"
+# the same worlds with the persistent kernel (a block of 64 threads per world) on the same card
+timeout 200 $B --kernel persistent --block-dim 64 --worlds 1 256 1024 --steps 1000 --warmup 200 \
+  $(files slab) --json "$RESULTS/slab-persistent.json"
+fi
+if [ "$PART" != curve ]; then
+# the 3-D case (343 beads, 125 cells), both ways
+timeout 150 $B --case 3d --kernel wide persistent --block-dim 128 --worlds 64 256 --steps 300 --warmup 100 \
   $(files 3d) --json "$RESULTS/3d.json"
+# Nsight Compute: one launch of the persistent kernel at M = 64 (what limits a block per world)
+if command -v ncu >/dev/null; then
+  timeout 150 ncu --target-processes all -k regex:persistent --launch-skip 1 -c 1 \
+    --section SpeedOfLight --section LaunchStats --section Occupancy --section SchedulerStats \
+    --section WarpStateStats --section InstructionStats --section MemoryWorkloadAnalysis \
+    $B --kernel persistent --block-dim 64 --worlds 64 --steps 200 --warmup 200 $(files slab) \
+    > "$RESULTS/ncu-persistent.txt" 2>&1
+  tail -c 6000 "$RESULTS/ncu-persistent.txt"
+fi
+fi
+ls -la "$RESULTS"

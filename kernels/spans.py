@@ -3,7 +3,7 @@
 ``copy_words`` copies the spans of a table at once: span k runs from address ``table[2 k]`` to address
 ``table[2 k + 1]`` over ``words[k]`` 32-bit words; thread (k, j) of a (spans, lanes) launch copies the
 words j, j + lanes, ... of span k (one lane on the CPU, where a thread is a loop; on CUDA enough for
-the longest span: ``warpdem.simulation.copy_lanes``).  Every state array holds a whole number of
+the longest span: ``warpdem.capacity.copy_lanes``).  Every state array holds a whole number of
 32-bit words (float32, int32, vec3, float64, int64).
 """
 

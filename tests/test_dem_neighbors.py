@@ -246,7 +246,7 @@ def test_unknown_neighbor_search_is_refused():
 @pytest.mark.parametrize("lanes", [1, 7, 256])
 def test_overflow_snapshot_copy_with_many_lanes(device, lanes):
     """The overflow snapshot's one-launch copy (kernels/spans.py) takes one lane on the CPU and up to
-    2^18 on CUDA (simulation.copy_lanes); run here with several lane counts on spans shorter than,
+    2^18 on CUDA (capacity.copy_lanes); run here with several lane counts on spans shorter than,
     equal to and many times the lanes: every destination equals its source bit for bit, and the word
     after each destination keeps its guard value (nothing written past a span)."""
     import warp as wp

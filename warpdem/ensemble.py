@@ -38,19 +38,33 @@ log = logging.getLogger("warpdem")
 
 _local = threading.local()
 
+#: Batch(kernel=...): how the worlds of one step structure are launched
+BATCH_KERNELS = ("auto", "persistent", "wide")
+#: from this many worlds of one step structure on, kernel = "auto" takes the wide launches on CUDA
+WIDE_MIN_WORLDS = 256
+
 
 class Batch:
     """Advances simulations together: one launch of the persistent step kernel for the worlds of each
     step structure (and phase of their step pattern); the overflow check, buffer growth and repetition
     of :meth:`Simulation.step` world by world.
 
-    sims  the worlds (Simulations built from models of their own; on several devices, each device's
-          worlds are launched before any is waited for)
+    sims    the worlds (Simulations built from models of their own; on several devices, each device's
+            worlds are launched before any is waited for)
+    kernel  how the worlds of one step structure are launched (:data:`BATCH_KERNELS`): "persistent"
+            (one launch of the persistent step kernel per stretch of steps, a thread block per world:
+            warpdem/persistent.py), "wide" (every operation of the step one launch over (world, index)
+            for all worlds, replayed as captured graphs: warpdem/wide.py) or "auto" (default: "wide" on
+            CUDA from :data:`WIDE_MIN_WORLDS` worlds of one structure on, else "persistent")
     """
 
-    def __init__(self, sims: Sequence = ()) -> None:
+    def __init__(self, sims: Sequence = (), kernel: str = "auto") -> None:
+        if kernel not in BATCH_KERNELS:
+            raise ConfigError(f"kernel = {kernel!r} must be one of {BATCH_KERNELS}")
         self.sims = list(sims)
-        self._plans: dict = {}  # ((uid, layout version) of each world) -> [(worlds, PersistentSteps)]
+        self.kernel = kernel
+        self._gathers: dict = {}  # device -> capacity.FlagGather (the snapshots' copies, the flags' read-back)
+        self._plans: dict = {}  # ((uid, layout version) of each world) -> [(worlds, PersistentSteps | WideSteps)]
         self.lockstep = None
         for s in self.sims:
             s.batch = None  # stepped through step() of this object, not through its own requests
@@ -75,16 +89,41 @@ class Batch:
     def advance(self, sims: list, steps: int) -> None:
         """Run ``steps`` steps of each of ``sims``, as :meth:`Simulation.step` does for one: snapshot,
         steps, overflow check; the worlds whose buffers overflowed go back to their snapshot with
-        larger buffers and run the call again (the others are done)."""
+        larger buffers and run the call again (the others are done).  The snapshots of a device's
+        worlds are one launch, and their overflow flags one read-back."""
+        by_device: dict = {}
         for s in sims:
-            s.begin_call()
+            by_device.setdefault(str(s.device), []).extend(s.begin_call(copy=False))
+        for device, pairs in by_device.items():
+            self._gather(device).copier.copy(pairs)
         pending = list(sims)
         for _attempt in range(8):
             self._run(pending, steps)
-            pending = [s for s in pending if s.repeat_after_overflow()]
+            needs = self._overflows(pending)
+            pending = [s for s, need in zip(pending, needs, strict=True) if s.repeat_after_overflow(need)]
             if not pending:
                 return
         raise pending[0].overflow_error()
+
+    def _gather(self, device: str):
+        gather = self._gathers.get(device)
+        if gather is None:
+            from .capacity import FlagGather
+
+            gather = self._gathers[device] = FlagGather(device)
+        return gather
+
+    def _overflows(self, sims: list) -> list:
+        """Each world's overflow flags (host copies), read back once per device."""
+        by_device: dict = {}
+        for k, s in enumerate(sims):
+            by_device.setdefault(str(s.device), []).append(k)
+        needs: list = [None] * len(sims)
+        for device, members in by_device.items():
+            flags = self._gather(device).read([sims[k].overflow for k in members])
+            for k, row in zip(members, flags, strict=True):
+                needs[k] = row
+        return needs
 
     def _run(self, sims: list, steps: int) -> None:
         alone = [s for s in sims if not self._batchable(s, len(sims))]
@@ -119,21 +158,33 @@ class Batch:
             sim.step_kernel = "persistent"  # in a batch of several worlds, "auto" takes the batched kernel
         return sim.step_kernel == "persistent"
 
+    def launches(self) -> list:
+        """[(worlds, PersistentSteps or WideSteps)] of every step structure the batch has launched."""
+        return [part for plans in self._plans.values() for part in plans]
+
+    def wide(self, count: int, device) -> bool:
+        """Whether ``count`` worlds on ``device`` are launched wide (``kernel``, :data:`WIDE_MIN_WORLDS`)."""
+        if self.kernel != "auto":
+            return self.kernel == "wide"
+        import warp as wp
+
+        return wp.get_device(device).is_cuda and count >= WIDE_MIN_WORLDS
+
     def _plans_for(self, group: list) -> list:
-        """[(worlds, PersistentSteps)]: one kernel launch per step structure among ``group``."""
+        """[(worlds, PersistentSteps or WideSteps)]: one launch per step structure among ``group``."""
         from .persistent import UnsupportedStep, batched_steps
+        from .wide import batched_wide
 
         key = tuple((s.uid, s.layout_version) for s in group)
         plans = self._plans.get(key)
         if plans is None:
             first = group[0]
+            launches = [s.launch_steps for s in group]
             try:
-                parts = batched_steps(
-                    [s.launch_steps for s in group],
-                    first.step_period,
-                    first.device,
-                    first.block_dim,
-                )
+                if self.wide(len(group), first.device):
+                    parts = batched_wide(launches, first.step_period, first.device)
+                else:
+                    parts = batched_steps(launches, first.step_period, first.device, first.block_dim)
             except UnsupportedStep as exc:
                 raise SimulationError(f"these worlds cannot be batched: {exc}") from None
             plans = [([group[k] for k in members], plan) for members, plan in parts]

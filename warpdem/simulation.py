@@ -13,6 +13,7 @@ import numpy as np
 import warp as wp
 
 from . import ops
+from .capacity import SpanCopier
 from .dem import (
     ALL_PAIRS_MAX,
     CELL_CAPACITY,
@@ -52,19 +53,6 @@ def check_step_kernel(step_kernel: str, block_dim: int) -> int:
     if block_dim > 1024:
         raise ConfigError(f"block_dim = {block_dim} must be in 1..1024 (threads of one block)")
     return block_dim
-
-
-def copy_lanes(longest: int, cuda: bool) -> int:
-    """Threads per span of a ``copy_words`` launch (kernels/spans.py) whose longest span is ``longest``
-    32-bit words.  On the CPU one: a thread is a loop there.  On CUDA enough that a thread copies about
-    64 words of the longest span, in multiples of 256 (a block), at least 256 and at most 2^18 (2^18
-    threads keep 1 MB of loads in flight, about what the copy bandwidth needs): a lane's words are one
-    load and one store after another, so a span's copy runs at its lanes' latency-bound rate (with 256
-    lanes, each thread would make 1.9e5 such round trips through the 4.8e7 words of the contact
-    springs of 10^6 particles).  A span shorter than the lanes leaves the rest idle."""
-    if not cuda:
-        return 1
-    return max(256, min(1 << 18, -(-longest // (64 * 256)) * 256))
 
 
 @dataclass(frozen=True)
@@ -275,7 +263,7 @@ class Simulation:
         self._steps = 0
         self._last_snapshot = None
         self._snapshot_buffers: dict[str, wp.array] = {}  # the snapshot's device copies (Simulation._snapshot)
-        self._copy_plans: dict = {}  # address tables of _copy_arrays, by the arrays they copy
+        self._copier = SpanCopier(dev)  # the snapshot's and the restore's copies, one launch each
         self._graphs: dict = {}  # (chunk, phase) -> captured graph; "persistent" -> PersistentSteps
         #: counts the changes of the device arrays a recorded launch points to (a batch's kernels are rebuilt)
         self.layout_version = 0
@@ -418,16 +406,24 @@ class Simulation:
                 return
         raise self.overflow_error()
 
-    def begin_call(self) -> None:
-        """What a :meth:`step` call does before its steps: the due reordering, the snapshot to repeat from."""
+    def begin_call(self, copy: bool = True) -> list:
+        """What a :meth:`step` call does before its steps: the due reordering, the snapshot to repeat from.
+        With ``copy`` False the snapshot's copies are returned as (dst, src) pairs instead of made: a batch
+        makes those of all its worlds in one launch (warpdem/ensemble.py)."""
         if self.reorder_interval and self._steps - self._last_reorder >= self.reorder_interval:
             self.reorder()
-        self._last_snapshot = self._snapshot()
+        steps, saved, pairs = self._snapshot()
+        self._last_snapshot = (steps, saved)
+        if copy:
+            self._copier.copy(pairs)
+            return []
+        return pairs
 
-    def repeat_after_overflow(self) -> bool:
+    def repeat_after_overflow(self, need: np.ndarray | None = None) -> bool:
         """After a call's steps: False if no buffer overflowed; else back to the call's snapshot with the
-        buffers enlarged, True (the call's steps are to be run again)."""
-        need = self.overflow.numpy().copy()
+        buffers enlarged, True (the call's steps are to be run again).  ``need``: the overflow flags
+        already read back (a batch reads all its worlds' at once), else read here."""
+        need = self.overflow.numpy().copy() if need is None else need
         if not need.any():
             return False
         self._restore(self._last_snapshot)
@@ -571,8 +567,9 @@ class Simulation:
         self._graphs.clear()
         self.layout_version += 1
 
-    def _snapshot(self) -> tuple[int, dict[str, wp.array]]:
-        """Device copies of what the next steps read before writing (for repeating a call on overflow).
+    def _snapshot(self) -> tuple[int, dict[str, wp.array], list]:
+        """Device copies of what the next steps read before writing (for repeating a call on overflow):
+        (step count, the copies by array name, the (copy, array) pairs to copy).
 
         The neighbour list is left out (it is rebuilt after a restore) and so is the contact buffer
         that the next step writes before anything reads it.
@@ -587,33 +584,7 @@ class Simulation:
                     buf = self._snapshot_buffers[k] = wp.empty_like(a)
                 pairs.append((buf, a))
                 saved[k] = buf
-        self._copy_arrays(pairs)
-        return self._steps, saved
-
-    def _copy_arrays(self, pairs: list) -> None:
-        """ops.copy(dst, src) for every (dst, src) of ``pairs`` (same sizes), in one launch
-        (kernels/spans.py): a table of addresses made once per set of arrays."""
-        from .kernels.spans import copy_words
-
-        pairs = [(d, s) for d, s in pairs if d.capacity]  # an empty array has no address and nothing to copy
-        key = tuple((d.ptr, s.ptr, d.capacity) for d, s in pairs)
-        plan = self._copy_plans.get(key)
-        if plan is None:
-            if any(d.capacity % 4 or d.capacity != s.capacity or not d.is_contiguous for d, s in pairs):
-                for d, s in pairs:
-                    ops.copy(d, s)
-                return
-            words = np.array([d.capacity // 4 for d, _s in pairs], np.int32)
-            table = np.array([[s.ptr, d.ptr] for d, s in pairs], np.uint64).reshape(-1)
-            dev = self.device
-            lanes = copy_lanes(int(words.max()) if len(words) else 0, wp.get_device(dev).is_cuda)
-            plan = (wp.array(table, dtype=wp.uint64, device=dev), wp.array(words, dtype=int, device=dev), lanes)
-            if len(self._copy_plans) > 8:
-                self._copy_plans.clear()
-            self._copy_plans[key] = plan
-        table, words, lanes = plan
-        if pairs:
-            ops.launch(copy_words, dim=(len(pairs), lanes), inputs=[table, words, lanes], device=self.device)
+        return self._steps, saved, pairs
 
     def _host_copy(self) -> dict[str, np.ndarray]:
         return {k: a.numpy().copy() for k, a in self.state_data.arrays().items()}
@@ -622,7 +593,7 @@ class Simulation:
         steps, saved = snapshot
         self._steps = steps
         arrays = self.state_data.arrays()
-        self._copy_arrays([(arrays[name], src) for name, src in saved.items()])
+        self._copier.copy([(arrays[name], src) for name, src in saved.items()])
         ops.fill(self.neighbors.rebuild_flag, 1)  # the neighbour list is rebuilt from the restored positions
 
     # ------------------------------------------------------------------ particle state transfer

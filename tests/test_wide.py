@@ -1,0 +1,76 @@
+"""Worlds as an array axis (warpdem/wide.py): every operation of the step one launch over (world, index).
+
+Reference: the same world run alone.  Each thread of a wide launch runs one index of one world with
+that world's arguments, in the order its single run does (on the CPU a launch's threads run in order),
+and the worlds whose branch or loop is not taken do nothing there: the batch must reproduce each world's
+single run bit for bit -- including worlds whose HSMAC sweeps converge after other numbers of sweeps
+and whose neighbour lists are rebuilt at other steps.
+"""
+
+import numpy as np
+import pytest
+from conftest import assert_same_state
+from test_ensemble import VARIANTS, _sims, packing  # noqa: F401  (packing: the module's fixture)
+
+from warpdem.ensemble import Batch
+from warpdem.wide import WideSteps
+
+
+def test_wide_batch_equals_each_world_alone_bit_for_bit(packing):  # noqa: F811
+    p, data = packing
+    alone = _sims(p, data, VARIANTS, "graph")
+    for sim in alone:
+        sim.step(150)
+        sim.step(250)
+    batched = _sims(p, data, VARIANTS, "auto")
+    batch = Batch(batched, kernel="wide")
+    batch.step(150)
+    batch.step(250)
+    launches = batch.launches()
+    assert [len(worlds) for worlds, _plan in launches] == [3, 1]  # two step structures
+    assert all(isinstance(plan, WideSteps) for _worlds, plan in launches)
+    assert launches[0][1].worlds == 3
+    for a, b in zip(alone, batched, strict=True):
+        assert b.step_count == 400
+        assert_same_state(a, b)
+    hsmac = [s.fluid.solver_stats.numpy().copy() for s in batched[:3]]
+    assert len({tuple(h) for h in hsmac}) > 1, "the worlds' sweeps should differ: the test would not see the gate"
+    assert not np.array_equal(batched[0].state().x, batched[1].state().x)
+
+
+def _host_work(batch, steps: int, monkeypatch) -> tuple[int, int]:
+    """(device-to-host reads, copy_words launches) of one ``batch.step(steps)`` call."""
+    import warp as wp
+
+    from warpdem import ops
+    from warpdem.kernels.spans import copy_words
+
+    reads, copies = [], []
+    real_numpy, real_launch = wp.array.numpy, ops.launch
+
+    def numpy(a):
+        reads.append(1)
+        return real_numpy(a)
+
+    def launch(kernel, *args, **kwargs):
+        copies.extend([1] if kernel is copy_words else [])
+        return real_launch(kernel, *args, **kwargs)
+
+    monkeypatch.setattr(wp.array, "numpy", numpy)
+    monkeypatch.setattr(ops, "launch", launch)
+    batch.step(steps)
+    monkeypatch.undo()
+    return len(reads), len(copies)
+
+
+@pytest.mark.parametrize("kernel", ["persistent", "wide"])
+def test_a_batch_call_reads_back_once_whatever_the_worlds(packing, kernel, monkeypatch):  # noqa: F811
+    """Batch.step's host work does not grow with the worlds: the overflow snapshots of all worlds are
+    one copy launch, and their overflow flags one read-back (capacity.FlagGather), for 2 worlds as for 5."""
+    p, data = packing
+    counts = {}
+    for m in (2, 5):
+        batch = Batch(_sims(p, data, [VARIANTS[0]] * m, "auto"), kernel=kernel)
+        batch.step(20)  # recorded, compiled, buffers made
+        counts[m] = _host_work(batch, 20, monkeypatch)
+    assert counts[2] == counts[5] == (1, 2), counts  # copies: the snapshots, then the flags' gather

@@ -13,6 +13,7 @@ import pytest
 from conftest import assert_same_state, interrupt_when_written
 
 from warpdem.ensemble import Batch, run_worlds, split_worlds
+from warpdem.errors import SimulationError
 from warpdem.scenes import seed_shaking
 
 VARIANTS = [
@@ -122,6 +123,64 @@ def test_a_failing_world_ends_alone():
     results = run_worlds([ok, bad, ok])
     assert results[0] == results[2] == 7
     assert isinstance(results[1], ValueError)
+
+
+def _shaking_worlds(p, data, variants, steps, spoil):
+    """run_worlds tasks: each world's shaking simulation stepped ``steps`` calls; ``spoil(w, sim)`` may
+    break world w before its first step."""
+
+    def world(w, v):
+        def task():
+            q = dataclasses.replace(p, step_kernel="auto", block_dim=1, **v)
+            sim, _ = seed_shaking.shaking_simulation(q, data, "cpu")
+            spoil(w, sim)
+            for n in steps:
+                sim.step(n)
+            return sim
+
+        return task
+
+    return [world(w, v) for w, v in enumerate(variants)]
+
+
+@pytest.mark.parametrize("how", ["overflowing", "unrecordable"])
+def test_a_world_failing_in_the_batched_call_fails_alone(packing, how):
+    """World 1 fails inside the batch's step call -- its buffers keep overflowing (each repetition sees an
+    overflow again), or its step cannot be recorded into the batched kernel (an error the batch cannot
+    attribute: each world is then run again alone from the call's start).  World 1 alone fails, with its
+    own error; worlds 0 and 2 run every call and end in their single runs' states bit for bit."""
+    p, data = packing
+    variants = VARIANTS[:3]
+    steps = (100, 100, 57)
+
+    def spoil(w, sim):
+        if w != 1:
+            return
+        if how == "overflowing":
+
+            def repeat_after_overflow():
+                sim.rewind()  # back to the call's start, as after an overflow, and again
+                return True
+
+            sim.repeat_after_overflow = repeat_after_overflow
+        else:
+
+            def launch_steps(count, first):
+                raise RuntimeError("world 1's step cannot be recorded")
+
+            sim.launch_steps = launch_steps
+
+    results = run_worlds(_shaking_worlds(p, data, variants, steps, spoil))
+    if how == "overflowing":
+        assert isinstance(results[1], SimulationError) and "kept overflowing" in str(results[1])
+    else:
+        assert isinstance(results[1], RuntimeError) and "cannot be recorded" in str(results[1])
+    alone = _sims(p, data, [variants[0], variants[2]], "graph")
+    for a, b in zip(alone, [results[0], results[2]], strict=True):
+        for n in steps:
+            a.step(n)
+        assert b.step_count == 257
+        assert_same_state(a, b)
 
 
 def test_split_worlds_deals_devices_round_robin():

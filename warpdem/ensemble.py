@@ -84,7 +84,7 @@ class Batch:
             pending = [s for s in pending if s.repeat_after_overflow()]
             if not pending:
                 return
-        raise pending[0].overflow_error()
+        raise WorldsFailed(pending, pending[0].overflow_error())
 
     def _run(self, sims: list, steps: int) -> None:
         alone = [s for s in sims if not self._batchable(s, len(sims))]
@@ -150,6 +150,15 @@ class Batch:
         if self.lockstep is None:
             raise SimulationError("Simulation.step of a batched world outside run_worlds")
         self.lockstep.wait_for_step(sim, steps)
+
+
+class WorldsFailed(SimulationError):  # noqa: N818 - a SimulationError, as one world's would be
+    """Some worlds of a :meth:`Batch.advance` call failed (``sims``, e.g. buffers that kept overflowing);
+    the call's other worlds have advanced."""
+
+    def __init__(self, sims: Sequence, error: Exception) -> None:
+        super().__init__(str(error))
+        self.sims = list(sims)
 
 
 class _OncePerMessage(logging.Filter):
@@ -267,15 +276,43 @@ def _lockstep_loop(tasks, threads, lock: _Lockstep, batch: Batch, progress) -> N
                 by_steps.setdefault(lock.requests[w][1], []).append(w)
             for steps, worlds in by_steps.items():
                 world_steps += steps * len(worlds)
-                try:
-                    batch.advance([lock.requests[w][0] for w in worlds], steps)
-                except Exception as exc:  # e.g. buffers that kept overflowing: those worlds fail
-                    for w in worlds:
-                        lock.failure[w] = exc
+                _advance(batch, lock, worlds, steps)
             for w in waiting:
                 lock.state[w] = "ready"
     for t in threads:
         t.join()
+
+
+def _advance(batch: Batch, lock: _Lockstep, worlds: list[int], steps: int) -> None:
+    """``batch.advance`` of the waiting ``worlds``; an exception goes to the worlds that caused it, the
+    others go on.  The worlds that :class:`WorldsFailed` names (buffers that kept overflowing) fail;
+    any other exception of the batched call is traced by running each world again alone from the start
+    of the call (:meth:`Simulation.rewind`): the worlds that fail alone fail, the others have advanced.
+    A world that cannot go back to the call's start (its buffers grew in the call) fails with the
+    batch's exception."""
+    sims = [lock.requests[w][0] for w in worlds]
+    before = [(s.step_count, s.layout_version) for s in sims]
+    try:
+        batch.advance(sims, steps)
+    except WorldsFailed as exc:
+        for w, s in zip(worlds, sims, strict=True):
+            if any(s is f for f in exc.sims):
+                lock.failure[w] = exc
+    except Exception as exc:
+        if len(sims) == 1:
+            lock.failure[worlds[0]] = exc
+            return
+        log.warning("a batched call of %d worlds failed (%s): each is run again alone", len(sims), exc)
+        for w, s, (count, layout) in zip(worlds, sims, before, strict=True):
+            snapshot = s._last_snapshot  # the start of this call, if advance() took it and no buffer grew
+            if snapshot is None or snapshot[0] != count or s.layout_version != layout:
+                lock.failure[w] = exc
+                continue
+            s.rewind()
+            try:
+                batch.advance([s], steps)
+            except Exception as alone:  # this world's own failure
+                lock.failure[w] = alone
 
 
 def split_worlds(count: int, devices: Sequence[str]) -> list[str]:
@@ -285,4 +322,4 @@ def split_worlds(count: int, devices: Sequence[str]) -> list[str]:
     return [devices[w % len(devices)] for w in range(count)]
 
 
-__all__ = ["Batch", "run_worlds", "split_worlds"]
+__all__ = ["Batch", "WorldsFailed", "run_worlds", "split_worlds"]

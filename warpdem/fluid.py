@@ -827,6 +827,16 @@ class FluidSolver:
         g = self.grid
         return float(dt_sub * sum(speed[a] / g.spacing[a] for a in range(3) if g.shape[a] > 1))
 
+    def statistics_arrays(self) -> dict[str, wp.array]:
+        """The device arrays :meth:`stats` reads (counters and extremes accumulated since the last
+        :meth:`reset_stats`), by name: a checkpoint keeps them, so a resumed run's statistics are the whole
+        run's (:meth:`warpdem.simulation.Simulation.save_checkpoint`)."""
+        return {
+            "solver_stats": self.solver_stats,
+            "solver_residuals": self.solver_residuals,
+            "max_speed": self.max_speed,
+        }
+
     def reset_stats(self) -> None:
         ops.zero(self.solver_stats)
         ops.zero(self.solver_residuals)

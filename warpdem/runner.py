@@ -113,6 +113,9 @@ def shared_signals():
 
 @dataclass
 class RunStats:
+    """What a run's time loop did: steps, output frames and wall time [s], over the whole run (the parts
+    before a resume included: they are kept in its checkpoints)."""
+
     steps: int = 0
     frames: int = 0
     wall_time: float = 0.0
@@ -281,14 +284,16 @@ def run_frames(
     ``resume`` (a path written that way) continues a run from its checkpoint, history and record
     included.
     On SIGINT/SIGTERM the current frame is finished, the checkpoint written, and :class:`Interrupted`
-    raised.
+    raised.  Returns the :class:`RunStats` of the whole run, a resumed run's included.
     """
     if not frame_interval > 0.0:
         raise ConfigError(f"frame_interval = {frame_interval!r} s must be > 0")
     frame = 0
+    stats = RunStats()  # the whole run's, the part before a resume included
     if resume is not None:
         extra = sim.load_checkpoint(resume, identity=run_identity())
         frame = int(extra.get("frame", 0))
+        stats = RunStats(int(extra.get("stats_steps", 0)), frame, float(extra.get("stats_wall_time", 0.0)))
         if history is not None and "history" in extra:
             history.restore(extra["history"])
         if record is not None:
@@ -304,17 +309,17 @@ def run_frames(
 
     def save():
         if checkpoint is not None:
-            extra = {"frame": np.array(frame)}
+            extra = {"frame": np.array(frame), "stats_steps": np.array(stats.steps, np.int64)}
+            extra["stats_wall_time"] = np.array(stats.wall_time)
             if history is not None:
                 extra["history"] = history.array()
             if record is not None:
                 extra.update({f"record_{k}": v for k, v in record.arrays().items()})
             sim.save_checkpoint(checkpoint, extra, identity=run_identity())
 
-    stats = RunStats()
     if on_frame is not None and resume is None:
         on_frame(sim, frame)
-    start = time.perf_counter()
+    start, before = time.perf_counter(), RunStats(stats.steps, stats.frames, stats.wall_time)
     progress = _Progress(sim.time, until, total_steps, quiet)
     try:
         with catch_signals() as received:
@@ -335,7 +340,7 @@ def run_frames(
                 if on_frame is not None:
                     on_frame(sim, frame)
                 now = time.perf_counter()
-                stats.steps, stats.frames, stats.wall_time = done, frame, now - start
+                stats.steps, stats.frames, stats.wall_time = before.steps + done, frame, before.wall_time + now - start
                 progress.update(sim.time, done, n)
                 if received:
                     progress.close()

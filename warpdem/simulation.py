@@ -677,8 +677,9 @@ class Simulation:
 
         ``extra`` holds arrays of the caller's own (histories, frame counters), stored with the prefix
         ``extra_``; ``identity`` (JSON-able: the scene, its parameters, the build) is what a resume must
-        match (:meth:`load_checkpoint`).  Resuming from the file on the same device continues the run bit
-        for bit on the CPU.
+        match (:meth:`load_checkpoint`).  The solvers' accumulated statistics (the fluid's HSMAC counters
+        and extremes) go with the state, so a resumed run reports the whole run's.  Resuming from the file on
+        the same device continues the run bit for bit on the CPU.
         """
         import json
 
@@ -695,6 +696,8 @@ class Simulation:
         data["meta_identity"] = np.array(json.dumps({"build": PRECISION, **(identity or {})}, sort_keys=True))
         for k, v in (extra or {}).items():
             data[f"extra_{k}"] = np.asarray(v)
+        for k, a in self._statistics_arrays().items():
+            data[f"stats_{k}"] = a.numpy()
         save_checked_npz(path, "checkpoint", CHECKPOINT_FORMAT, **data)
 
     def load_checkpoint(self, path, identity: dict | None = None) -> dict[str, np.ndarray]:
@@ -734,10 +737,21 @@ class Simulation:
             if not fits or src.size != dst.size * wp.types.type_size(dst.dtype):
                 raise ConfigError(f"checkpoint {path}: array {name} is missing or has another shape")
             dst.assign(src)
+        for name, dst in self._statistics_arrays().items():  # a file written before they were kept: from 0
+            src = data.get(f"stats_{name}")
+            if src is not None and src.shape == tuple(dst.shape):
+                dst.assign(src)
         self._steps = int(data["meta_steps"])
         self._graphs.clear()
         self.layout_version += 1
         return {k[len("extra_") :]: v for k, v in data.items() if k.startswith("extra_")}
+
+    def _statistics_arrays(self) -> dict[str, wp.array]:
+        """The solvers' statistics accumulated over the run (diagnostics, not state the physics evolves
+        from), by the names a checkpoint stores them under (prefix ``stats_``)."""
+        if self.fluid is None:
+            return {}
+        return {f"fluid_{k}": a for k, a in self.fluid.statistics_arrays().items()}
 
     # ------------------------------------------------------------------ controls and read-back
     def set_body_acceleration(self, acceleration) -> None:

@@ -61,7 +61,9 @@ class Params:
     dt: float = param(1.0e-6, "time step [s]", gt=0)
     gravity: float = param(9.81, "gravitational acceleration [m/s^2]", ge=0)
     max_duration: float = param(1.0, "longest deposition time [s]", gt=0)
-    settle_speed: float = param(2.0e-3, "settled when every free particle is slower than this [m/s]", gt=0)
+    settle_speed: float = param(
+        2.0e-3, "the deposition has settled when every free particle is slower than this [m/s]", gt=0
+    )
     frame_interval: float = param(5.0e-3, "time between output frames [s]", gt=0)
     seed: int = param(1, "random seed of diameters and release positions [-]")
     water: bool = param(False, "deposit in water (coupled fluid, closed domain) instead of dry")

@@ -196,8 +196,9 @@ def settled_packing(p: Params, out: Path, device: str, quiet: bool) -> tuple[dic
     summary = deposit.run(dp, folder, device=device, quiet=quiet)
     if not summary["settled"]:
         raise wd.SimulationError(
-            f"the deposition did not settle within max_duration = {dp.max_duration} s "
-            f"(largest speed {summary['max_speed_m_s']:.3g} m/s): raise max_duration or settle_speed"
+            f"the deposition of seed {dp.seed} did not settle within max_duration = {dp.max_duration} s (its "
+            f"largest bead speed {summary['max_speed_m_s']:.3g} m/s >= settle_speed = {dp.settle_speed} m/s): "
+            "raise max_duration or settle_speed (the deposition's parameters)"
         )
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")

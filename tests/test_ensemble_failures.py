@@ -5,21 +5,62 @@ end alone, bit for bit on the CPU), the exit statuses of docs/ensembles.md, and 
 (a resumed run's summary counts the whole run's steps and fluid solves, as the run that never stopped).
 """
 
+import csv
+import dataclasses
 import json
 import os
 import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
 
+from warpdem import cli
 from warpdem.scene import run_in_folder
-from warpdem.scenes import seed_shaking
+from warpdem.scenes import seed_shaking, seed_shaking_3d
 
 #: the seed slab, small: 6 beads; a deposition that settles by its first frame after 1 ms (settle_speed
 #: 1 m/s, faster than any bead of it) or never (1e-9 m/s) within max_duration = 2 ms
 SMALL = {"particle_count": 6, "max_duration": 0.002, "frame_interval": 0.0005, "shake_frame_interval": 0.0005}
 SETS = [a for k, v in SMALL.items() for a in ("--set", f"{k}={v}")]
 SETS += ["--set", "figure_times=0.0005,0.001,0.002", "--device", "cpu", "--quiet", "--no-animation", "--keep", ""]
+
+
+def _rows(folder):
+    return list(csv.DictReader(open(folder / "replicas.csv")))
+
+
+def test_a_deposition_that_does_not_settle_fails_its_worlds_only(tmp_path, monkeypatch, caplog):
+    """--replicas 2 --sweep settle_speed=1,1e-9: the depositions of worlds 2 and 3 cannot settle.  Exit 3;
+    their rows say 'failed' with their seeds and the reason, naming only parameters the scene takes;
+    worlds 0 and 1 run to the end (batched), world 1's history the single run's byte for byte."""
+    monkeypatch.setenv("WARPDEM_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "ens"
+    sweep = ["--replicas", "2", "--sweep", "settle_speed=1,1e-9", "--out", str(out)]
+    assert cli.main(["run", "seed_shaking", *SETS, "--duration", "0.002", *sweep]) == cli.EXIT_FAILED == 3
+    assert "2 of 4 worlds failed" in caplog.text
+    rows = _rows(out)
+    assert [(r["seed"], r["status"]) for r in rows] == [("1", "ok"), ("2", "ok"), ("1", "failed"), ("2", "failed")]
+    reason = rows[3]["reason"]
+    assert "the deposition of seed 2 did not settle within max_duration = 0.002 s" in reason, reason
+    assert "raise max_duration or settle_speed" in reason
+    named = {"max_duration", "settle_speed"}
+    for scene in (seed_shaking, seed_shaking_3d):  # what the message names, the scenes take
+        fields = {f.name: f for f in dataclasses.fields(scene.Params)}
+        assert named <= set(fields) and all(fields[n].metadata["bounds"] == {"gt": 0} for n in named)
+    summary = json.loads((out / "summary.json").read_text())
+    assert (summary["failed"], summary["stopped"], summary["world_steps"]) == (2, 0, 4000)
+    assert [(f["world"], f["seed"]) for f in summary["failures"]] == [(2, 1), (3, 2)]
+    assert [c["failed"] for c in summary["combinations"]] == [0, 2]
+    assert [row["reason"] for row in rows[:2]] == ["", ""]
+    assert not (out / "worlds" / "w00002" / "summary.json").exists()
+    single = tmp_path / "single"
+    single.mkdir()
+    p = seed_shaking.Params(**SMALL, seed=2, settle_speed=1.0, duration=0.002, figure_times=(0.0005, 0.001, 0.002))
+    run_in_folder(seed_shaking, "seed_shaking", p, single, "cpu", True, figures=False)
+    assert (out / "worlds" / "w00001" / "history.csv").read_text() == (single / "history.csv").read_text()
 
 
 def test_a_resumed_run_reports_the_whole_runs_steps_and_fluid_statistics(tmp_path, monkeypatch):
@@ -56,3 +97,37 @@ def test_a_resumed_run_reports_the_whole_runs_steps_and_fluid_statistics(tmp_pat
     assert whole["hsmac"]["solves"] == 4000
     assert (straight / "history.csv").read_text() == (stopped / "history.csv").read_text()
     assert json.loads((stopped / "summary.json").read_text())["steps"] == 4000
+
+
+def test_sigterm_stops_the_running_worlds_and_a_failed_world_stays_failed(tmp_path, monkeypatch):
+    """SIGTERM while world 0 shakes (world 1's deposition failed): exit 130, world 0 'stopped' (resumable,
+    its checkpoint written), world 1 'failed', and summary.json counts one of each.  The resume ends world 0
+    (exit 3: world 1 fails again), its summary counting the whole run's steps and HSMAC solves."""
+    monkeypatch.setenv("WARPDEM_CACHE", str(tmp_path / "cache"))
+    part = tmp_path / "part"
+    args = [*SETS, "--set", "shake_frame_interval=0.0001", "--duration", "0.005", "--sweep", "settle_speed=1,1e-9"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    cmd = [sys.executable, "-m", "warpdem.cli", "run", "seed_shaking", *args, "--out", str(part)]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=env)
+    checkpoint = part / "worlds" / "w00000" / "checkpoint.npz"
+    deadline = time.time() + 300
+    while not checkpoint.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.02)
+    assert proc.poll() is None, "the run ended before it could be stopped"
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, err
+    assert "warpdem run --resume" in err and "ensemble.toml" in err
+    rows = _rows(part)
+    assert [(r["status"], r["reason"][:7]) for r in rows] == [("stopped", "SIGTERM"), ("failed", "prepara")]
+    summary = json.loads((part / "summary.json").read_text())
+    assert (summary["stopped"], summary["failed"], summary["world_steps"]) == (1, 1, 0)
+    stopped_at = int(np.load(checkpoint)["meta_steps"])
+    assert 0 < stopped_at < 5000
+    assert cli.main(["run", "--resume", str(part / "ensemble.toml"), "--quiet", "--no-animation"]) == 3
+    rows = _rows(part)
+    assert [r["status"] for r in rows] == ["ok", "failed"]
+    world = json.loads((part / "worlds" / "w00000" / "summary.json").read_text())
+    assert world["steps"] == world["hsmac"]["solves"] == 5000
+    summary = json.loads((part / "summary.json").read_text())
+    assert (summary["stopped"], summary["failed"], summary["world_steps"]) == (0, 1, 5000)

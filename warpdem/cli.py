@@ -27,6 +27,9 @@ from .scene import add_common_arguments, load_toml, run_scene, scene_precision, 
 log = logging.getLogger("warpdem")
 #: OSError numbers that mean "cannot write there" (reported in one line, status 2)
 WRITE_ERRORS = (errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EROFS, errno.EPERM)
+#: exit status when a simulation failed: a run's SimulationError, or an ensemble that ran to its end
+#: with some worlds failed (their rows in replicas.csv say why; the other worlds' results are complete)
+EXIT_FAILED = 3
 
 
 def scene_names() -> list[str]:
@@ -137,7 +140,7 @@ def _cmd_run_ensemble(args, resume: Path | None) -> int:
     )
     print(json.dumps({k: v for k, v in summary.items() if k != "combinations"}, indent=2, default=str))
     _animate_after(args, out)
-    return 0
+    return EXIT_FAILED if summary["failed"] else 0
 
 
 def _duration_key(module, name: str) -> str:
@@ -303,7 +306,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except SimulationError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 3
+        return EXIT_FAILED
     except OSError as exc:  # a file that cannot be written (disk full, no permission): named, nothing half-written
         if exc.errno not in WRITE_ERRORS:
             raise

@@ -14,9 +14,14 @@ Each world runs the scene's own ``run`` (:func:`warpdem.ensemble.run_worlds`) in
 device, quiet)`` step (the seed scenes: their deposition) has it run first, once per distinct
 ``prepare_key(params)``, batched the same way.
 
-Outputs in OUT: ``replicas.csv`` (one row per world: its seed, swept values, status and every number
-of its summary, nested keys joined by dots), ``summary.json`` (per combination: count, mean, standard
-deviation, 10/50/90 % quantiles, min and max of each number), ``histograms.png`` (the scene's
+A world ends ``ok``, ``failed`` (its preparation failed -- e.g. a deposition that did not settle -- or its
+run raised: the reason is recorded, the other worlds run to their end) or ``stopped`` (SIGINT/SIGTERM: its
+checkpoint written, resumable).
+
+Outputs in OUT: ``replicas.csv`` (one row per world: its seed, swept values, status, reason and every
+number of its summary, nested keys joined by dots), ``summary.json`` (the failed and stopped worlds, and
+per combination: count, mean, standard deviation, 10/50/90 % quantiles, min and max of each number over
+its ``ok`` worlds), ``histograms.png`` (the scene's
 ``ENSEMBLE_METRICS``), ``history_band.png`` (the median and 10-90 % band of the scene's
 ``ENSEMBLE_HISTORY`` columns per combination), ``sweep_<key>.png`` (each metric against the swept
 value, median and 10-90 % range), ``ensemble.toml`` (``warpdem run --resume OUT/ensemble.toml``
@@ -32,6 +37,7 @@ import itertools
 import json
 import logging
 import math
+import signal
 import time
 from pathlib import Path
 
@@ -162,7 +168,10 @@ def run_ensemble(
     quiet: bool = False,
     resume: bool = False,
 ) -> dict:
-    """Run the ensemble (module docstring) and write its files; returns summary.json's contents."""
+    """Run the ensemble (module docstring) and write its files; returns summary.json's contents (its
+    ``failed`` counts the worlds that failed).  A parameter refused in a world raises ConfigError, a signal
+    :class:`~warpdem.runner.Interrupted` (every world stopped at the same frame), after the files are
+    written."""
     from .ensemble import run_worlds, split_worlds
 
     sweeps = parse_sweeps(sweep_items, params)
@@ -193,34 +202,104 @@ def run_ensemble(
     )
     start = time.perf_counter()
     reporter = _Progress(quiet)
-    if hasattr(module, "prepare"):  # e.g. the depositions, once per distinct packing, batched
-        distinct: dict = {}
-        for (p, _swept, _r), dev in zip(worlds, placed, strict=True):
-            distinct.setdefault((module.prepare_key(p), dev), p)
-        tasks = [
-            _bind(module.prepare, p, out / "prepare" / f"p{k:05d}", dev, True)
-            for k, ((_key, dev), p) in enumerate(distinct.items())
-        ]
-        log.info("preparing %d distinct packing(s)", len(tasks))
-        results = run_worlds(tasks, progress=reporter("prepared"))
-        _raise_first(results, "preparation")
-    takes_figures = "figures" in inspect.signature(module.run).parameters
+    # per world: what ended it before its run (its preparation failed, or a signal came during it)
+    results = _prepare(module, out, worlds, placed, reporter) if hasattr(module, "prepare") else [None] * len(worlds)
+    todo = [w for w, r in enumerate(results) if r is None]
+    figures = {w: w in keep for w in todo} if "figures" in inspect.signature(module.run).parameters else {}
     tasks = [
-        _world_task(module, name, p, out / "worlds" / f"w{w:05d}", dev, w in keep if takes_figures else None, resume)
-        for w, ((p, _swept, _r), dev) in enumerate(zip(worlds, placed, strict=True))
+        _world_task(module, name, worlds[w][0], out / "worlds" / f"w{w:05d}", placed[w], figures.get(w), resume)
+        for w in todo
     ]
-    results = run_worlds(tasks, progress=reporter("finished"))
+    for w, r in zip(todo, run_worlds(tasks, progress=reporter("finished")) if tasks else [], strict=True):
+        results[w] = r
     wall = time.perf_counter() - start
-    interrupted = [r for r in results if isinstance(r, Interrupted | KeyboardInterrupt)]
     summary = _write_outputs(module, out, worlds, sweeps, results, wall)
     for w, r in enumerate(results):
         if isinstance(r, ConfigError):  # a parameter of that world (the others ran; replicas.csv says which)
-            swept = ", ".join(f"{k} = {v}" for k, v in worlds[w][1].items())
-            raise ConfigError(f"world {w} ({swept or 'replica ' + str(worlds[w][2])}): {r}")
-    if interrupted:
-        log.warning("ensemble stopped; resume with: warpdem run --resume %s", out / ENSEMBLE_FILE)
-        raise interrupted[0] if isinstance(interrupted[0], Interrupted) else Interrupted(2)
+            raise ConfigError(f"{_world_name(w, worlds)}: {r}")
+    stops = [_stop_signal(r) for r in results if _stop_signal(r) is not None]
+    if stops:
+        log.warning(
+            "ensemble stopped (%d world(s) stopped); resume with: warpdem run --resume %s",
+            len(stops),
+            out / ENSEMBLE_FILE,
+        )
+        raise Interrupted(stops[0])
+    failed = [w for w, r in enumerate(results) if not isinstance(r, dict)]
+    if failed:
+        log.error(
+            "%d of %d worlds failed (replicas.csv says why; the others ran to the end), the first: %s: %s",
+            len(failed),
+            len(worlds),
+            _world_name(failed[0], worlds),
+            _status(results[failed[0]])[1],
+        )
     return summary
+
+
+def _prepare(module, out: Path, worlds, placed, reporter) -> list:
+    """The scene's ``prepare`` (e.g. the depositions), once per distinct ``prepare_key`` and device,
+    batched; per world: None (prepared), :class:`PreparationFailed`, or Interrupted (a signal came: the
+    worlds stop before they start).  A parameter refused there is raised (no world has run)."""
+    from .ensemble import run_worlds
+
+    distinct: dict = {}
+    for w, ((p, _swept, _r), dev) in enumerate(zip(worlds, placed, strict=True)):
+        distinct.setdefault((module.prepare_key(p), dev), (p, []))[1].append(w)
+    folders = [out / "prepare" / f"p{k:05d}" for k in range(len(distinct))]
+    tasks = [
+        _bind(module.prepare, p, folder, dev, True)
+        for folder, ((_key, dev), (p, _members)) in zip(folders, distinct.items(), strict=True)
+    ]
+    log.info("preparing %d distinct packing(s)", len(tasks))
+    prepared = run_worlds(tasks, progress=reporter("prepared"))
+    for r in prepared:
+        if isinstance(r, ConfigError):
+            raise r
+    stop = next((_stop_signal(r) for r in prepared if _stop_signal(r) is not None), None)
+    results: list = [None] * len(worlds)
+    for folder, (_p, members), r in zip(folders, distinct.values(), prepared, strict=True):
+        if isinstance(r, BaseException) and _stop_signal(r) is None:
+            outcome = PreparationFailed(folder, r)
+        else:
+            outcome = None if stop is None else Interrupted(stop)
+        for w in members:
+            results[w] = outcome
+    return results
+
+
+class PreparationFailed(Exception):  # noqa: N818 - the world's status, reported like its own failure
+    """A world's preparation (its deposition) failed: the world was not run."""
+
+    def __init__(self, folder: Path, cause: BaseException) -> None:
+        super().__init__(f"preparation in prepare/{folder.name}: {type(cause).__name__}: {cause}")
+        self.cause = cause
+
+
+def _stop_signal(result) -> int | None:
+    """The signal that stopped a world (its result an Interrupted or a KeyboardInterrupt), else None."""
+    if isinstance(result, Interrupted):
+        return result.signum
+    return signal.SIGINT if isinstance(result, KeyboardInterrupt) else None
+
+
+def _status(result) -> tuple[str, str]:
+    """(status, reason) of a world's result: ("ok", ""), ("stopped", the signal: resumable) or
+    ("failed", the error)."""
+    if isinstance(result, dict):
+        return "ok", ""
+    signum = _stop_signal(result)
+    if signum is not None:
+        return "stopped", signal.Signals(signum).name
+    said = str(result) if isinstance(result, PreparationFailed) else f"{type(result).__name__}: {result}"
+    return "failed", said.replace("\n", " ")
+
+
+def _world_name(w: int, worlds) -> str:
+    p, swept, r = worlds[w]
+    what = ", ".join(f"{k} = {v}" for k, v in swept.items()) or f"replica {r}"
+    seed = f", seed {p.seed}" if hasattr(p, "seed") else ""
+    return f"world {w} ({what}{seed})"
 
 
 class _Progress:
@@ -243,17 +322,6 @@ class _Progress:
 
 def _bind(fn, *args):
     return lambda: fn(*args)
-
-
-def _raise_first(results: list, stage: str) -> None:
-    for r in results:
-        if isinstance(r, Interrupted | KeyboardInterrupt):
-            raise r if isinstance(r, Interrupted) else Interrupted(2)
-    for r in results:
-        if isinstance(r, ConfigError):
-            raise r
-        if isinstance(r, BaseException):
-            raise type(r)(f"{stage} failed: {r}") from r
 
 
 def _world_task(module, name: str, p, folder: Path, device: str, figures: bool | None, resume: bool):
@@ -281,13 +349,11 @@ def _write_outputs(module, out: Path, worlds, sweeps, results, wall: float) -> d
     for w, ((p, swept, r), res) in enumerate(zip(worlds, results, strict=True)):
         row = {"world": w, "replica": r, "seed": getattr(p, "seed", "")}
         row.update({k: swept[k] for k in keys})
+        row["status"], row["reason"] = _status(res)
         if isinstance(res, dict):
-            row["status"] = "ok"
             row.update(flatten(res))
-        else:
-            row["status"] = f"{type(res).__name__}: {res}".replace("\n", " ")
         rows.append(row)
-    fixed = ["world", "replica", "seed", *keys, "status"]
+    fixed = ["world", "replica", "seed", *keys, "status", "reason"]
     numbers = sorted({c for row in rows for c in row if c not in fixed})
     text = io.StringIO(newline="")
     writer = csv.DictWriter(text, fieldnames=fixed + numbers, restval="")
@@ -304,16 +370,23 @@ def _write_outputs(module, out: Path, worlds, sweeps, results, wall: float) -> d
             {
                 "sweep": swept,
                 "worlds": len(members),
-                "failed": len(members) - len(ok),
+                "failed": sum(row["status"] == "failed" for row in members),
+                "stopped": sum(row["status"] == "stopped" for row in members),
                 "statistics": {c: statistics([row.get(c) for row in ok]) for c in numbers},
             }
         )
-    steps = sum(row.get("steps", 0) or 0 for row in rows if row["status"] == "ok")
+    steps = round(sum(row.get("steps", 0) or 0 for row in rows if row["status"] == "ok"))
     summary = {
         "worlds": len(rows),
         "replicas": 1 + max(row["replica"] for row in rows),
         "sweeps": {k: v for k, v in sweeps},
-        "failed": sum(row["status"] != "ok" for row in rows),
+        "failed": sum(row["status"] == "failed" for row in rows),
+        "stopped": sum(row["status"] == "stopped" for row in rows),
+        "failures": [
+            {"world": row["world"], "seed": row["seed"], "reason": row["reason"]}
+            for row in rows
+            if row["status"] == "failed"
+        ],
         "wall_time_s": wall,
         "world_steps": steps,
         "world_steps_per_second": steps / wall if wall > 0 else None,

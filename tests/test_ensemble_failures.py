@@ -32,18 +32,22 @@ def _rows(folder):
     return list(csv.DictReader(open(folder / "replicas.csv")))
 
 
-def test_a_deposition_that_does_not_settle_fails_its_worlds_only(tmp_path, monkeypatch, caplog):
-    """--replicas 2 --sweep settle_speed=1,1e-9: the depositions of worlds 2 and 3 cannot settle.  Exit 3;
-    their rows say 'failed' with their seeds and the reason, naming only parameters the scene takes;
-    worlds 0 and 1 run to the end (batched), world 1's history the single run's byte for byte."""
+def test_worlds_whose_deposition_or_shaking_fails_fail_alone(tmp_path, monkeypatch, caplog):
+    """--replicas 2 --sweep settle_speed=1,1e-9 --sweep amplitude=2,1e7: the depositions of settle_speed
+    1e-9 cannot settle (worlds 4-7 start from them), and at 1e7 m/s^2 the beads overlap by more than the
+    limit within the first millisecond (worlds 2, 3).  Exit 3; those rows say 'failed' with their seeds and
+    reasons, the deposition's naming only parameters the scene takes; worlds 0 and 1 run to the end
+    (batched with 2 and 3 until these fail), world 1's history the single run's byte for byte."""
     monkeypatch.setenv("WARPDEM_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "ens"
-    sweep = ["--replicas", "2", "--sweep", "settle_speed=1,1e-9", "--out", str(out)]
+    sweep = ["--replicas", "2", "--sweep", "settle_speed=1,1e-9", "--sweep", "amplitude=2,1e7", "--out", str(out)]
     assert cli.main(["run", "seed_shaking", *SETS, "--duration", "0.002", *sweep]) == cli.EXIT_FAILED == 3
-    assert "2 of 4 worlds failed" in caplog.text
+    assert "6 of 8 worlds failed" in caplog.text
     rows = _rows(out)
-    assert [(r["seed"], r["status"]) for r in rows] == [("1", "ok"), ("2", "ok"), ("1", "failed"), ("2", "failed")]
-    reason = rows[3]["reason"]
+    assert [r["seed"] for r in rows] == ["1", "2"] * 4
+    assert [r["status"] for r in rows] == ["ok"] * 2 + ["failed"] * 6
+    assert all(r["reason"].startswith("SimulationError: overlap of ") for r in rows[2:4]), rows[2]["reason"]
+    reason = rows[5]["reason"]
     assert "the deposition of seed 2 did not settle within max_duration = 0.002 s" in reason, reason
     assert "raise max_duration or settle_speed" in reason
     named = {"max_duration", "settle_speed"}
@@ -51,9 +55,10 @@ def test_a_deposition_that_does_not_settle_fails_its_worlds_only(tmp_path, monke
         fields = {f.name: f for f in dataclasses.fields(scene.Params)}
         assert named <= set(fields) and all(fields[n].metadata["bounds"] == {"gt": 0} for n in named)
     summary = json.loads((out / "summary.json").read_text())
-    assert (summary["failed"], summary["stopped"], summary["world_steps"]) == (2, 0, 4000)
-    assert [(f["world"], f["seed"]) for f in summary["failures"]] == [(2, 1), (3, 2)]
-    assert [c["failed"] for c in summary["combinations"]] == [0, 2]
+    assert (summary["failed"], summary["stopped"], summary["world_steps"]) == (6, 0, 4000)
+    assert [(f["world"], f["seed"]) for f in summary["failures"]] == [(w, 1 + w % 2) for w in range(2, 8)]
+    assert [c["failed"] for c in summary["combinations"]] == [0, 2, 2, 2]
+    assert sorted(p.name for p in (out / "prepare").iterdir()) == [f"p0000{k}" for k in range(4)]
     assert [row["reason"] for row in rows[:2]] == ["", ""]
     assert not (out / "worlds" / "w00002" / "summary.json").exists()
     single = tmp_path / "single"

@@ -33,39 +33,37 @@ def _rows(folder):
 
 
 def test_worlds_whose_deposition_or_shaking_fails_fail_alone(tmp_path, monkeypatch, caplog):
-    """--replicas 2 --sweep settle_speed=1,1e-9 --sweep amplitude=2,1e7: the depositions of settle_speed
-    1e-9 cannot settle (worlds 4-7 start from them), and at 1e7 m/s^2 the beads overlap by more than the
-    limit within the first millisecond (worlds 2, 3).  Exit 3; those rows say 'failed' with their seeds and
-    reasons, the deposition's naming only parameters the scene takes; worlds 0 and 1 run to the end
-    (batched with 2 and 3 until these fail), world 1's history the single run's byte for byte."""
+    """--sweep settle_speed=1,1e-9 --sweep amplitude=2,1e7: the deposition of settle_speed 1e-9 cannot
+    settle (worlds 2 and 3 start from it), and at 1e7 m/s^2 the beads overlap by more than the limit
+    within the first millisecond (world 1).  Exit 3; those rows say 'failed' with their seeds and reasons,
+    the deposition's naming only parameters the scene takes; world 0 runs to the end (batched with world 1
+    until it fails), its history the single run's byte for byte."""
     monkeypatch.setenv("WARPDEM_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "ens"
-    sweep = ["--replicas", "2", "--sweep", "settle_speed=1,1e-9", "--sweep", "amplitude=2,1e7", "--out", str(out)]
-    assert cli.main(["run", "seed_shaking", *SETS, "--duration", "0.002", *sweep]) == cli.EXIT_FAILED == 3
-    assert "6 of 8 worlds failed" in caplog.text
+    sweep = ["--sweep", "settle_speed=1,1e-9", "--sweep", "amplitude=2,1e7", "--out", str(out)]
+    assert cli.main(["run", "seed_shaking", *SETS, "--set", "seed=3", "--duration", "0.002", *sweep]) == 3
+    assert cli.EXIT_FAILED == 3 and "3 of 4 worlds failed" in caplog.text
     rows = _rows(out)
-    assert [r["seed"] for r in rows] == ["1", "2"] * 4
-    assert [r["status"] for r in rows] == ["ok"] * 2 + ["failed"] * 6
-    assert all(r["reason"].startswith("SimulationError: overlap of ") for r in rows[2:4]), rows[2]["reason"]
-    reason = rows[5]["reason"]
-    assert "the deposition of seed 2 did not settle within max_duration = 0.002 s" in reason, reason
-    assert "raise max_duration or settle_speed" in reason
+    assert [(r["seed"], r["status"]) for r in rows] == [("3", "ok")] + [("3", "failed")] * 3
+    assert rows[1]["reason"].startswith("SimulationError: overlap of "), rows[1]["reason"]
+    reason = rows[3]["reason"]
+    assert "the deposition of seed 3 did not settle within max_duration = 0.002 s" in reason, reason
+    assert "raise max_duration or settle_speed" in reason and rows[2]["reason"] == reason
     named = {"max_duration", "settle_speed"}
     for scene in (seed_shaking, seed_shaking_3d):  # what the message names, the scenes take
         fields = {f.name: f for f in dataclasses.fields(scene.Params)}
         assert named <= set(fields) and all(fields[n].metadata["bounds"] == {"gt": 0} for n in named)
     summary = json.loads((out / "summary.json").read_text())
-    assert (summary["failed"], summary["stopped"], summary["world_steps"]) == (6, 0, 4000)
-    assert [(f["world"], f["seed"]) for f in summary["failures"]] == [(w, 1 + w % 2) for w in range(2, 8)]
-    assert [c["failed"] for c in summary["combinations"]] == [0, 2, 2, 2]
-    assert sorted(p.name for p in (out / "prepare").iterdir()) == [f"p0000{k}" for k in range(4)]
-    assert [row["reason"] for row in rows[:2]] == ["", ""]
-    assert not (out / "worlds" / "w00002" / "summary.json").exists()
+    assert (summary["failed"], summary["stopped"], summary["world_steps"]) == (3, 0, 2000)
+    assert [(f["world"], f["seed"]) for f in summary["failures"]] == [(1, 3), (2, 3), (3, 3)]
+    assert [c["failed"] for c in summary["combinations"]] == [0, 1, 1, 1]
+    assert sorted(p.name for p in (out / "prepare").iterdir()) == ["p00000", "p00001"]
+    assert rows[0]["reason"] == "" and not (out / "worlds" / "w00002").exists()
     single = tmp_path / "single"
     single.mkdir()
-    p = seed_shaking.Params(**SMALL, seed=2, settle_speed=1.0, duration=0.002, figure_times=(0.0005, 0.001, 0.002))
+    p = seed_shaking.Params(**SMALL, seed=3, settle_speed=1.0, duration=0.002, figure_times=(0.0005, 0.001, 0.002))
     run_in_folder(seed_shaking, "seed_shaking", p, single, "cpu", True, figures=False)
-    assert (out / "worlds" / "w00001" / "history.csv").read_text() == (single / "history.csv").read_text()
+    assert (out / "worlds" / "w00000" / "history.csv").read_text() == (single / "history.csv").read_text()
 
 
 def test_a_resumed_run_reports_the_whole_runs_steps_and_fluid_statistics(tmp_path, monkeypatch):

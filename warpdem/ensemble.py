@@ -355,8 +355,7 @@ def _advance(batch: Batch, lock: _Lockstep, worlds: list[int], steps: int) -> No
             return
         log.warning("a batched call of %d worlds failed (%s): each is run again alone", len(sims), exc)
         for w, s, (count, layout) in zip(worlds, sims, before, strict=True):
-            snapshot = s._last_snapshot  # the start of this call, if advance() took it and no buffer grew
-            if snapshot is None or snapshot[0] != count or s.layout_version != layout:
+            if s.rewind_point() != count or s.layout_version != layout:  # not back to this call's start
                 lock.failure[w] = exc
                 continue
             s.rewind()

@@ -517,6 +517,10 @@ class Simulation:
         ops.zero(s.particle_overlap)
         return SimpleNamespace(overlap=self._to_ids(overlap.numpy()), peak=peak, finite=self._to_ids(finite.numpy()))
 
+    def rewind_point(self) -> int | None:
+        """The step count :meth:`rewind` goes back to (None: nothing to rewind to)."""
+        return None if self._last_snapshot is None else self._last_snapshot[0]
+
     def rewind(self) -> None:
         """Go back to the state at the start of the last :meth:`step` call (the last good frame)."""
         if self._last_snapshot is None:

@@ -97,14 +97,7 @@ def _runs(folder: Path) -> list[_Run]:
 def animate(folder, out=None, color: str = "displacement", max_frames: int = 150, fps: int = 20, dpi: int = 90) -> Path:
     """Draw the run (or the ensemble) in ``folder``; returns the file written (``animation.mp4``, or
     ``animation.gif`` without an encoder)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    logging.getLogger("matplotlib").setLevel(logging.WARNING)  # not its encoder's command line
-    import matplotlib.pyplot as plt
-    from matplotlib import animation
-    from matplotlib.collections import EllipseCollection
-
+    logging.getLogger("matplotlib").setLevel(logging.WARNING)
     if color not in COLORS:
         raise ConfigError(f"color = {color!r} must be one of {COLORS}")
     if isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1:
@@ -112,51 +105,139 @@ def animate(folder, out=None, color: str = "displacement", max_frames: int = 150
     folder = Path(folder)
     runs = _runs(folder)
     codes = runs[0].codes
-    stride = max(1, math.ceil(len(codes) / max_frames))
-    shown = codes[::stride]
-    fig, axes = plt.subplots(1, len(runs), figsize=(4.6 * len(runs), 6.2), squeeze=False, constrained_layout=True)
-    updates = []
-    for ax, run in zip(axes[0], runs, strict=True):
-        updates.append(_panel(ax, fig, run, color, shown, EllipseCollection))
-        ax.set_title(run.path.parent.name if len(runs) > 1 else run.path.name, fontsize=8)
-    text = fig.suptitle("", fontsize=9)
+    shown = codes[:: max(1, math.ceil(len(codes) / max_frames))]
+    film = Film(runs, color, shown, dpi)
+    target = Path(out) if out is not None else folder / "animation.mp4"
+    try:
+        if target.suffix.lower() == ".gif":
+            raise RuntimeError("a GIF was asked for")
+        _write_mp4(film, target, fps)
+    except Exception as exc:  # no encoder: a GIF with Pillow
+        if target.suffix.lower() != ".gif":
+            log.warning("no MP4 encoder (%s): writing a GIF", exc)
+        target = target.with_suffix(".gif")
+        _write_gif(film, target, fps)
+    return target
 
-    def draw(k: int):
-        code = shown[k]
-        artists = [a for u in updates for a in u(code)]
-        t = code / runs[0].rate
+
+class Film:
+    """The animation's figure, laid out once.  Its background (the colour bars, the panels' tick labels,
+    axis labels and titles: nothing a frame changes or draws over) is drawn once; each frame sets the
+    panels' data (particle offsets and colours, the p_ex mesh, the arrows), pastes the background back
+    and draws over it only the panels' boxes (their patch, data, tick marks, spines and inner texts)
+    and the time line: blitting on matplotlib's Agg canvas.  As what a frame draws overlaps nothing of
+    the background, a frame is the figure a full redraw gives (``redrawn``), pixel for pixel."""
+
+    def __init__(self, runs: list[_Run], color: str, shown: list[int], dpi: int) -> None:
+        from matplotlib.animation import adjusted_figsize
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        self.runs, self.shown = runs, shown
+        size = adjusted_figsize(4.6 * len(runs), 6.2, dpi, 2)  # even pixel counts (h264's 4:2:0 frames)
+        fig = self.fig = Figure(figsize=size, dpi=dpi, layout="constrained")
+        self.canvas = FigureCanvasAgg(fig)
+        self.axes = fig.subplots(1, len(runs), squeeze=False)[0]
+        self.updates = []
+        for ax, run in zip(self.axes, runs, strict=True):
+            self.updates.append(_panel(ax, fig, run, color, shown))
+            title = run.path.parent.name if len(runs) > 1 else run.path.name
+            ax.set_title(title, fontsize=8, y=1.0)  # where it goes (nothing above a panel), not placed again each frame
+        self.text = fig.suptitle("", fontsize=9)
+        self._set(0)
+        self.canvas.draw()  # lays the figure out (the same for every frame: fixed limits, scales, labels) ...
+        fig.set_layout_engine("none")  # ... and keeps it
+        self._show(labels=True, rest=False)
+        self.canvas.draw()
+        self.background = self.canvas.copy_from_bbox(fig.bbox)
+        self._show(labels=False, rest=True)
+        self.size = self.canvas.get_width_height()  # (width, height) [pixels]
+
+    def __len__(self) -> int:
+        return len(self.shown)
+
+    def _show(self, labels: bool, rest: bool) -> None:
+        """Shows or hides the panels' labels (tick labels, axis labels, titles: outside the panels'
+        boxes) and the rest of the panels with the time line."""
+        for ax in self.axes:
+            ax.tick_params(labelbottom=labels, labelleft=labels, bottom=rest, left=rest)
+            for artist in (ax.xaxis.label, ax.yaxis.label, ax.title):
+                artist.set_visible(labels)
+            for artist in (ax.patch, *ax.spines.values(), *ax.collections, *ax.texts):
+                artist.set_visible(rest)
+        self.text.set_visible(rest)
+
+    def _set(self, k: int) -> None:
+        """The artists' data for frame k."""
+        for update in self.updates:
+            update(k)
+        t = self.shown[k] / self.runs[0].rate
         line = f"t = {t:.4f} s"
-        table = runs[0].table
+        table = self.runs[0].table
         if table is not None:
             a = float(table(t)[0])
             x = float(table.displacement(np.array([t]))[0, 0])
             line += f"    table: a = {a:+.2f} m/s^2, displacement {1e3 * x:+.3f} mm"
-        text.set_text(line)
-        return [*artists, text]
+        self.text.set_text(line)
 
-    anim = animation.FuncAnimation(fig, draw, frames=len(shown), blit=False)
-    target = Path(out) if out is not None else folder / "animation.mp4"
-    try:
-        import imageio_ffmpeg
+    def frame(self, k: int) -> memoryview:
+        """Frame k, RGBA, (height, width, 4) bytes of the canvas (valid until the next frame)."""
+        self._set(k)
+        self.canvas.restore_region(self.background)
+        for artist in (*self.axes, self.text):
+            self.fig.draw_artist(artist)
+        return self.canvas.buffer_rgba()
 
-        matplotlib.rcParams["animation.ffmpeg_path"] = imageio_ffmpeg.get_ffmpeg_exe()
-        if target.suffix.lower() == ".gif":
-            raise RuntimeError("a GIF was asked for")
-        anim.save(str(target), writer=animation.FFMpegWriter(fps=fps, bitrate=1800), dpi=dpi)
-    except Exception as exc:  # no encoder: a GIF with Pillow (matplotlib's own writer)
-        if target.suffix.lower() != ".gif":
-            log.warning("no MP4 encoder (%s): writing a GIF", exc)
-        target = target.with_suffix(".gif")
-        anim.save(str(target), writer=animation.PillowWriter(fps=fps), dpi=dpi)
-    plt.close(fig)
-    return target
+    def redrawn(self, k: int) -> np.ndarray:
+        """Frame k from a full redraw of the figure (what ``frame`` reproduces), a copy."""
+        self._set(k)
+        self._show(labels=True, rest=True)
+        try:
+            self.canvas.draw()
+            return np.array(self.canvas.buffer_rgba())
+        finally:
+            self._show(labels=False, rest=True)
 
 
-def _panel(ax, fig, run: _Run, color: str, shown, ellipses):
-    """Set up one run's panel; returns update(code) -> artists."""
+def _write_mp4(film: Film, target: Path, fps: int, bitrate_kbps: int = 1800) -> None:
+    """H.264 in an MP4 (yuv420p), the raw RGBA frames piped to the ffmpeg of ``imageio-ffmpeg``."""
+    import subprocess
+    import tempfile
+
+    import imageio_ffmpeg
+
+    width, height = film.size
+    command = [imageio_ffmpeg.get_ffmpeg_exe(), "-f", "rawvideo", "-vcodec", "rawvideo", "-s", f"{width}x{height}"]
+    command += ["-pix_fmt", "rgba", "-framerate", str(fps), "-loglevel", "error", "-i", "pipe:"]
+    command += ["-vcodec", "h264", "-pix_fmt", "yuv420p", "-b", f"{bitrate_kbps}k", "-y", str(target)]
+    with tempfile.TemporaryFile() as err:
+        proc = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=err)
+        try:
+            for k in range(len(film)):
+                proc.stdin.write(film.frame(k))
+        finally:
+            proc.stdin.close()
+            proc.wait()
+        if proc.returncode:
+            err.seek(0)
+            raise RuntimeError(f"ffmpeg exited with {proc.returncode}: {err.read().decode(errors='replace').strip()}")
+
+
+def _write_gif(film: Film, target: Path, fps: int) -> None:
+    from PIL import Image
+
+    frames = [Image.fromarray(np.asarray(film.frame(k))).convert("RGB") for k in range(len(film))]
+    frames[0].save(target, save_all=True, append_images=frames[1:], duration=int(1000 / fps), loop=0)
+
+
+def _panel(ax, fig, run: _Run, color: str, shown: list[int]):
+    """Set up one run's panel; returns update(k), which sets the artists to frame k (code shown[k])."""
+    from matplotlib.collections import EllipseCollection
+
     artists_fluid = None
     y_mid = None
     if run.fluid:
+        fluid = [run.fluid_at(k) for k in shown]
         c = run.centers
         ys = np.unique(np.round(c[:, 1], 12))
         y_mid = ys[len(ys) // 2]
@@ -166,7 +247,7 @@ def _panel(ax, fig, run: _Run, color: str, shown, ellipses):
         dz = zs[1] - zs[0] if len(zs) > 1 else 1.0
         ix = np.rint((c[layer, 0] - xs[0]) / dx).astype(int)
         iz = np.rint((c[layer, 2] - zs[0]) / dz).astype(int)
-        bound = max(max(float(np.abs(run.fluid_at(k)[0][layer]).max()) for k in shown), 1e-12)
+        bound = max(max(float(np.abs(p[layer]).max()) for p, _v in fluid), 1e-12)
         grid = np.zeros((len(zs), len(xs)))
         mesh = ax.pcolormesh(
             np.append(xs - dx / 2, xs[-1] + dx / 2) * 1e3,
@@ -177,7 +258,7 @@ def _panel(ax, fig, run: _Run, color: str, shown, ellipses):
             vmax=bound,
         )
         fig.colorbar(mesh, ax=ax, label="p_ex [Pa]", location="bottom", shrink=0.8, pad=0.02)
-        top_speed = max(max(float(np.linalg.norm(run.fluid_at(k)[1][layer], axis=1).max()) for k in shown), 1e-12)
+        top_speed = max(max(float(np.linalg.norm(v[layer], axis=1).max()) for _p, v in fluid), 1e-12)
         quiver = ax.quiver(  # the fastest cell of the run: an arrow of 0.9 cell
             c[layer, 0] * 1e3,
             c[layer, 2] * 1e3,
@@ -206,12 +287,15 @@ def _panel(ax, fig, run: _Run, color: str, shown, ellipses):
         if y_mid is not None and np.ptp(x0[:, 1]) > 4 * run.radius.max():  # 3-D: the particles near the layer
             near = np.abs(x0[:, 1] - y_mid) < 2 * run.radius.max()
         d = 2e3 * run.radius[near]
-        coll = ellipses(d, d, np.zeros(d.size), units="xy", offsets=x0[near][:, [0, 2]] * 1e3, transOffset=ax.transData)
+        coll = EllipseCollection(
+            d, d, np.zeros(d.size), units="xy", offsets=x0[near][:, [0, 2]] * 1e3, transOffset=ax.transData
+        )
         coll.set_cmap("viridis")
-        values = [run.particles_at(k)[1 if color == "displacement" else 2][near] for k in shown]
+        parts = [run.particles_at(k) for k in shown]
+        values = [part[1 if color == "displacement" else 2][near] for part in parts]
         free = run.fixed[near] == 0
         top = max(max(float(v[free].max()) if free.any() else 0.0 for v in values), 1e-12)
-        coll.set_clim(0.0, top)
+        coll.set_clim(0.0, 1e3 * top)
         coll.set_edgecolor("k")
         coll.set_linewidth(0.2)
         ax.add_collection(coll)
@@ -225,23 +309,18 @@ def _panel(ax, fig, run: _Run, color: str, shown, ellipses):
         ax.set(xlim=extent[:2], ylim=extent[2:])
     ax.set(xlabel="x [mm]", ylabel="z [mm]", aspect="equal")
 
-    def update(code: int):
-        out = []
+    def update(k: int) -> None:
         if artists_fluid is not None:
             layer, ix, iz, mesh, quiver, grid = artists_fluid
-            p, v = run.fluid_at(code)
+            p, v = fluid[k]
             grid[iz, ix] = p[layer]
             mesh.set_array(grid.ravel())
             quiver.set_UVC(v[layer, 0], v[layer, 2])
-            out += [mesh, quiver]
         if coll is not None:
-            x, disp, speed = run.particles_at(code)
+            x, disp, speed = parts[k]
             coll.set_offsets(x[near][:, [0, 2]] * 1e3)
             value = disp if color == "displacement" else speed
             coll.set_array(1e3 * value[near])
-            coll.set_clim(0.0, 1e3 * top)
-            out.append(coll)
-        return out
 
     return update
 

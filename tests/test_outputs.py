@@ -59,6 +59,33 @@ def test_the_animation_has_a_frame_per_output_frame(seed_run):
     assert frames == 11
 
 
+def test_the_animation_frames_are_the_full_redraws_in_order(seed_run):
+    """Each blitted frame (the background pasted back, the panels and the time line drawn over it) is
+    the full redraw of the figure at that frame, pixel for pixel; the MP4's decoded frame k is that
+    redraw up to the encoder's loss (mean |difference| < 1.2 of 255 levels, 0.67-0.85 measured) and
+    nearer to it than to any other frame's."""
+    import imageio_ffmpeg
+
+    from warpdem.animate import Film, _runs
+
+    runs = _runs(seed_run)
+    film = Film(runs, "displacement", runs[0].codes, 90)
+    redrawn = []
+    for k in range(len(film)):
+        blitted = np.array(film.frame(k))
+        redrawn.append(film.redrawn(k)[..., :3].astype(int))
+        assert np.array_equal(blitted[..., :3], redrawn[-1]), k
+        assert (blitted[..., 3] == 255).all()
+    frames = imageio_ffmpeg.read_frames(str(seed_run / "animation.mp4"))
+    meta = next(frames)
+    assert tuple(meta["size"]) == film.size
+    decoded = [np.frombuffer(f, np.uint8).reshape(film.size[1], film.size[0], 3) for f in frames]
+    assert len(decoded) == len(film) == 11
+    for k, frame in enumerate(decoded):
+        error = [np.abs(frame - r).mean() for r in redrawn]
+        assert error[k] < 1.2 and int(np.argmin(error)) == k, (k, error)
+
+
 def test_animate_strides_to_max_frames_and_falls_back_to_a_gif(seed_run, tmp_path, monkeypatch):
     import imageio_ffmpeg
     from PIL import Image

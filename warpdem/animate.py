@@ -121,12 +121,13 @@ def animate(folder, out=None, color: str = "displacement", max_frames: int = 150
 
 
 class Film:
-    """The animation's figure, laid out once.  Its background (the colour bars, the panels' tick labels,
-    axis labels and titles: nothing a frame changes or draws over) is drawn once; each frame sets the
-    panels' data (particle offsets and colours, the p_ex mesh, the arrows), pastes the background back
-    and draws over it only the panels' boxes (their patch, data, tick marks, spines and inner texts)
-    and the time line: blitting on matplotlib's Agg canvas.  As what a frame draws overlaps nothing of
-    the background, a frame is the figure a full redraw gives (``redrawn``), pixel for pixel."""
+    """The animation's figure, laid out once.  Its background (the colour bars, the panels' axes: tick
+    marks, tick labels and axis labels; their titles) is drawn once; each frame sets the panels' data
+    (particle offsets and colours, the p_ex mesh, the arrows), pastes the background back and draws
+    over it only the panels' boxes (their patch, data, spines and inner texts) and the time line:
+    blitting on matplotlib's Agg canvas.  A frame overlaps nothing of the background but the tick
+    marks' inner ends, which the spines cover, as in the full draw, where they come after the data:
+    a frame is the figure a full redraw gives (``redrawn``), pixel for pixel."""
 
     def __init__(self, runs: list[_Run], color: str, shown: list[int], dpi: int) -> None:
         from matplotlib.animation import adjusted_figsize
@@ -147,22 +148,21 @@ class Film:
         self._set(0)
         self.canvas.draw()  # lays the figure out (the same for every frame: fixed limits, scales, labels) ...
         fig.set_layout_engine("none")  # ... and keeps it
-        self._show(labels=True, rest=False)
+        self._show(axes=True, rest=False)
         self.canvas.draw()
         self.background = self.canvas.copy_from_bbox(fig.bbox)
-        self._show(labels=False, rest=True)
+        self._show(axes=False, rest=True)
         self.size = self.canvas.get_width_height()  # (width, height) [pixels]
 
     def __len__(self) -> int:
         return len(self.shown)
 
-    def _show(self, labels: bool, rest: bool) -> None:
-        """Shows or hides the panels' labels (tick labels, axis labels, titles: outside the panels'
-        boxes) and the rest of the panels with the time line."""
+    def _show(self, axes: bool, rest: bool) -> None:
+        """Shows or hides the panels' axes (ticks and labels) and titles, outside the panels' boxes, and
+        the rest of the panels with the time line."""
         for ax in self.axes:
-            ax.tick_params(labelbottom=labels, labelleft=labels, bottom=rest, left=rest)
-            for artist in (ax.xaxis.label, ax.yaxis.label, ax.title):
-                artist.set_visible(labels)
+            for artist in (ax.xaxis, ax.yaxis, ax.title):
+                artist.set_visible(axes)
             for artist in (ax.patch, *ax.spines.values(), *ax.collections, *ax.texts):
                 artist.set_visible(rest)
         self.text.set_visible(rest)
@@ -191,12 +191,12 @@ class Film:
     def redrawn(self, k: int) -> np.ndarray:
         """Frame k from a full redraw of the figure (what ``frame`` reproduces), a copy."""
         self._set(k)
-        self._show(labels=True, rest=True)
+        self._show(axes=True, rest=True)
         try:
             self.canvas.draw()
             return np.array(self.canvas.buffer_rgba())
         finally:
-            self._show(labels=False, rest=True)
+            self._show(axes=False, rest=True)
 
 
 def _write_mp4(film: Film, target: Path, fps: int, bitrate_kbps: int = 1800) -> None:

@@ -100,6 +100,20 @@ def test_animate_strides_to_max_frames_and_falls_back_to_a_gif(seed_run, tmp_pat
     assert not (tmp_path / "a.mp4").exists()
 
 
+def test_an_encoder_failing_midway_leaves_a_gif_and_no_partial_mp4(seed_run, tmp_path, monkeypatch, caplog):
+    import imageio_ffmpeg
+    from PIL import Image
+
+    fake = tmp_path / "ffmpeg"  # writes part of its output file, then stops with status 3
+    fake.write_text('#!/bin/sh\nfor a; do out=$a; done\nhead -c 1000 > "$out"\nexit 3\n')
+    fake.chmod(0o755)
+    monkeypatch.setattr(imageio_ffmpeg, "get_ffmpeg_exe", lambda: str(fake))
+    assert cli.main(["animate", str(seed_run), "--output", str(tmp_path / "a.mp4"), "--max-frames", "2"]) == 0
+    assert not (tmp_path / "a.mp4").exists()
+    assert Image.open(tmp_path / "a.gif").n_frames == 2
+    assert "ffmpeg exited with 3" in caplog.text
+
+
 def test_animate_refuses_a_folder_without_usd(tmp_path, capsys):
     assert cli.main(["animate", str(tmp_path)]) == 2
     assert "holds no USD file" in capsys.readouterr().err

@@ -97,7 +97,7 @@ def _runs(folder: Path) -> list[_Run]:
 def animate(folder, out=None, color: str = "displacement", max_frames: int = 150, fps: int = 20, dpi: int = 90) -> Path:
     """Draw the run (or the ensemble) in ``folder``; returns the file written (``animation.mp4``, or
     ``animation.gif`` without an encoder)."""
-    logging.getLogger("matplotlib").setLevel(logging.WARNING)
+    logging.getLogger("matplotlib").setLevel(logging.WARNING)  # not its font searches
     if color not in COLORS:
         raise ConfigError(f"color = {color!r} must be one of {COLORS}")
     if isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1:
@@ -108,15 +108,14 @@ def animate(folder, out=None, color: str = "displacement", max_frames: int = 150
     shown = codes[:: max(1, math.ceil(len(codes) / max_frames))]
     film = Film(runs, color, shown, dpi)
     target = Path(out) if out is not None else folder / "animation.mp4"
-    try:
-        if target.suffix.lower() == ".gif":
-            raise RuntimeError("a GIF was asked for")
-        _write_mp4(film, target, fps)
-    except Exception as exc:  # no encoder: a GIF with Pillow
-        if target.suffix.lower() != ".gif":
+    if target.suffix.lower() != ".gif":
+        try:
+            _write_mp4(film, target, fps)
+            return target
+        except Exception as exc:  # no encoder, or it failed: a GIF with Pillow
             log.warning("no MP4 encoder (%s): writing a GIF", exc)
-        target = target.with_suffix(".gif")
-        _write_gif(film, target, fps)
+            target = target.with_suffix(".gif")
+    _write_gif(film, target, fps)
     return target
 
 
@@ -200,7 +199,9 @@ class Film:
 
 
 def _write_mp4(film: Film, target: Path, fps: int, bitrate_kbps: int = 1800) -> None:
-    """H.264 in an MP4 (yuv420p), the raw RGBA frames piped to the ffmpeg of ``imageio-ffmpeg``."""
+    """H.264 in an MP4 (yuv420p), the raw RGBA frames piped to the ffmpeg of ``imageio-ffmpeg`` (the
+    command line of matplotlib's ``FFMpegWriter``); a failure removes what ffmpeg wrote."""
+    import contextlib
     import subprocess
     import tempfile
 
@@ -213,14 +214,23 @@ def _write_mp4(film: Film, target: Path, fps: int, bitrate_kbps: int = 1800) -> 
     with tempfile.TemporaryFile() as err:
         proc = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=err)
         try:
-            for k in range(len(film)):
-                proc.stdin.write(film.frame(k))
-        finally:
-            proc.stdin.close()
-            proc.wait()
-        if proc.returncode:
-            err.seek(0)
-            raise RuntimeError(f"ffmpeg exited with {proc.returncode}: {err.read().decode(errors='replace').strip()}")
+            try:
+                for k in range(len(film)):
+                    proc.stdin.write(film.frame(k))
+            except BrokenPipeError:
+                pass  # ffmpeg stopped: its exit status and message follow
+            finally:
+                with contextlib.suppress(BrokenPipeError):
+                    proc.stdin.close()
+                proc.wait()
+            if proc.returncode:
+                err.seek(0)
+                message = " ".join(err.read().decode(errors="replace").split())  # one line
+                raise RuntimeError(f"ffmpeg exited with {proc.returncode}: {message}")
+        except BaseException:
+            if target.is_file():
+                target.unlink()
+            raise
 
 
 def _write_gif(film: Film, target: Path, fps: int) -> None:

@@ -8,8 +8,9 @@ the whole run), the fluid velocity as arrows, and on screen the simulated time a
 scene, the table's acceleration and displacement (from the run's ``config.toml``: a(t) = A sin(2 pi f
 t + phase), ``warpdem.Sinusoid``).  At most ``max_frames`` output frames are drawn (every k-th).
 
-The encoder is the ffmpeg that ``imageio-ffmpeg`` ships; matplotlib's Pillow writer makes a GIF when
-it cannot be used.
+The figure is laid out and its unchanging parts drawn once; a frame redraws only the panels' boxes and
+the time line over them (``Film``), and its raw RGBA pixels go down a pipe to the ffmpeg that
+``imageio-ffmpeg`` ships (H.264); Pillow makes a GIF when that encoder cannot be used.
 """
 
 from __future__ import annotations
@@ -335,4 +336,4 @@ def _panel(ax, fig, run: _Run, color: str, shown: list[int]):
     return update
 
 
-__all__ = ["COLORS", "animate"]
+__all__ = ["COLORS", "Film", "animate"]

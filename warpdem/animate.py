@@ -248,17 +248,17 @@ def _panel(ax, fig, run: _Run, color: str, shown: list[int]):
     artists_fluid = None
     y_mid = None
     if run.fluid:
-        fluid = [run.fluid_at(k) for k in shown]
         c = run.centers
         ys = np.unique(np.round(c[:, 1], 12))
         y_mid = ys[len(ys) // 2]
         layer = np.isclose(c[:, 1], y_mid)
+        fluid = [(p[layer], v[layer]) for p, v in map(run.fluid_at, shown)]  # the layer's p_ex, velocity per frame
         xs, zs = np.unique(np.round(c[layer, 0], 12)), np.unique(np.round(c[layer, 2], 12))
         dx = xs[1] - xs[0] if len(xs) > 1 else 1.0
         dz = zs[1] - zs[0] if len(zs) > 1 else 1.0
         ix = np.rint((c[layer, 0] - xs[0]) / dx).astype(int)
         iz = np.rint((c[layer, 2] - zs[0]) / dz).astype(int)
-        bound = max(max(float(np.abs(p[layer]).max()) for p, _v in fluid), 1e-12)
+        bound = max(max(float(np.abs(p).max()) for p, _v in fluid), 1e-12)
         grid = np.zeros((len(zs), len(xs)))
         mesh = ax.pcolormesh(
             np.append(xs - dx / 2, xs[-1] + dx / 2) * 1e3,
@@ -269,7 +269,7 @@ def _panel(ax, fig, run: _Run, color: str, shown: list[int]):
             vmax=bound,
         )
         fig.colorbar(mesh, ax=ax, label="p_ex [Pa]", location="bottom", shrink=0.8, pad=0.02)
-        top_speed = max(max(float(np.linalg.norm(v[layer], axis=1).max()) for _p, v in fluid), 1e-12)
+        top_speed = max(max(float(np.linalg.norm(v, axis=1).max()) for _p, v in fluid), 1e-12)
         quiver = ax.quiver(  # the fastest cell of the run: an arrow of 0.9 cell
             c[layer, 0] * 1e3,
             c[layer, 2] * 1e3,
@@ -290,7 +290,7 @@ def _panel(ax, fig, run: _Run, color: str, shown: list[int]):
             fontsize=7,
         )
         extent = ((xs[0] - dx / 2) * 1e3, (xs[-1] + dx / 2) * 1e3, (zs[0] - dz / 2) * 1e3, (zs[-1] + dz / 2) * 1e3)
-        artists_fluid = (layer, ix, iz, mesh, quiver, grid)
+        artists_fluid = (ix, iz, mesh, quiver, grid)
     coll = None
     if run.particles:
         x0, _, _ = run.particles_at(run.codes[0])
@@ -302,10 +302,12 @@ def _panel(ax, fig, run: _Run, color: str, shown: list[int]):
             d, d, np.zeros(d.size), units="xy", offsets=x0[near][:, [0, 2]] * 1e3, transOffset=ax.transData
         )
         coll.set_cmap("viridis")
-        parts = [run.particles_at(k) for k in shown]
-        values = [part[1 if color == "displacement" else 2][near] for part in parts]
+        column = 1 if color == "displacement" else 2
+        parts = []  # per frame: the drawn particles' x, z [mm] and |displacement| [m] or speed [m/s]
+        for part in map(run.particles_at, shown):
+            parts.append((part[0][near][:, [0, 2]] * 1e3, part[column][near]))
         free = run.fixed[near] == 0
-        top = max(max(float(v[free].max()) if free.any() else 0.0 for v in values), 1e-12)
+        top = max(max(float(v[free].max()) if free.any() else 0.0 for _xz, v in parts), 1e-12)
         coll.set_clim(0.0, 1e3 * top)
         coll.set_edgecolor("k")
         coll.set_linewidth(0.2)
@@ -322,16 +324,15 @@ def _panel(ax, fig, run: _Run, color: str, shown: list[int]):
 
     def update(k: int) -> None:
         if artists_fluid is not None:
-            layer, ix, iz, mesh, quiver, grid = artists_fluid
+            ix, iz, mesh, quiver, grid = artists_fluid
             p, v = fluid[k]
-            grid[iz, ix] = p[layer]
+            grid[iz, ix] = p
             mesh.set_array(grid.ravel())
-            quiver.set_UVC(v[layer, 0], v[layer, 2])
+            quiver.set_UVC(v[:, 0], v[:, 2])
         if coll is not None:
-            x, disp, speed = parts[k]
-            coll.set_offsets(x[near][:, [0, 2]] * 1e3)
-            value = disp if color == "displacement" else speed
-            coll.set_array(1e3 * value[near])
+            xz, value = parts[k]
+            coll.set_offsets(xz)
+            coll.set_array(1e3 * value)
 
     return update
 

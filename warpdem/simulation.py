@@ -576,12 +576,13 @@ class Simulation:
         (step count, the copies by array name, the (copy, array) pairs to copy).
 
         The neighbour list is left out (it is rebuilt after a restore) and so is the contact buffer
-        that the next step writes before anything reads it.
+        that the next step writes before anything reads it.  The solver's statistics are kept too, so a
+        repeated call counts its sweeps once.
         """
         read = f"contact{self._steps % 2}_"
         skip = ("neighbor_count", "neighbor_indices", f"contact{1 - self._steps % 2}_")
         saved, pairs = {}, []
-        for k, a in self.state_data.arrays().items():
+        for k, a in {**self.state_data.arrays(), **self._statistics_arrays()}.items():
             if k.startswith(read) or not k.startswith(skip):
                 buf = self._snapshot_buffers.get(k)
                 if buf is None or buf.shape != a.shape or buf.dtype != a.dtype:  # made once, reused by every call
@@ -596,7 +597,7 @@ class Simulation:
     def _restore(self, snapshot) -> None:
         steps, saved = snapshot
         self._steps = steps
-        arrays = self.state_data.arrays()
+        arrays = {**self.state_data.arrays(), **self._statistics_arrays()}
         self._copier.copy([(arrays[name], src) for name, src in saved.items()])
         ops.fill(self.neighbors.rebuild_flag, 1)  # the neighbour list is rebuilt from the restored positions
 

@@ -169,3 +169,36 @@ def test_ctrl_c_outside_the_time_loop_exits_130_with_a_message(tmp_path, monkeyp
     assert cli.main(["run", "deposit", *SMALL, "--out", str(tmp_path / "x")]) == 130
     err = capsys.readouterr().err
     assert "interrupted outside the time loop" in err and "Traceback" not in err
+
+
+def test_a_small_scene_on_a_gpu_says_once_that_the_cpu_is_faster(monkeypatch, caplog):
+    """runner.advise_small_scene: a single world stepped by the persistent kernel on CUDA gets one line
+    (the CPU is faster alone; --replicas is how a GPU pays off), once per process; on the CPU, or for a
+    world of a batch, none."""
+    from types import SimpleNamespace
+
+    import warp as wp
+
+    from warpdem import runner
+
+    def sim(device, batch=None):
+        grid = SimpleNamespace(shape=(5, 1, 5))
+        return SimpleNamespace(
+            device=device,
+            batch=batch,
+            step_kernel="persistent",
+            fluid=SimpleNamespace(grid=grid),
+            model=SimpleNamespace(particle_count=81),
+        )
+
+    monkeypatch.setattr(runner, "_ADVISED", [])
+    real = wp.get_device
+    monkeypatch.setattr(wp, "get_device", lambda d=None: SimpleNamespace(is_cuda=True) if d == "cuda:0" else real(d))
+    with caplog.at_level("WARNING", logger="warpdem"):
+        runner.advise_small_scene(sim("cpu"))
+        runner.advise_small_scene(sim("cuda:0", batch=object()))
+        assert not caplog.records
+        runner.advise_small_scene(sim("cuda:0"))
+        runner.advise_small_scene(sim("cuda:0"))
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 1 and "81 particles, 25 fluid cells" in lines[0] and "--replicas" in lines[0], lines

@@ -261,6 +261,28 @@ class FrameRecord:
         self.snapshots = {k[len("snap_") :]: np.asarray(v) for k, v in data.items() if k.startswith("snap_")}
 
 
+_ADVISED: list = []
+
+
+def advise_small_scene(sim) -> None:
+    """Once per process: a scene small enough that one CUDA thread block steps it (the persistent step
+    kernel) runs alone no faster on a GPU than on one CPU core (docs/performance.md); say so, and that
+    a GPU pays off with many worlds at once."""
+    import warp as wp
+
+    if _ADVISED or sim.batch is not None or sim.step_kernel != "persistent" or not wp.get_device(sim.device).is_cuda:
+        return
+    _ADVISED.append(True)
+    cells = 0 if sim.fluid is None else int(np.prod(sim.fluid.grid.shape))
+    log.warning(
+        "this scene (%d particles, %d fluid cells) runs faster on the CPU (--device cpu) than alone on a GPU "
+        "(the seed slab: 43 s of shaking on 2 CPU cores, 104 s on an H200; docs/performance.md): a GPU pays "
+        "off with many worlds at once (--replicas M)",
+        sim.model.particle_count,
+        cells,
+    )
+
+
 def run_frames(
     sim,
     until: float,
@@ -306,6 +328,7 @@ def run_frames(
         )
     total_steps = max(0, round((until - sim.time) / sim.dt))
     frames = math.ceil(total_steps / steps_per_frame)
+    advise_small_scene(sim)
 
     def save():
         if checkpoint is not None:

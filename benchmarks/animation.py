@@ -72,7 +72,7 @@ def _split(folder: Path, max_frames: int) -> str:
     import math
 
     t0 = time.perf_counter()
-    runs = anim._runs(folder)
+    runs = anim.runs_of(folder)
     codes = runs[0].codes
     film = anim.Film(runs, "displacement", codes[:: max(1, math.ceil(len(codes) / max_frames))], 90)
     t1 = time.perf_counter()

@@ -158,7 +158,7 @@ def test_a_world_failing_in_the_batched_call_fails_alone(packing, how):
             return
         if how == "overflowing":
 
-            def repeat_after_overflow():
+            def repeat_after_overflow(need=None):
                 sim.rewind()  # back to the call's start, as after an overflow, and again
                 return True
 

@@ -81,7 +81,7 @@ def _table(folder: Path):
     return Sinusoid(float(params["amplitude"]), float(params["frequency"]), phase=float(params.get("phase", 0.0)))
 
 
-def _runs(folder: Path) -> list[_Run]:
+def runs_of(folder: Path) -> list[_Run]:
     folder = Path(folder)
     if not folder.is_dir():
         raise ConfigError(f"{folder} is not a folder")
@@ -104,7 +104,7 @@ def animate(folder, out=None, color: str = "displacement", max_frames: int = 150
     if isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1:
         raise ConfigError(f"max_frames = {max_frames!r} must be an integer >= 1")
     folder = Path(folder)
-    runs = _runs(folder)
+    runs = runs_of(folder)
     codes = runs[0].codes
     shown = codes[:: max(1, math.ceil(len(codes) / max_frames))]
     film = Film(runs, color, shown, dpi)

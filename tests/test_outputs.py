@@ -66,9 +66,9 @@ def test_the_animation_frames_are_the_full_redraws_in_order(seed_run):
     nearer to it than to any other frame's."""
     import imageio_ffmpeg
 
-    from warpdem.animate import Film, _runs
+    from warpdem.animate import Film, runs_of
 
-    runs = _runs(seed_run)
+    runs = runs_of(seed_run)
     film = Film(runs, "displacement", runs[0].codes, 90)
     redrawn = []
     for k in range(len(film)):

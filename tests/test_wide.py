@@ -30,6 +30,8 @@ def test_wide_batch_equals_each_world_alone_bit_for_bit(packing):  # noqa: F811
     assert [len(worlds) for worlds, _plan in launches] == [3, 1]  # two step structures
     assert all(isinstance(plan, WideSteps) for _worlds, plan in launches)
     assert launches[0][1].worlds == 3
+    outline = launches[0][1].outline()
+    assert "while (any world):" in outline and "eval_contacts x" in outline, outline
     for a, b in zip(alone, batched, strict=True):
         assert b.step_count == 400
         assert_same_state(a, b)

@@ -270,6 +270,29 @@ class WideSteps:
             graph = self._graphs[key] = capture.graph
         wp.capture_launch(graph)
 
+    def outline(self, step: int = 0) -> str:
+        """Step ``step`` of the period as text: one line per launch (what it runs, its lanes per world),
+        branches and loops indented."""
+        lines: list[str] = []
+
+        def walk(nodes: list, depth: int) -> None:
+            for n in nodes:
+                pad = "  " * depth
+                if isinstance(n, _Op):
+                    lines.append(f"{pad}{self.labels[n.kernel]} x {n.lanes}")
+                elif isinstance(n, _Branch):
+                    lines.append(f"{pad}if (per world):")
+                    walk(n.on_true, depth + 1)
+                    if n.on_false:
+                        lines.append(f"{pad}else:")
+                        walk(n.on_false, depth + 1)
+                else:
+                    lines.append(f"{pad}while (any world):")
+                    walk(n.body, depth + 1)
+
+        walk(self.steps[step % self.period], 0)
+        return "\n".join(lines)
+
     def profile(self, first: int, count: int) -> list[tuple[str, float, int]]:
         """(what, total ms, launches) per generated kernel, most time first, over ``count`` steps from
         step ``first`` of the period, launched one by one under Warp's CUDA timing (benchmarks)."""
@@ -280,7 +303,8 @@ class WideSteps:
         wp.synchronize_device(self.device)
         total: dict[str, list] = {}
         for result in wp.timing_end():
-            k = int(result.name.split("_w")[-1].split("_")[0]) if "_w" in result.name else -1
+            tail = result.name.rsplit("_w", 1)[-1].split("_")[0]
+            k = int(tail) if tail.isdigit() and int(tail) < len(self.labels) else -1
             entry = total.setdefault(self.labels[k] if k >= 0 else result.name, [0.0, 0])
             entry[0] += result.elapsed
             entry[1] += 1

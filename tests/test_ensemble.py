@@ -236,6 +236,22 @@ def test_replica_of_an_ensemble_equals_its_single_run(tmp_path):
     assert "friction" in (ens / "ensemble.toml").read_text()
 
 
+def test_an_ensemble_over_one_device_named_twice_equals_it_named_once(tmp_path):
+    """`--device cpu,cpu` deals the worlds out to two entries of the device list (split_worlds): each
+    world's packing is the one `--device cpu` makes, bit for bit (the multi-GPU path, `cuda:0,cuda:1`,
+    exercised on one device)."""
+    common = [*DEPOSIT, "--set", "max_duration=0.01", "--quiet", "--no-animation", "--replicas", "3"]
+    for name, device in (("one", "cpu"), ("two", "cpu,cpu")):
+        _cli("run", "deposit", *common, "--device", device, "--out", str(tmp_path / name))
+    for w in range(3):
+        a = np.load(tmp_path / "one" / "worlds" / f"w{w:05d}" / "packing.npz")
+        b = np.load(tmp_path / "two" / "worlds" / f"w{w:05d}" / "packing.npz")
+        assert sorted(a.files) == sorted(b.files)
+        for k in a.files:
+            if k.startswith("state_") or k in ("x", "radius", "time"):
+                assert np.array_equal(a[k], b[k]), f"world {w}: {k}"
+
+
 @pytest.mark.parametrize(
     ("flags", "needle"),
     [

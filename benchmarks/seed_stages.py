@@ -97,7 +97,8 @@ def main() -> None:
         lambda k: wp.launch(
             pad_fields,
             dim=c.pad_total,
-            inputs=[f.mac_grid, c.pad_maps, f.face_field(s.fluid.face_velocity), flat(s.fluid.cell_p)]
+            inputs=[f.mac_grid, c.pad_maps, f.face_field(s.fluid.face_velocity), f.face_field(s.fluid.face_porosity)]
+            + [flat(s.fluid.cell_p)]
             + [flat(c.zero_p_ex if s.cell_p_ex is None else s.cell_p_ex), flat(s.fluid.cell_porosity)],
             outputs=[f.face_field(c.velocity_pad), f.face_field(c.pressure_gradient_pad), flat(c.porosity_pad)],
             device=dev,

@@ -3,9 +3,15 @@
 Unresolved CFD--DEM (e.g. Zhu, Zhou, Yang & Yu 2007, Chem. Eng. Sci. 62, 3378; the
 seed paper's F_p and F_M after Shigematsu 1998).  Conventions:
 
-* u_f is the interstitial fluid velocity interpolated to the particle centre from the
-  MAC faces (trilinear, with the fluid's boundary ghosts), eps the porosity
-  interpolated from the cell centres (trilinear, zero-gradient at the boundary).
+* eps, the porosity a particle sees, is the mean porosity of the cells its volume lies in, each
+  weighted by the fraction of the volume there (the overlap with which the porosity stage gave the
+  cells that volume: :func:`sphere_porosity`); u_f, the interstitial fluid velocity, is the
+  superficial velocity eps u interpolated to the centre from the MAC faces (trilinear, with the
+  fluid's boundary ghosts) divided by that eps.  Both are continuous in the particle's position
+  and exact at a sharp porosity edge on a face (a packed bed's top): the superficial velocity is
+  continuous across the edge where the interstitial one jumps, and a bead inside the bed sees the
+  bed's porosity, where trilinear interpolation from the cell centres gave it a mix of the bed's
+  and the clear water's and 10 % less drag over the bed (docs/model.md, "The bed's edge").
 * Drag on a particle:  F_d = gamma (u_f - v_p),  gamma = beta V_p / (1 - eps)  [kg/s],
   beta the momentum-exchange coefficient per unit mixture volume [kg/(m^3 s)]:
 
@@ -51,6 +57,7 @@ from .fluid_bc import (
     wrap,
 )
 from .pore_pressure import contact_gate
+from .porosity import axis_fraction, axis_range
 from .stage import stage
 
 DRAG_ERGUN_WEN_YU = wp.constant(0)
@@ -208,6 +215,7 @@ def pad_fields(
     maps: PadMaps,
     # State in (flat):
     velocity: FaceField,
+    face_porosity: FaceField,
     cell_p: wp.array(dtype=float),
     cell_p_ex: wp.array(dtype=float),
     cell_porosity: wp.array(dtype=float),
@@ -216,9 +224,10 @@ def pad_fields(
     grad_p_pad_out: FaceField,
     porosity_pad_out: wp.array(dtype=float),
 ):
-    """Face velocities, gradients of the pressure the particles feel (the fluid's relative pressure plus
-    the paper's separate p_ex, zero in the other pore-pressure models) and cell porosity with their
-    ghost layer (one launch over every pad entry; :class:`PadMaps`)."""
+    """Superficial face velocities eps u (a ghost's eps that of the face it mirrors), gradients of the
+    pressure the particles feel (the fluid's relative pressure plus the paper's separate p_ex, zero in
+    the other pore-pressure models) and cell porosity with their ghost layer (one launch over every pad
+    entry; :class:`PadMaps`)."""
     c, begin = pad_segment(maps, t)
     e = maps.index[t]
     if c == 3:
@@ -226,7 +235,8 @@ def pad_fields(
         return
     wt = maps.weight[t]
     grad = wt[2] * (cell_p[e[1]] + cell_p_ex[e[1]]) - wt[3] * (cell_p[e[2]] + cell_p_ex[e[2]]) + wt[4]
-    face_store(velocity_pad_out, c, t - begin, wt[0] * face_load(velocity, c, e[0]) + wt[1])
+    u = wt[0] * face_load(velocity, c, e[0]) + wt[1]
+    face_store(velocity_pad_out, c, t - begin, face_load(face_porosity, c, e[0]) * u)
     face_store(grad_p_pad_out, c, t - begin, grad)
 
 
@@ -301,6 +311,42 @@ def scatter_trilinear(field_pad_out: wp.array(dtype=float), base: int, stride: w
             wp.atomic_add(field_pad_out, base + bx * stride[0] + by * stride[1] + bz * stride[2], w * value)
 
 
+@wp.func
+def sphere_porosity(grid: MacGrid, origin: wp.vec3, porosity_pad: wp.array(dtype=float), x: wp.vec3, r: float):
+    """Porosity a sphere (centre ``x``, radius ``r``) sees: the mean of the porosity of the cells it
+    lies in, each weighted by the fraction of its volume there -- the separable overlap with which the
+    porosity stage gave the cells its volume (kernels/porosity.py), the centre clamped into the grid."""
+    stride = pad_strides(grid, -1)
+    rr = wp.float64(r)
+    inv_r = wp.float64(1.0) / rr
+    c = wp.vec3d(0.0)
+    o = wp.vec3d(0.0)
+    h = wp.vec3d(0.0)
+    lo = wp.vec3i(0)
+    hi = wp.vec3i(0)
+    per = wp.vec3i(0)
+    for b in range(3):
+        o[b] = wp.float64(origin[b])
+        h[b] = wp.float64(grid.spacing[b])
+        c[b] = wp.clamp(wp.float64(x[b]), o[b], o[b] + wp.float64(grid.shape[b]) * h[b])
+        if grid.bc_type[2 * b] == BC_PERIODIC:
+            per[b] = 1
+        span = axis_range(grid.shape[b], per[b], o[b], wp.float64(grid.inv_spacing[b]), c[b], rr)
+        lo[b] = span[0]
+        hi[b] = span[1]
+    nx, ny, nz = grid.shape[0], grid.shape[1], grid.shape[2]
+    total = wp.float64(0.0)
+    for i in range(lo[0], hi[0] + 1):
+        fx = axis_fraction(i, nx, per[0], o[0], h[0], c[0], rr, inv_r)
+        for j in range(lo[1], hi[1] + 1):
+            fy = axis_fraction(j, ny, per[1], o[1], h[1], c[1], rr, inv_r)
+            for k in range(lo[2], hi[2] + 1):
+                fz = axis_fraction(k, nz, per[2], o[2], h[2], c[2], rr, inv_r)
+                t = (wrap(i, nx) + 1) * stride[0] + (wrap(j, ny) + 1) * stride[1] + (wrap(k, nz) + 1) * stride[2]
+                total += fx * fy * fz * wp.float64(porosity_pad[t])
+    return float(total)
+
+
 @wp.struct
 class FluidForceLaw:
     """The constants of the fluid forces in the integrator: ``coupled`` (0: no fluid), the drag law
@@ -320,7 +366,7 @@ class FluidForceLaw:
 class FluidAtParticles:
     """The fluid as each particle sees it over a fluid interval (:func:`sample_fluid`, read by the
     integrator): the interstitial velocity u_f [m/s], its rate of change Du_f/Dt [m/s^2], the
-    relative-pressure force -V_p grad p [N] and the porosity eps [-] at the centre."""
+    relative-pressure force -V_p grad p [N] and the porosity eps [-] (:func:`sphere_porosity`)."""
 
     velocity: wp.array(dtype=wp.vec3)
     acceleration: wp.array(dtype=wp.vec3)
@@ -353,11 +399,13 @@ def sample_fluid(
     bu, su, tu = pad_stencil(grid, origin, x, 0)
     bv, sv, tv = pad_stencil(grid, origin, x, 1)
     bw, sw, tw = pad_stencil(grid, origin, x, 2)
-    uf = wp.vec3(
+    eps = sphere_porosity(grid, origin, porosity_pad, x, r)
+    q = wp.vec3(  # superficial
         trilinear(velocity_pad.u, bu, su, tu),
         trilinear(velocity_pad.v, bv, sv, tv),
         trilinear(velocity_pad.w, bw, sw, tw),
     )
+    uf = q / eps
     grad_p = wp.vec3(
         trilinear(grad_p_pad.u, bu, su, tu), trilinear(grad_p_pad.v, bv, sv, tv), trilinear(grad_p_pad.w, bw, sw, tw)
     )
@@ -367,8 +415,7 @@ def sample_fluid(
     at_particles_inout.velocity[i] = uf
     at_particles_inout.acceleration[i] = a_f
     at_particles_inout.pressure_force[i] = -float(pressure_force) * (4.0 / 3.0 * wp.pi * r * r * r) * grad_p
-    bc, sc, tc = pad_stencil(grid, origin, x, -1)
-    at_particles_inout.porosity[i] = trilinear(porosity_pad, bc, sc, tc)
+    at_particles_inout.porosity[i] = eps
 
 
 @stage

@@ -215,6 +215,7 @@ class Coupling:
                 f.mac_grid,
                 self.pad_maps,
                 faces(fs.face_velocity),
+                faces(fs.face_porosity),
                 flat(fs.cell_p),
                 flat(p_ex),
                 flat(fs.cell_porosity),

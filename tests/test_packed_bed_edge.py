@@ -1,0 +1,41 @@
+"""The packed bed's edge: what the beads of the cells across the bed's top and bottom see, and the
+pressure drop across the whole bed (scenes/packed_bed.py on its default grid: 4 mm cells, 8 cells of
+fixed 0.999 mm spheres on a 1 mm simple cubic lattice, 3 clear-water cells below and above).
+
+The bed's edges lie on cell faces and no sphere crosses them, so every cell of the bed holds the
+lattice's porosity eps = 1 - pi d^3 / (6 s^3) and the clear cells 1; the flux eps u of the column is
+the inflow U through every face (continuity).  A bead anywhere in the bed is in the bed's pores: it
+must see eps and the interstitial velocity U / eps, at the edges as in the interior, and the whole
+bed's drop is then Ergun's gradient times its length, less the half cell at each end where the
+face's control volume straddles the edge (docs/model.md, "The bed's edge": 4.4 %).
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from warpdem.scenes import packed_bed
+
+U = 1.0e-3  # Re_p = 1
+
+
+def test_bed_edge(device):
+    """Every bead, the layers next to the bed's top and bottom included, sees the lattice's porosity
+    (to 1e-5) and the interstitial velocity U / eps (to 1e-4 relative); at steady state the drop
+    across the whole bed (between the clear-water cells next to it) is within 5 % of Ergun's gradient
+    x the bed's length, and the interior gradient within 0.1 % of Ergun's (5 % in test_coupling.py)."""
+    p = packed_bed.Params()
+    sim = packed_bed.simulation(p, U, device)
+    st = packed_bed.steady_state(sim, p)
+    s = sim.state_data
+    eps_p = s.particle_porosity.numpy().astype(np.float64)
+    u_p = s.particle_fluid_velocity.numpy().astype(np.float64)
+    eps = 1.0 - math.pi * p.diameter**3 / (6.0 * p.lattice_spacing**3)
+    np.testing.assert_allclose(eps_p, eps, atol=1e-5)
+    np.testing.assert_allclose(u_p[:, 2], U / eps, rtol=1e-4)
+    np.testing.assert_allclose(u_p[:, :2], 0.0, atol=1e-6 * U)
+    assert st["steady"]
+    length = p.bed_cells * p.cell
+    assert st["pressure_drop"] == pytest.approx(packed_bed.ergun_gradient(U, st["bed_porosity"], p) * length, rel=0.05)
+    assert st["gradient"] == pytest.approx(packed_bed.ergun_gradient(U, st["porosity"], p), rel=1e-3)

@@ -10,8 +10,9 @@ seed paper's F_p and F_M after Shigematsu 1998).  Conventions:
   fluid's boundary ghosts) divided by that eps.  Both are continuous in the particle's position
   and exact at a sharp porosity edge on a face (a packed bed's top): the superficial velocity is
   continuous across the edge where the interstitial one jumps, and a bead inside the bed sees the
-  bed's porosity, where trilinear interpolation from the cell centres gave it a mix of the bed's
-  and the clear water's and 10 % less drag over the bed (docs/model.md, "The bed's edge").
+  bed's porosity, where trilinear interpolation from the cell centres gave the beads within half a
+  cell of the edge a mix of the bed's and the clear water's (docs/model.md, "The bed's edge": the
+  packed bed's whole drop was 0.897 of Ergun's, now 0.956).
 * Drag on a particle:  F_d = gamma (u_f - v_p),  gamma = beta V_p / (1 - eps)  [kg/s],
   beta the momentum-exchange coefficient per unit mixture volume [kg/(m^3 s)]:
 

@@ -19,11 +19,15 @@ cell pressures (pressure minus the hydrostatic part) give
 
 The drag law (Ergun for eps <= 0.8) is the same equation written per particle, so agreement tests the
 coupling -- porosity, interpolation, implicit drag and its return to the fluid, and HSMAC -- from
-the viscous (Re_p = U d / nu = 0.1) to the inertial regime (Re_p = 30).  Measured (defaults, CPU):
-the interior gradient equals Ergun's to 4e-6 at every U; the whole-bed drop is 0.897 of Ergun's
-gradient x bed length at every U, because over half a cell at each end of the bed the particles see
-a porosity interpolated toward the clear water's and get less drag (the edge effect that
-scenes/fluidized_bed.py measures against the cell height).
+the viscous (Re_p = U d / nu = 0.1) to the inertial regime (Re_p = 30).  Measured (defaults, CPU,
+2026-12-25): the interior gradient equals Ergun's to 1.3e-6 at every U; the whole-bed drop is
+0.9559-0.9566 of Ergun's gradient x bed length (U = 1e-4..3e-2 m/s).  Every bead, those next to the
+bed's ends included, sees the bed's porosity and U / eps (kernels/coupling.py: the porosity of the
+cells its volume lies in, the superficial velocity over it); the 4.4 % left is the face on each end,
+whose control volume is half bed, half clear water: the fluid balances the drag there at the face's
+porosity (1 + eps) / 2, so the whole-bed drop is 1 - (h / L)(1 - eps) / (1 + eps) of Ergun's
+(docs/model.md, "The bed's edge"; interpolating porosity and interstitial velocity trilinearly
+gave 0.897).
 
 Outputs in OUT: ``pressure_drop.csv`` (per U: gradient and drop, Ergun's, ratios, porosity, Re_p),
 ``packed_bed.png`` (gradient against U with the Ergun curve), ``packed_bed.usdc`` (frame k: the

@@ -6,8 +6,12 @@ The bed's edges lie on cell faces and no sphere crosses them, so every cell of t
 lattice's porosity eps = 1 - pi d^3 / (6 s^3) and the clear cells 1; the flux eps u of the column is
 the inflow U through every face (continuity).  A bead anywhere in the bed is in the bed's pores: it
 must see eps and the interstitial velocity U / eps, at the edges as in the interior, and the whole
-bed's drop is then Ergun's gradient times its length, less the half cell at each end where the
-face's control volume straddles the edge (docs/model.md, "The bed's edge": 4.4 %).
+bed's drop is then Ergun's gradient times its length, less what the two faces on the bed's ends
+miss: their control volumes are half bed, half clear water, and the fluid balances the drag given to
+them at the face's porosity (1 + eps) / 2 instead of eps, so each keeps 2 eps / (1 + eps) of its
+half cell's drop and the whole bed 1 - (h / L)(1 - eps) / (1 + eps) = 0.9558 of Ergun x L
+(docs/model.md, "The bed's edge"; interpolating eps and the interstitial velocity trilinearly gave
+0.897, the edge beads seeing eps = 0.674 and 0.543).
 """
 
 import math
@@ -24,7 +28,8 @@ def test_bed_edge(device):
     """Every bead, the layers next to the bed's top and bottom included, sees the lattice's porosity
     (to 1e-5) and the interstitial velocity U / eps (to 1e-4 relative); at steady state the drop
     across the whole bed (between the clear-water cells next to it) is within 5 % of Ergun's gradient
-    x the bed's length, and the interior gradient within 0.1 % of Ergun's (5 % in test_coupling.py)."""
+    x the bed's length, and within 1e-3 of the edge faces' 1 - (h / L)(1 - eps) / (1 + eps) of it; the
+    interior gradient within 0.1 % of Ergun's (5 % in test_coupling.py)."""
     p = packed_bed.Params()
     sim = packed_bed.simulation(p, U, device)
     st = packed_bed.steady_state(sim, p)
@@ -37,5 +42,8 @@ def test_bed_edge(device):
     np.testing.assert_allclose(u_p[:, :2], 0.0, atol=1e-6 * U)
     assert st["steady"]
     length = p.bed_cells * p.cell
-    assert st["pressure_drop"] == pytest.approx(packed_bed.ergun_gradient(U, st["bed_porosity"], p) * length, rel=0.05)
+    ergun_drop = packed_bed.ergun_gradient(U, st["bed_porosity"], p) * length
+    assert st["pressure_drop"] == pytest.approx(ergun_drop, rel=0.05)
+    edge_faces = 1.0 - p.cell / length * (1.0 - eps) / (1.0 + eps)
+    assert st["pressure_drop"] / ergun_drop == pytest.approx(edge_faces, rel=1e-3)
     assert st["gradient"] == pytest.approx(packed_bed.ergun_gradient(U, st["porosity"], p), rel=1e-3)

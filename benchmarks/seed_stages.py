@@ -22,7 +22,6 @@ from seed_common import add_case_arguments, running_case, start
 from warpdem import precision
 from warpdem.dem import eval_contact_forces, integrate, tick, update_neighbors
 from warpdem.fluid_step import hsmac_solve, predict
-from warpdem.kernels.coupling import pad_fields
 from warpdem.persistent import PersistentSteps
 
 
@@ -91,19 +90,7 @@ def main() -> None:
     timeit("6 predictor", lambda k: predict(f, s.fluid, s.fluid.face_porosity_prev))
     timeit("7 HSMAC", lambda k: hsmac_solve(f, s.fluid, commit_porosity=True))
     timeit("fluid sample (pads + kernel)", lambda k: c.sample(s))
-    flat = f.flat_view
-    timeit(
-        "  pads",
-        lambda k: wp.launch(
-            pad_fields,
-            dim=c.pad_total,
-            inputs=[f.mac_grid, c.pad_maps, f.face_field(s.fluid.face_velocity), f.face_field(s.fluid.face_porosity)]
-            + [flat(s.fluid.cell_p)]
-            + [flat(c.zero_p_ex if s.cell_p_ex is None else s.cell_p_ex), flat(s.fluid.cell_porosity)],
-            outputs=[f.face_field(c.velocity_pad), f.face_field(c.pressure_gradient_pad), flat(c.porosity_pad)],
-            device=dev,
-        ),
-    )
+    timeit("  pads", lambda k: c.pad(s))
     timeit("clock", lambda k: tick(s))
 
 

@@ -3,16 +3,22 @@
 Unresolved CFD--DEM (e.g. Zhu, Zhou, Yang & Yu 2007, Chem. Eng. Sci. 62, 3378; the
 seed paper's F_p and F_M after Shigematsu 1998).  Conventions:
 
-* eps, the porosity a particle sees, is the mean porosity of the cells its volume lies in, each
-  weighted by the fraction of the volume there (the overlap with which the porosity stage gave the
-  cells that volume: :func:`sphere_porosity`); u_f, the interstitial fluid velocity, is the
-  superficial velocity eps u interpolated to the centre from the MAC faces (trilinear, with the
-  fluid's boundary ghosts) divided by that eps.  Both are continuous in the particle's position
-  and exact at a sharp porosity edge on a face (a packed bed's top): the superficial velocity is
-  continuous across the edge where the interstitial one jumps, and a bead inside the bed sees the
-  bed's porosity, where trilinear interpolation from the cell centres gave the beads within half a
-  cell of the edge a mix of the bed's and the clear water's (docs/model.md, "The bed's edge": the
-  packed bed's whole drop was 0.897 of Ergun's, now 0.956).
+* The fluid a particle sees, u_f (interstitial velocity) and eps (porosity), is read one of two ways
+  (``FluidForceLaw.particle_fluid``):
+
+  - PARTICLE_FLUID_CENTRE: eps interpolated trilinearly from the cell centres (zero-gradient at the
+    boundary), u_f the interstitial face velocities interpolated trilinearly to the centre (with the
+    fluid's boundary ghosts);
+  - PARTICLE_FLUID_VOLUME: eps the mean porosity of the cells the particle's volume lies in, each
+    weighted by the fraction of the volume there (the overlap with which the porosity stage gave the
+    cells that volume: :func:`sphere_porosity`), u_f the superficial velocity eps u interpolated
+    trilinearly from the faces divided by that eps.  Exact at a sharp porosity edge on a face (a
+    packed bed's top): the superficial velocity is continuous across the edge where the interstitial
+    one jumps, and a bead inside the bed sees the bed's porosity, where the centre reading gives the
+    beads within half a cell of the edge a mix of the bed's and the clear water's (docs/model.md,
+    "The bed's edge": the packed bed's whole drop is 0.956 of Ergun's, 0.897 with the centre reading).
+
+  Both are continuous in the particle's position.
 * Drag on a particle:  F_d = gamma (u_f - v_p),  gamma = beta V_p / (1 - eps)  [kg/s],
   beta the momentum-exchange coefficient per unit mixture volume [kg/(m^3 s)]:
 
@@ -64,6 +70,26 @@ from .stage import stage
 DRAG_ERGUN_WEN_YU = wp.constant(0)
 DRAG_DI_FELICE = wp.constant(1)
 DRAG_NONE = wp.constant(2)
+
+PARTICLE_FLUID_CENTRE = wp.constant(0)  # eps and interstitial u from the cell centres and faces ("centre")
+PARTICLE_FLUID_VOLUME = wp.constant(1)  # eps of the particle's cells, superficial u over it ("volume")
+
+
+@wp.struct
+class FluidForceLaw:
+    """The constants of the fluid forces in the integrator and the fluid sample: ``coupled`` (0: no
+    fluid), the drag law (DRAG_*), the fluid density rho_f [kg/m^3], kinematic viscosity nu [m^2/s],
+    the added-mass coefficient C_M [-], ``buoyancy`` (1: buoyancy acts; set with the sampled pressure
+    force, ``CouplingConfig.pressure_force``) and ``particle_fluid``, how a particle reads the fluid's
+    porosity and velocity (PARTICLE_FLUID_*: :func:`pad_fields`, :func:`sample_fluid`)."""
+
+    coupled: int
+    drag_law: int
+    density: float
+    viscosity: float
+    added_mass_coefficient: float
+    buoyancy: int
+    particle_fluid: int
 
 
 @wp.func
@@ -214,6 +240,7 @@ def pad_fields(
     t: int,  # pad entry
     grid: MacGrid,
     maps: PadMaps,
+    law: FluidForceLaw,
     # State in (flat):
     velocity: FaceField,
     face_porosity: FaceField,
@@ -225,10 +252,11 @@ def pad_fields(
     grad_p_pad_out: FaceField,
     porosity_pad_out: wp.array(dtype=float),
 ):
-    """Superficial face velocities eps u (a ghost's eps that of the face it mirrors), gradients of the
-    pressure the particles feel (the fluid's relative pressure plus the paper's separate p_ex, zero in
-    the other pore-pressure models) and cell porosity with their ghost layer (one launch over every pad
-    entry; :class:`PadMaps`)."""
+    """Face velocities (interstitial u, or superficial eps u for ``law.particle_fluid`` =
+    PARTICLE_FLUID_VOLUME, a ghost's eps that of the face it mirrors), gradients of the pressure the
+    particles feel (the fluid's relative pressure plus the paper's separate p_ex, zero in the other
+    pore-pressure models) and cell porosity with their ghost layer (one launch over every pad entry;
+    :class:`PadMaps`)."""
     c, begin = pad_segment(maps, t)
     e = maps.index[t]
     if c == 3:
@@ -237,7 +265,9 @@ def pad_fields(
     wt = maps.weight[t]
     grad = wt[2] * (cell_p[e[1]] + cell_p_ex[e[1]]) - wt[3] * (cell_p[e[2]] + cell_p_ex[e[2]]) + wt[4]
     u = wt[0] * face_load(velocity, c, e[0]) + wt[1]
-    face_store(velocity_pad_out, c, t - begin, face_load(face_porosity, c, e[0]) * u)
+    if law.particle_fluid == PARTICLE_FLUID_VOLUME:
+        u = face_load(face_porosity, c, e[0]) * u  # superficial
+    face_store(velocity_pad_out, c, t - begin, u)
     face_store(grad_p_pad_out, c, t - begin, grad)
 
 
@@ -349,25 +379,10 @@ def sphere_porosity(grid: MacGrid, origin: wp.vec3, porosity_pad: wp.array(dtype
 
 
 @wp.struct
-class FluidForceLaw:
-    """The constants of the fluid forces in the integrator: ``coupled`` (0: no fluid), the drag law
-    (DRAG_*), the fluid density rho_f [kg/m^3], kinematic viscosity nu [m^2/s], the added-mass
-    coefficient C_M [-] and ``buoyancy`` (1: buoyancy acts; set with the sampled pressure force,
-    ``CouplingConfig.pressure_force``)."""
-
-    coupled: int
-    drag_law: int
-    density: float
-    viscosity: float
-    added_mass_coefficient: float
-    buoyancy: int
-
-
-@wp.struct
 class FluidAtParticles:
     """The fluid as each particle sees it over a fluid interval (:func:`sample_fluid`, read by the
     integrator): the interstitial velocity u_f [m/s], its rate of change Du_f/Dt [m/s^2], the
-    relative-pressure force -V_p grad p [N] and the porosity eps [-] (:func:`sphere_porosity`)."""
+    relative-pressure force -V_p grad p [N] and the porosity eps [-] (``FluidForceLaw.particle_fluid``)."""
 
     velocity: wp.array(dtype=wp.vec3)
     acceleration: wp.array(dtype=wp.vec3)
@@ -382,6 +397,7 @@ def sample_fluid(
     grid: MacGrid,
     origin: wp.vec3,
     particle_radius: wp.array(dtype=float),
+    law: FluidForceLaw,
     fluid_dt_in: wp.array(dtype=float),
     first: int,
     pressure_force: int,
@@ -400,13 +416,18 @@ def sample_fluid(
     bu, su, tu = pad_stencil(grid, origin, x, 0)
     bv, sv, tv = pad_stencil(grid, origin, x, 1)
     bw, sw, tw = pad_stencil(grid, origin, x, 2)
-    eps = sphere_porosity(grid, origin, porosity_pad, x, r)
-    q = wp.vec3(  # superficial
+    uf = wp.vec3(  # interstitial, or superficial (see pad_fields)
         trilinear(velocity_pad.u, bu, su, tu),
         trilinear(velocity_pad.v, bv, sv, tv),
         trilinear(velocity_pad.w, bw, sw, tw),
     )
-    uf = q / eps
+    eps = float(0.0)
+    if law.particle_fluid == PARTICLE_FLUID_VOLUME:
+        eps = sphere_porosity(grid, origin, porosity_pad, x, r)
+        uf = uf / eps
+    else:
+        bc, sc, tc = pad_stencil(grid, origin, x, -1)
+        eps = trilinear(porosity_pad, bc, sc, tc)
     grad_p = wp.vec3(
         trilinear(grad_p_pad.u, bu, su, tu), trilinear(grad_p_pad.v, bv, sv, tv), trilinear(grad_p_pad.w, bw, sw, tw)
     )

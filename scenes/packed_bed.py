@@ -19,15 +19,18 @@ cell pressures (pressure minus the hydrostatic part) give
 
 The drag law (Ergun for eps <= 0.8) is the same equation written per particle, so agreement tests the
 coupling -- porosity, interpolation, implicit drag and its return to the fluid, and HSMAC -- from
-the viscous (Re_p = U d / nu = 0.1) to the inertial regime (Re_p = 30).  Measured (defaults, CPU,
+the viscous (Re_p = U d / nu = 0.1) to the inertial regime (Re_p = 30).  The scene runs the coupling's
+"volume" reading (``particle_fluid``; CouplingConfig's default is "centre").  Measured (defaults, CPU,
 2026-12-25): the interior gradient equals Ergun's to 1.3e-6 at every U; the whole-bed drop is
 0.9559-0.9566 of Ergun's gradient x bed length (U = 1e-4..3e-2 m/s).  Every bead, those next to the
 bed's ends included, sees the bed's porosity and U / eps (kernels/coupling.py: the porosity of the
 cells its volume lies in, the superficial velocity over it); the 4.4 % left is the face on each end,
 whose control volume is half bed, half clear water: the fluid balances the drag there at the face's
 porosity (1 + eps) / 2, so the whole-bed drop is 1 - (h / L)(1 - eps) / (1 + eps) of Ergun's
-(docs/model.md, "The bed's edge"; interpolating porosity and interstitial velocity trilinearly
-gave 0.897).
+(docs/model.md, "The bed's edge").  With ``particle_fluid = "centre"`` (porosity and interstitial
+velocity interpolated trilinearly) the interior gradient equals Ergun's to 4e-6 and the whole-bed
+drop is 0.897 of Ergun x L: the beads within half a cell of the bed's ends see a porosity
+interpolated toward the clear water's and get less drag.
 
 Outputs in OUT: ``pressure_drop.csv`` (per U: gradient and drop, Ergun's, ratios, porosity, Re_p),
 ``packed_bed.png`` (gradient against U with the Ergun curve), ``packed_bed.usdc`` (frame k: the
@@ -44,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 import warpdem as wd
-from warpdem.coupling import CouplingConfig
+from warpdem.coupling import PARTICLE_FLUID, CouplingConfig
 from warpdem.errors import ConfigError
 from warpdem.figures import pyplot, save_figure
 from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid
@@ -69,6 +72,11 @@ class Params:
     )
     fluid_density: float = param(1000.0, "fluid density rho_f [kg/m^3]", gt=0)
     viscosity: float = param(1.0e-6, "kinematic viscosity nu [m^2/s]", gt=0)
+    particle_fluid: str = param(
+        "volume",
+        "how a bead reads the fluid's porosity and velocity (CouplingConfig.particle_fluid)",
+        choices=tuple(PARTICLE_FLUID),
+    )
     superficial_velocities: tuple = param(
         (1.0e-4, 3.0e-4, 1.0e-3, 3.0e-3, 1.0e-2, 3.0e-2), "superficial inflow velocities U [m/s]", gt=0
     )
@@ -126,7 +134,7 @@ def simulation(p: Params, u_s: float, device: str) -> wd.Simulation:
     x = np.array([[a, b_, c] for c in az for b_ in ax for a in ax])
     b = wd.SceneBuilder()
     b.add_particles(x, 0.5 * p.diameter, wd.Material(1e7, 0.3, p.particle_density), fixed=True)
-    b.set_fluid(grid, cfg, CouplingConfig())
+    b.set_fluid(grid, cfg, CouplingConfig(particle_fluid=p.particle_fluid))
     dt = min(0.2 * h / max(u_s / 0.4, 1e-9), 0.1 * h * h / p.viscosity, 2e-3)
     return wd.Simulation(b.finalize(device=device), dt=dt, gravity=(0.0, 0.0, -9.81))
 

@@ -23,9 +23,12 @@ from .kernels.coupling import (
     DRAG_DI_FELICE,
     DRAG_ERGUN_WEN_YU,
     DRAG_NONE,
+    PARTICLE_FLUID_CENTRE,
+    PARTICLE_FLUID_VOLUME,
     SOURCE_FULL,
     SOURCE_GATED,
     SOURCE_NONE,
+    FluidForceLaw,
     PadMaps,
     build_pad_maps,
     face_porosity_from_cells,
@@ -44,6 +47,7 @@ from .precision import real, vec3
 
 DRAG_LAWS = {"ergun_wen_yu": DRAG_ERGUN_WEN_YU, "di_felice": DRAG_DI_FELICE, "none": DRAG_NONE}
 VOLUME_SOURCES = ("full", "gated", "none")
+PARTICLE_FLUID = {"centre": PARTICLE_FLUID_CENTRE, "volume": PARTICLE_FLUID_VOLUME}
 
 
 @dataclass(frozen=True)
@@ -62,6 +66,14 @@ class CouplingConfig:
     pressure_gradient_force with pressure_force: include the gradient of the pressure relative to the
                             frame-hydrostatic one (dynamic and excess, p_ex); false keeps buoyancy alone
                             (a diagnostic: what the p_ex field's push on the particles does; not the seed)
+    particle_fluid          how a particle reads the fluid's porosity eps [-] and interstitial velocity u_f
+                            [m/s] (drag, added mass; kernels/coupling.py):
+                            "centre" (default): eps interpolated trilinearly from the cell centres, u_f from
+                            the faces' interstitial velocities;
+                            "volume": eps the mean porosity of the cells the particle's volume lies in,
+                            weighted by the fraction of its volume in each, u_f the superficial velocity
+                            eps u interpolated from the faces divided by that eps (exact at a sharp
+                            porosity edge on a face: docs/model.md, "The bed's edge")
     """
 
     drag: str = "ergun_wen_yu"
@@ -70,6 +82,7 @@ class CouplingConfig:
     volume_source: str = "full"
     pressure_force: bool = True
     pressure_gradient_force: bool = True
+    particle_fluid: str = "centre"
 
     def __post_init__(self) -> None:
         if self.drag not in DRAG_LAWS:
@@ -81,6 +94,10 @@ class CouplingConfig:
                 raise ConfigError(f"CouplingConfig.{name} = {getattr(self, name)!r} must be True or False")
         if self.volume_source not in VOLUME_SOURCES:
             raise ConfigError(f"CouplingConfig.volume_source = {self.volume_source!r} must be one of {VOLUME_SOURCES}")
+        if self.particle_fluid not in PARTICLE_FLUID:
+            raise ConfigError(
+                f"CouplingConfig.particle_fluid = {self.particle_fluid!r} must be one of {tuple(PARTICLE_FLUID)}"
+            )
 
 
 class Coupling:
@@ -178,8 +195,8 @@ class Coupling:
 
     # ------------------------------------------------------------------ stage 3
     def force_law(self) -> dict:
-        """The fields of the integrator's ``FluidForceLaw`` (kernels/coupling.py): drag law, rho_f, nu,
-        C_M, buoyancy."""
+        """The fields of the ``FluidForceLaw`` of the integrator and the fluid sample (kernels/coupling.py):
+        drag law, rho_f, nu, C_M, buoyancy, the particles' reading of the fluid."""
         f, cfg = self.fluid.config, self.config
         return dict(
             coupled=1,
@@ -188,6 +205,7 @@ class Coupling:
             viscosity=f.viscosity,
             added_mass_coefficient=cfg.added_mass_coefficient,
             buoyancy=int(cfg.pressure_force),
+            particle_fluid=PARTICLE_FLUID[cfg.particle_fluid],
         )
 
     def _make_pad_maps(self, face_sizes: list[int], cell_size: int) -> PadMaps:
@@ -203,9 +221,9 @@ class Coupling:
         self.pad_total, self._face_pad_total = total, int(starts[2])
         return maps
 
-    def sample(self, state, first: bool = False) -> None:
-        """After a fluid step: the fluid velocity, acceleration, porosity and pressure force at each particle."""
-        f, m, fs = self.fluid, self.model, state.fluid
+    def pad(self, state) -> None:
+        """The fields the particles sample, with their ghost layer (kernels/coupling.py: pad_fields)."""
+        f, fs = self.fluid, state.fluid
         flat, faces = f.flat_view, f.face_field
         p_ex = self.zero_p_ex if state.cell_p_ex is None else state.cell_p_ex
         ops.launch(
@@ -214,6 +232,7 @@ class Coupling:
             inputs=[
                 f.mac_grid,
                 self.pad_maps,
+                ops.struct(state.arguments, FluidForceLaw, **self.force_law()),
                 faces(fs.face_velocity),
                 faces(fs.face_porosity),
                 flat(fs.cell_p),
@@ -221,8 +240,13 @@ class Coupling:
                 flat(fs.cell_porosity),
             ],
             outputs=[faces(self.velocity_pad), faces(self.pressure_gradient_pad), flat(self.porosity_pad)],
-            device=m.device,
+            device=self.model.device,
         )
+
+    def sample(self, state, first: bool = False) -> None:
+        """After a fluid step: the fluid velocity, acceleration, porosity and pressure force at each particle."""
+        f, m = self.fluid, self.model
+        self.pad(state)
         ops.launch(
             sample_fluid,
             dim=m.particle_count,
@@ -230,13 +254,14 @@ class Coupling:
                 f.mac_grid,
                 self.origin,
                 m.particle_radius,
+                ops.struct(state.arguments, FluidForceLaw, **self.force_law()),
                 self.interval_dt,
                 int(first),
                 int(self.config.pressure_force and self.config.pressure_gradient_force),
                 state.particle_x,
-                faces(self.velocity_pad),
-                faces(self.pressure_gradient_pad),
-                flat(self.porosity_pad),
+                f.face_field(self.velocity_pad),
+                f.face_field(self.pressure_gradient_pad),
+                f.flat_view(self.porosity_pad),
             ],
             outputs=[fluid_at_particles(state)],
             device=m.device,

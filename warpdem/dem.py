@@ -33,7 +33,9 @@ ALL_PAIRS_MAX = 2048
 #: initial particles per cell of the cell list (grown on overflow)
 CELL_CAPACITY = 16
 #: the integrator's FluidForceLaw without a fluid
-NO_FLUID_FORCES = dict(coupled=0, drag_law=0, density=1.0, viscosity=0.0, added_mass_coefficient=0.0, buoyancy=0)
+NO_FLUID_FORCES = dict(
+    coupled=0, drag_law=0, density=1.0, viscosity=0.0, added_mass_coefficient=0.0, buoyancy=0, particle_fluid=0
+)
 
 
 # ---------------------------------------------------------------------- 1 neighbours

@@ -419,7 +419,7 @@ class State:
     particle_fluid_velocity      vec3 [m/s], interstitial fluid velocity at the centre
     particle_fluid_acceleration  vec3 [m/s^2], its rate of change over the last fluid step
     particle_pressure_force      vec3 [N], -V_p grad p of the relative pressure (buoyancy is added per step)
-    particle_porosity            float [-], porosity the particle sees (kernels/coupling.py: sphere_porosity)
+    particle_porosity            float [-], porosity the particle sees (CouplingConfig.particle_fluid)
     particle_exchange_impulse    vec3 [N s], drag + added-mass impulse since the last fluid step
 
     Pore pressure (warpdem/pore_pressure.py):

@@ -28,8 +28,8 @@ cells its volume lies in, the superficial velocity over it); the 4.4 % left is t
 whose control volume is half bed, half clear water: the fluid balances the drag there at the face's
 porosity (1 + eps) / 2, so the whole-bed drop is 1 - (h / L)(1 - eps) / (1 + eps) of Ergun's
 (docs/model.md, "The bed's edge").  With ``particle_fluid = "centre"`` (porosity and interstitial
-velocity interpolated trilinearly) the interior gradient equals Ergun's to 4e-6 and the whole-bed
-drop is 0.897 of Ergun x L: the beads within half a cell of the bed's ends see a porosity
+velocity interpolated trilinearly) the interior gradient equals Ergun's to 1.4e-6 and the whole-bed
+drop is 0.8966-0.8970 of Ergun x L: the beads within half a cell of the bed's ends see a porosity
 interpolated toward the clear water's and get less drag.
 
 Outputs in OUT: ``pressure_drop.csv`` (per U: gradient and drop, Ergun's, ratios, porosity, Re_p),

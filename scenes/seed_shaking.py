@@ -116,6 +116,8 @@ class Params(deposit.Params):
         if self.shaking == "kinematic":
             self.check_table_travel()
         check_step_kernel(self.step_kernel, self.block_dim)  # before the deposition, not after it
+        if self.packing:  # a packing file that cannot be used is refused before anything is written
+            given_packing(self)
         for t in self.figure_times:
             if not 0.0 <= t <= self.duration:
                 raise ConfigError(f"figure_times entry {t} s must lie in [0, duration = {self.duration} s]")
@@ -175,14 +177,7 @@ def settled_packing(p: Params, out: Path, device: str, quiet: bool) -> tuple[dic
     reported, moved aside and made again), else a new deposition."""
     dp = deposit_params(p, preparation=True)
     if p.packing:
-        data = deposit.load_packing(p.packing)
-        differ = deposit.packing_differences(data, dp)
-        if differ:
-            raise ConfigError(
-                f"packing = {p.packing!r} was made for another deposition: {'; '.join(differ)} (set these "
-                "parameters to the packing's, or leave packing empty to deposit one)"
-            )
-        return data, p.packing
+        return given_packing(p), p.packing
     path = Path(prepare_key(p))
     if path.exists():
         try:
@@ -204,6 +199,19 @@ def settled_packing(p: Params, out: Path, device: str, quiet: bool) -> tuple[dic
     shutil.copyfile(folder / "packing.npz", tmp)
     os.replace(tmp, path)
     return deposit.load_packing(path), str(path)
+
+
+def given_packing(p: Params) -> dict:
+    """The packing file ``p.packing`` (npz contents), refused, saying what differs, when it was made for
+    other deposition parameters or another build."""
+    data = deposit.load_packing(p.packing)
+    differ = deposit.packing_differences(data, deposit_params(p, preparation=True))
+    if differ:
+        raise ConfigError(
+            f"packing = {p.packing!r} was made for another deposition: {'; '.join(differ)} (set these "
+            "parameters to the packing's, or leave packing empty to deposit one)"
+        )
+    return data
 
 
 def start_from_packing(sim, packing: dict) -> None:

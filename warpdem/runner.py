@@ -45,6 +45,32 @@ def run_identity() -> dict | None:
     return getattr(_identity, "value", None)
 
 
+def refuse_other_run(data: dict, path, identity: dict | None) -> None:
+    """Refuse the checkpoint ``data`` (read from ``path``) when the run it stores (its ``meta_identity``:
+    the build, the scene, every parameter) is not ``identity`` (with this process's build), naming what
+    differs ('key = A in the checkpoint, B here')."""
+    import json
+
+    from .files import differences
+    from .precision import PRECISION
+
+    theirs = json.loads(str(data["meta_identity"]))
+    differ = differences(theirs, {"build": PRECISION, **(identity or {})}, "checkpoint")
+    if differ:
+        raise ConfigError(f"checkpoint {path} belongs to another run: {'; '.join(differ)}")
+
+
+def check_resume(path, identity: dict | None) -> None:
+    """What a resume from the checkpoint ``path`` is refused for, checked before anything is written: a
+    file that is not a whole checkpoint of this format (warpdem/files.py), or one of another run
+    (:func:`refuse_other_run`).  Its arrays are read again by
+    :meth:`warpdem.simulation.Simulation.load_checkpoint`."""
+    from .files import load_checked_npz
+    from .simulation import CHECKPOINT_FORMAT
+
+    refuse_other_run(load_checked_npz(path, "checkpoint", CHECKPOINT_FORMAT), path, identity)
+
+
 def set_current_batch(batch) -> None:
     """The batch (warpdem.ensemble.Batch) that this thread's new simulations hand their steps to."""
     _identity.batch = batch
@@ -270,6 +296,7 @@ def run_frames(
     checkpoint: str | os.PathLike | None = None,
     checkpoint_every: int = 20,
     resume: str | os.PathLike | None = None,
+    on_start: Callable[[], None] | None = None,
 ) -> RunStats:
     """Advance ``sim`` to time ``until`` [s], calling ``on_frame(sim, k)`` every ``frame_interval`` [s]
     (more than half a time step: a frame every round(frame_interval / dt) steps).
@@ -279,7 +306,8 @@ def run_frames(
     the simulation, ``history`` and the frame counter -- is saved every ``checkpoint_every`` frames
     and at the end, with ``record`` (a :class:`FrameRecord` the caller fills at its frames) if given;
     ``resume`` (a path written that way) continues a run from its checkpoint, history and record
-    included.
+    included.  ``on_start()`` is called once every check that can refuse the run (the checkpoint, the
+    frame interval) has passed, before the first frame.
     On SIGINT/SIGTERM the current frame is finished, the checkpoint written, and :class:`Interrupted`
     raised.
     """
@@ -312,6 +340,8 @@ def run_frames(
             sim.save_checkpoint(checkpoint, extra, identity=run_identity())
 
     stats = RunStats()
+    if on_start is not None:
+        on_start()
     if on_frame is not None and resume is None:
         on_frame(sim, frame)
     start = time.perf_counter()
@@ -376,8 +406,10 @@ def run_scene_frames(
     """:func:`run_frames` for a scene writing into the folder ``out``: the checkpoint is
     ``out/checkpoint.npz``, and however the run ends (finished, an error, Ctrl-C or SIGTERM) the USD
     writer ``usd`` (if any) is closed and the outputs written: ``write_outputs(history)``, by default the
-    history as ``out/history.csv``."""
+    history as ``out/history.csv``.  A run refused before its first frame (a checkpoint of another run)
+    writes nothing: the folder's files stay as they were."""
     out = Path(out)
+    started: list[bool] = []
     try:
         return run_frames(
             sim,
@@ -390,11 +422,13 @@ def run_scene_frames(
             record=record,
             checkpoint=out / "checkpoint.npz",
             resume=resume,
+            on_start=lambda: started.append(True),
         )
     finally:
-        if usd is not None:
-            usd.close()
-        if write_outputs is None:
-            history.write_csv(out / "history.csv")
-        else:
-            write_outputs(history)
+        if started:
+            if usd is not None:
+                usd.close()
+            if write_outputs is None:
+                history.write_csv(out / "history.csv")
+            else:
+                write_outputs(history)

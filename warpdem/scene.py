@@ -298,17 +298,32 @@ def run_scene(
     """Resolve parameters (defaults < --config < flags < --set), run the scene, write config and summary.
 
     With ``resume`` (a checkpoint in a previous run's folder) the run continues in that folder with the
-    parameters of its ``config.toml``.
+    parameters of its ``config.toml``.  Every check that can refuse the command (the parameters, the
+    device, the checkpoint, the output folder) runs before anything is written: a refused command leaves
+    the folder's files as they were.
     """
     params = scene_params(module, args, flag_overrides)
     device = resolve_device(args.device)
     if resume is not None:
+        check_resumable(module, name, params, resume)
         out = Path(resume).parent
     else:
         out = prepare_out(args.out or Path("runs") / name, args.force)
     log.info("scene %s on device %s, output in %s", name, device, out)
     kwargs = {"resume": Path(resume)} if resume is not None else {}
     return run_in_folder(module, name, params, out, device, args.quiet, **kwargs)
+
+
+def check_resumable(module, name: str, params, checkpoint) -> None:
+    """Refuse a resume from ``checkpoint`` before anything is written: a scene whose ``run`` takes no
+    ``resume``, a checkpoint that is damaged or of another run (:func:`warpdem.runner.check_resume`)."""
+    import inspect
+
+    from .runner import check_resume
+
+    if "resume" not in inspect.signature(module.run).parameters:
+        raise ConfigError(f"--resume: scene {name} does not resume (it writes no checkpoint): run it again")
+    check_resume(checkpoint, run_identity_of(name, params))
 
 
 def run_in_folder(module, name: str, params, out: Path, device: str, quiet: bool, **kwargs) -> dict:

@@ -701,17 +701,11 @@ class Simulation:
         """Restore a :meth:`save_checkpoint` file into this (identically built) simulation; returns ``extra``.
         A truncated or corrupt file, or one of another run (``identity``, the build, the particle count,
         dt) is refused with what is wrong or what differs."""
-        import json
-
-        from .files import differences, load_checked_npz
-        from .precision import PRECISION
+        from .files import load_checked_npz
+        from .runner import refuse_other_run
 
         data = load_checked_npz(path, "checkpoint", CHECKPOINT_FORMAT)
-        theirs = json.loads(str(data["meta_identity"]))
-        ours = {"build": PRECISION, **(identity or {})}
-        differ = differences(theirs, ours, "checkpoint")
-        if differ:
-            raise ConfigError(f"checkpoint {path} belongs to another run: {'; '.join(differ)}")
+        refuse_other_run(data, path, identity)
         if int(data["meta_particle_count"]) != self.model.particle_count:
             raise ConfigError(
                 f"checkpoint {path} holds {int(data['meta_particle_count'])} particles, the scene has "

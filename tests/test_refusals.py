@@ -1,0 +1,112 @@
+"""A refused command changes nothing: every refusal that can meet an existing run folder ends the command
+with status 2 and one line, and leaves every file under the folder byte for byte as it was (each file's
+SHA-256 and the set of files before and after; CPU, in process through ``warpdem.cli.main``).
+
+Reference: the contract itself (README.md, "A bad input ends the command with status 2 ...").
+"""
+
+import hashlib
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from warpdem import cli
+from warpdem.scene import params_to_toml
+
+SMALL = ["--set", "particle_count=12", "--set", "frame_interval=0.001", "--device", "cpu", "--quiet", "--no-animation"]
+
+
+def tree(folder: Path) -> dict[str, str]:
+    """{relative path: SHA-256} of every file under ``folder``, and every folder (as 'dir')."""
+    return {
+        p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "dir"
+        for p in sorted(folder.rglob("*"))
+    }
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    """A short deposition that wrote every file a run writes (checkpoint, packing, USD, ParaView, CSV)."""
+    out = tmp_path_factory.mktemp("refusals") / "run"
+    assert cli.main(["run", "deposit", *SMALL, "--set", "max_duration=0.004", "--out", str(out)]) == 0
+    return out
+
+
+@pytest.fixture
+def run_folder(finished_run, tmp_path):
+    folder = tmp_path / "D"
+    shutil.copytree(finished_run, folder)
+    return folder
+
+
+def refused(capsys, folder: Path, argv: list[str], needle: str) -> str:
+    """``warpdem *argv``: status 2, one line holding ``needle``, and ``folder`` unchanged."""
+    before = tree(folder)
+    capsys.readouterr()
+    code = cli.main(argv)
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert needle in err, err
+    assert err.strip().count("\n") == 0 and "Traceback" not in err, err
+    assert tree(folder) == before
+    return err
+
+
+def test_resume_with_other_parameters(run_folder, capsys):
+    """The reported case: --duration on a resume makes another run; config.toml and history.csv stay."""
+    ckpt = str(run_folder / "checkpoint.npz")
+    needle = "belongs to another run: params.max_duration = 0.004 in the checkpoint, 0.01 here"
+    refused(capsys, run_folder, ["run", "deposit", "--resume", ckpt, "--duration", "0.01", "--quiet"], needle)
+    needle = "params.friction = 0.25 in the checkpoint, 0.4 here"
+    refused(capsys, run_folder, ["run", "--resume", ckpt, "--set", "friction=0.4", "--quiet"], needle)
+
+
+def test_resume_from_another_scenes_checkpoint(run_folder, capsys):
+    """A deposit checkpoint in a folder whose config.toml is of settling_sphere: refused by the scene."""
+    from warpdem.scenes import settling_sphere
+
+    (run_folder / "config.toml").write_text(params_to_toml("settling_sphere", settling_sphere.Params()))
+    needle = "scene = deposit in the checkpoint, settling_sphere here"
+    refused(capsys, run_folder, ["run", "--resume", str(run_folder / "checkpoint.npz"), "--quiet"], needle)
+
+
+def test_resume_of_a_scene_that_does_not_resume(run_folder, capsys):
+    from warpdem.scenes import lid_driven_cavity
+
+    (run_folder / "config.toml").write_text(params_to_toml("lid_driven_cavity", lid_driven_cavity.Params()))
+    needle = "--resume: scene lid_driven_cavity does not resume"
+    refused(capsys, run_folder, ["run", "--resume", str(run_folder / "checkpoint.npz"), "--quiet"], needle)
+
+
+@pytest.mark.parametrize("damage", ["truncated", "changed", "packing", "foreign"])
+def test_resume_from_a_damaged_checkpoint(run_folder, capsys, damage):
+    ckpt = run_folder / "checkpoint.npz"
+    if damage == "truncated":
+        ckpt.write_bytes(ckpt.read_bytes()[: ckpt.stat().st_size // 2])
+        needle = "is truncated or not an .npz file"
+    elif damage == "changed":
+        data = dict(np.load(ckpt))
+        data["state_particle_x"] = data["state_particle_x"] + np.float32(1e-3)
+        np.savez(ckpt, **data)
+        needle = "its contents do not match its checksum"
+    elif damage == "packing":
+        shutil.copyfile(run_folder / "packing.npz", ckpt)
+        needle = "is a packing file, not a checkpoint"
+    else:
+        np.savez(ckpt, x=np.zeros(3))
+        needle = "carries no format version or checksum"
+    refused(capsys, run_folder, ["run", "--resume", str(ckpt), "--quiet"], needle)
+
+
+def test_a_non_empty_folder_without_force(run_folder, capsys):
+    refused(capsys, run_folder, ["run", "deposit", *SMALL, "--out", str(run_folder)], "pass --force to reuse it")
+
+
+def test_a_packing_of_another_deposition_with_force(run_folder, capsys):
+    """seed_shaking from the 12-bead dry packing, over the folder with --force: refused before the folder
+    is touched (the packing is checked with the parameters, not when the run starts)."""
+    packing = run_folder / "packing.npz"
+    argv = ["run", "seed_shaking", "--set", f"packing={packing}", "--out", str(run_folder), "--force"]
+    refused(capsys, run_folder, [*argv, "--device", "cpu", "--quiet"], "was made for another deposition")

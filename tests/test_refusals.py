@@ -110,3 +110,20 @@ def test_a_packing_of_another_deposition_with_force(run_folder, capsys):
     packing = run_folder / "packing.npz"
     argv = ["run", "seed_shaking", "--set", f"packing={packing}", "--out", str(run_folder), "--force"]
     refused(capsys, run_folder, [*argv, "--device", "cpu", "--quiet"], "was made for another deposition")
+
+
+def test_a_config_that_can_be_read_only_once(tmp_path, capsys):
+    """``--config <(...)``: a pipe, read once; its parameters reach the run (config.toml shows them)."""
+    import os
+
+    r, w = os.pipe()
+    os.write(w, b"friction = 0.4\nseed = 3\n")
+    os.close(w)
+    out = tmp_path / "out"
+    try:
+        argv = ["run", "deposit", "--config", f"/dev/fd/{r}", *SMALL, "--set", "max_duration=0.002"]
+        assert cli.main([*argv, "--out", str(out)]) == 0, capsys.readouterr().err
+    finally:
+        os.close(r)
+    written = (out / "config.toml").read_text()
+    assert "friction = 0.4  #" in written and "seed = 3  #" in written

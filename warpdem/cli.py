@@ -20,9 +20,18 @@ import pkgutil
 import sys
 from pathlib import Path
 
+from . import precision
 from .errors import ConfigError, SimulationError
 from .runner import Interrupted
-from .scene import add_common_arguments, load_toml, run_scene, scene_precision, select_precision
+from .scene import (
+    add_common_arguments,
+    config_data,
+    load_toml,
+    read_toml,
+    run_scene,
+    scene_precision,
+    select_precision,
+)
 
 log = logging.getLogger("warpdem")
 #: OSError numbers that mean "cannot write there" (reported in one line, status 2)
@@ -75,14 +84,14 @@ def _cmd_run(args) -> int:
         if not resume.exists() or not cfg.exists():
             raise ConfigError(f"--resume {resume}: needs the checkpoint and the config.toml of its run folder")
         args.config = str(cfg)
-        name = name or load_toml_scene(args.config)
-        args.device = args.device or load_toml_value(args.config, "device")
+        name = name or config_data(args).get("scene")
+        args.device = args.device or config_data(args).get("device")
     if args.config and name is None:
-        name = load_toml_scene(args.config)
+        name = config_data(args).get("scene")
     if name is None:
         raise ConfigError("warpdem run needs a SCENE (or --config of a previous run)")
     module, name = load_scene(name)
-    select_precision(scene_precision(module, args.device, run_precision(args)), command_line=args.command_line)
+    _select_precision(args, module, args.device)
     overrides = {}
     if args.duration is not None:
         overrides[_duration_key(module, name)] = args.duration
@@ -114,18 +123,19 @@ def _cmd_run_ensemble(args, resume: Path | None) -> int:
         if args.replicas is not None or args.sweep or args.keep is not None:
             raise ConfigError("--resume of an ensemble takes its replicas, sweeps and --keep from its ensemble.toml")
         args.config = str(resume)
-        name = name or load_toml_scene(args.config)
-        args.device = args.device or load_toml_value(args.config, "device")
-        replicas = int(load_toml_value(args.config, "replicas"))
-        sweeps = list(load_toml_value(args.config, "sweep") or [])
-        keep = load_toml_value(args.config, "keep")
+        recorded = config_data(args)
+        name = name or recorded.get("scene")
+        args.device = args.device or recorded.get("device")
+        replicas = int(recorded.get("replicas", 1))
+        sweeps = list(recorded.get("sweep") or [])
+        keep = recorded.get("keep")
     else:
         replicas, sweeps, keep = (1 if args.replicas is None else args.replicas), list(args.sweep), args.keep
     if name is None:
         raise ConfigError("warpdem run --replicas needs a SCENE")
     module, name = load_scene(name)
     devices = [d.strip() for d in (args.device or "").split(",") if d.strip()] or [None]
-    select_precision(scene_precision(module, devices[0], run_precision(args)), command_line=args.command_line)
+    _select_precision(args, module, devices[0])
     overrides = {}
     if args.duration is not None:
         overrides[_duration_key(module, name)] = args.duration
@@ -160,29 +170,25 @@ def _duration_key(module, name: str) -> str:
 
 
 def run_precision(args) -> str | None:
-    """The build a run asks for: --precision, else that of the config.toml it repeats or resumes
-    (a resumed run continues in the build it started in)."""
-    cfg = args.config
-    if args.resume:
-        cfg = str(Path(args.resume).parent / "config.toml")
-    recorded = load_toml_value(cfg, "precision") if cfg and Path(cfg).exists() else None
+    """The build a run asks for: --precision, else that of the config.toml (or ensemble.toml) it repeats
+    or resumes (a resumed run continues in the build it started in)."""
+    recorded = config_data(args).get("precision")
     if args.resume and args.precision and recorded and args.precision != recorded:
         raise ConfigError(f"--precision {args.precision}: the checkpoint was written by the {recorded} build")
     return args.precision or recorded
 
 
-def load_toml_value(path: str, key: str):
-    import tomllib
-
-    try:
-        with open(path, "rb") as f:
-            return tomllib.load(f).get(key)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: malformed TOML: {exc}") from None
-
-
-def load_toml_scene(path: str) -> str | None:
-    return load_toml_value(path, "scene")
+def _select_precision(args, module, device: str | None) -> None:
+    """Run in the build the run asks for (:func:`run_precision`, :func:`warpdem.scene.scene_precision`).
+    Another build than this process's restarts the command, which reads --config again: a --config that
+    is not a file (a pipe) could not be read twice, and is refused."""
+    requested = scene_precision(module, device, run_precision(args))
+    if requested not in (None, precision.PRECISION) and args.config and not Path(args.config).is_file():
+        raise ConfigError(
+            f"--config {args.config} is not a file, and the run restarts in the {requested} build, which reads "
+            "it again: write the parameters to a file"
+        )
+    select_precision(requested, command_line=args.command_line)
 
 
 def _cmd_info(args) -> int:
@@ -215,7 +221,7 @@ def _cmd_plot(args) -> int:
     cfg = out / "config.toml"
     if not cfg.exists():
         raise ConfigError(f"{out} holds no config.toml: not a warpdem run folder")
-    module, _ = load_scene(load_toml_scene(str(cfg)))
+    module, _ = load_scene(read_toml(cfg).get("scene"))
     if not hasattr(module, "plot"):
         raise ConfigError(f"scene {module.__name__} draws no figures")
     for path in module.plot(out):

@@ -136,16 +136,32 @@ def parse_set(items: list[str]) -> dict[str, str]:
     return out
 
 
-def load_toml(path: str | os.PathLike) -> dict[str, Any]:
-    """Parameters from a TOML file (top level, or the ``[params]`` table of a run's config.toml)."""
+def read_toml(path: str | os.PathLike) -> dict[str, Any]:
+    """The whole TOML document at ``path``; one line naming the file when it cannot be read or parsed."""
     try:
         with open(path, "rb") as f:
-            data = tomllib.load(f)
+            return tomllib.load(f)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: malformed TOML: {exc}") from None
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+
+
+def load_toml(path: str | os.PathLike) -> dict[str, Any]:
+    """Parameters from a TOML file (top level, or the ``[params]`` table of a run's config.toml)."""
+    data = read_toml(path)
     return data.get("params", data)
+
+
+def config_data(args: argparse.Namespace) -> dict[str, Any]:
+    """The whole TOML document of ``--config`` ({} without one), read once per path and kept on ``args``:
+    a pipe or a process substitution (``--config <(...)``) can be read only once."""
+    if not args.config:
+        return {}
+    cached = getattr(args, "config_cache", None)
+    if cached is None or cached[0] != args.config:
+        args.config_cache = cached = (args.config, read_toml(args.config))
+    return cached[1]
 
 
 def _toml_value(v: Any) -> str:
@@ -283,7 +299,8 @@ def scene_params(module, args: argparse.Namespace, flag_overrides: dict[str, Any
     """The scene's parameters: defaults < --config < flags < --set."""
     params = module.Params()
     if args.config:
-        params = apply_overrides(params, load_toml(args.config))
+        data = config_data(args)
+        params = apply_overrides(params, data.get("params", data))
     return apply_overrides(params, dict(flag_overrides or {}, **parse_set(args.set)))
 
 

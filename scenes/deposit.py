@@ -63,7 +63,7 @@ class Params:
     max_duration: float = param(1.0, "longest deposition time [s]", gt=0)
     settle_speed: float = param(2.0e-3, "settled when every free particle is slower than this [m/s]", gt=0)
     frame_interval: float = param(5.0e-3, "time between output frames [s]", gt=0)
-    seed: int = param(1, "random seed of diameters and release positions [-]")
+    seed: int = param(1, "random seed of diameters and release positions [-]", ge=0)
     water: bool = param(False, "deposit in water (coupled fluid, closed domain) instead of dry")
     fluid_density: float = param(1000.0, "water density [kg/m^3]", gt=0)
     fluid_viscosity: float = param(1.0e-6, "kinematic viscosity of water [m^2/s]", gt=0)

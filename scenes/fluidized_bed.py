@@ -121,7 +121,7 @@ class Params:
     settle_speed: float = param(2.0e-3, "the dry bed is settled when every particle is slower [m/s]", gt=0)
     frame_interval: float = param(1.0e-3, "time between pressure samples and output frames [s]", gt=0)
     fixed_fraction: float = param(0.8, "fixed-bed points: dP below this fraction of the plateau [-]", gt=0, lt=1)
-    seed: int = param(1, "random seed of the release positions [-]")
+    seed: int = param(1, "random seed of the release positions [-]", ge=0)
     usd: bool = param(True, "write fluidized_bed.usdc")
 
     def validate(self) -> None:

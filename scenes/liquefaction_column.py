@@ -73,7 +73,7 @@ class Params:
     fluid_substeps: int = param(1, "advance the fluid every N DEM steps", ge=1)
     gravity: float = param(9.81, "gravitational acceleration [m/s^2]", ge=0)
     frame_interval: float = param(5.0e-3, "time between output frames [s]", gt=0)
-    seed: int = param(3, "random seed [-]")
+    seed: int = param(3, "random seed [-]", ge=0)
 
     def validate(self) -> None:
         check_params(self)

@@ -54,7 +54,7 @@ from warpdem.precision import cache_root, np_real, real
 from warpdem.runner import FrameRecord, History, run_scene_frames
 from warpdem.scene import atomic_save_npz, param, scene_entry
 from warpdem.scenes import deposit
-from warpdem.simulation import check_step_kernel
+from warpdem.simulation import STEP_KERNELS, check_step_kernel
 from warpdem.usd import UsdWriter
 
 DESCRIPTION = "the paper's case: 49 particles, 20 mm container, water, 200 gal at 5 Hz for 1 s (slab)"
@@ -103,9 +103,11 @@ class Params(deposit.Params):
     )
     fluid_substeps: int = param(1, "advance the fluid every N DEM steps (1 reproduces the paper)", ge=1)
     step_kernel: str = param(
-        "auto", "auto | graph | persistent: how steps are launched (auto: Simulation's, given the run's steps)"
+        "auto",
+        "how steps are launched (auto: Simulation's choice, given the run's steps)",
+        choices=STEP_KERNELS,
     )
-    block_dim: int = param(256, "threads of the persistent step kernel's block (1..1024)")
+    block_dim: int = param(256, "threads of the persistent step kernel's block [-]", ge=1, le=1024)
     contact_lanes: int = param(1, "threads per particle in the contact stage (Simulation contact_lanes)", ge=1, le=64)
     shake_frame_interval: float = param(1.0e-3, "time between output frames while shaking [s]", gt=0)
     figure_times: tuple = param((0.06, 0.116, 0.122), "times of the paper's Fig. 1 and 2 [s]")

@@ -127,3 +127,24 @@ def test_a_config_that_can_be_read_only_once(tmp_path, capsys):
         os.close(r)
     written = (out / "config.toml").read_text()
     assert "friction = 0.4  #" in written and "seed = 3  #" in written
+
+
+CLASHES = [  # (arguments, "{D}" standing for the run folder; text the error must hold)
+    (["run", "deposit", "--out", "{D}", "--resume", "{D}/checkpoint.npz", "--duration", "0.01", "--force"],
+     "--force with --resume: a resumed run continues in its own folder"),
+    (["run", "--resume", "{D}/checkpoint.npz", "--config", "{D}/config.toml"], "--config {D}/config.toml with"),
+    (["run", "--resume", "{D}/checkpoint.npz", "--out", "{D}/elsewhere"], "--out {D}/elsewhere with --resume"),
+    (["run", "--resume", "{D}/checkpoint.npz", "--replicas", "2"], "--replicas with --resume {D}/checkpoint.npz"),
+    (["run", "--resume", "{D}/checkpoint.npz", "--keep", "0"], "a single run's checkpoint"),
+    (["run", "deposit", *SMALL, "--keep", "0", "--out", "{D}", "--force"],
+     "--keep 0: it chooses the worlds of an ensemble"),
+    (["run", "deposit", *SMALL, "--replicas", "2", "--keep", "1", "--out", "{D}", "--force"],
+     "every world of scene deposit writes its USD and figures"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("argv", "needle"), CLASHES, ids=[n.split(":")[0] for _, n in CLASHES])
+def test_a_flag_that_has_no_effect(run_folder, capsys, argv, needle):
+    """A flag that the command's form does not use is refused by name, before anything is written."""
+    argv = [a.replace("{D}", str(run_folder)) for a in argv]
+    refused(capsys, run_folder, [*argv, "--quiet"], needle.replace("{D}", str(run_folder)))

@@ -14,8 +14,10 @@ import dataclasses
 import errno
 import importlib
 import importlib.util
+import inspect
 import json
 import logging
+import math
 import pkgutil
 import sys
 from pathlib import Path
@@ -74,8 +76,10 @@ def _cmd_list(_args) -> int:
 def _cmd_run(args) -> int:
     name = args.scene
     resume = None
-    if args.resume and _ensemble_file(args.resume) is not None:
-        return _cmd_run_ensemble(args, _ensemble_file(args.resume))
+    ensemble = _ensemble_file(args.resume) if args.resume else None
+    refuse_idle_flags(args, ensemble)
+    if ensemble is not None:
+        return _cmd_run_ensemble(args, ensemble)
     if args.replicas is not None or args.sweep or args.keep is not None:
         return _cmd_run_ensemble(args, None)
     if args.resume:
@@ -99,6 +103,41 @@ def _cmd_run(args) -> int:
     print(json.dumps(summary, indent=2, default=str))
     _animate_after(args, Path(summary["out"]))
     return 0
+
+
+def refuse_idle_flags(args, ensemble: Path | None) -> None:
+    """No flag is ignored: a flag that the command's form never uses is refused by name (status 2) before
+    anything is read or written.  With --resume the run continues in the checkpoint's folder with the
+    parameters of its config.toml (or ensemble.toml), so --config, --force and another --out have no
+    effect; a single run's checkpoint takes no ensemble flags, and an ensemble's resume takes neither
+    --set nor --duration (its finished worlds keep the parameters they ran with); --keep chooses among an
+    ensemble's worlds and has no effect without --replicas or --sweep."""
+    given = {"--replicas": args.replicas is not None, "--sweep": bool(args.sweep), "--keep": args.keep is not None}
+    ensemble_flags = [flag for flag, on in given.items() if on]
+    if args.resume:
+        folder = ensemble.parent if ensemble is not None else Path(args.resume).parent
+        kept = f"a resumed run continues in its own folder {folder} with the parameters recorded there"
+        if args.config is not None:
+            raise ConfigError(f"--config {args.config} with --resume: {kept}; drop --config")
+        if args.force:
+            raise ConfigError(f"--force with --resume: {kept}, and --force has no effect")
+        if args.out is not None and Path(args.out).resolve() != folder.resolve():
+            raise ConfigError(f"--out {args.out} with --resume: {kept}")
+        if ensemble is None and ensemble_flags:
+            raise ConfigError(
+                f"{' '.join(ensemble_flags)} with --resume {args.resume}: a single run's checkpoint; an ensemble "
+                "resumes from its ensemble.toml (warpdem run --resume OUT/ensemble.toml)"
+            )
+        if ensemble is not None and (args.set or args.duration is not None):
+            flag = "--set" if args.set else "--duration"
+            raise ConfigError(
+                f"{flag} with --resume of an ensemble: its worlds resume with the parameters of {ensemble}"
+            )
+    elif ensemble_flags == ["--keep"]:
+        raise ConfigError(
+            f"--keep {args.keep}: it chooses the worlds of an ensemble that write USD and figures, and has no "
+            "effect without --replicas or --sweep"
+        )
 
 
 def _ensemble_file(path: str) -> Path | None:
@@ -140,14 +179,34 @@ def _cmd_run_ensemble(args, resume: Path | None) -> int:
     if args.duration is not None:
         overrides[_duration_key(module, name)] = args.duration
     params = scene_params(module, args, overrides)
-    out = resume.parent if resume is not None else prepare_out(args.out or Path("runs") / name, args.force)
     devices = [resolve_device(d) for d in devices]
+    if resume is None:
+        check_ensemble(module, name, params, replicas, sweeps, keep)
+    out = resume.parent if resume is not None else prepare_out(args.out or Path("runs") / name, args.force)
     summary = run_ensemble(
         module, name, params, out, devices, replicas, sweeps, keep, quiet=args.quiet, resume=resume is not None
     )
     print(json.dumps({k: v for k, v in summary.items() if k != "combinations"}, indent=2, default=str))
     _animate_after(args, out)
     return 0
+
+
+def check_ensemble(module, name: str, params, replicas: int, sweeps: list[str], keep: str | None) -> None:
+    """What refuses an ensemble from its flags alone, before any world is made: the sweeps and --keep
+    (warpdem/replicas.py), and a --keep that has no effect (a scene whose every world writes its USD and
+    figures: its run takes no ``figures``)."""
+    from .replicas import parse_keep, parse_sweeps
+
+    if isinstance(replicas, bool) or not isinstance(replicas, int) or replicas < 1:
+        return  # refused by name with the worlds (warpdem.replicas.world_params)
+    combinations = math.prod(len(values) for _, values in parse_sweeps(sweeps, params))
+    if keep is not None:
+        parse_keep(keep, replicas * combinations)
+        if "figures" not in inspect.signature(module.run).parameters:
+            raise ConfigError(
+                f"--keep {keep}: every world of scene {name} writes its USD and figures (its run takes no "
+                "'figures'), so --keep has no effect"
+            )
 
 
 def _duration_key(module, name: str) -> str:

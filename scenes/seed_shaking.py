@@ -73,6 +73,8 @@ ENSEMBLE_METRICS = (
     "packing_porosity",
 )
 ENSEMBLE_HISTORY = ("history.csv", ("max_abs_p_ex", "mean_p_ex"))
+#: the times of the paper's Fig. 1 and 2 [s]: the default figure_times (those after a shorter run's end are left out)
+PAPER_FIGURE_TIMES = (0.06, 0.116, 0.122)
 
 
 @dataclass(frozen=True)
@@ -110,7 +112,11 @@ class Params(deposit.Params):
     block_dim: int = param(256, "threads of the persistent step kernel's block [-]", ge=1, le=1024)
     contact_lanes: int = param(1, "threads per particle in the contact stage (Simulation contact_lanes)", ge=1, le=64)
     shake_frame_interval: float = param(1.0e-3, "time between output frames while shaking [s]", gt=0)
-    figure_times: tuple = param((0.06, 0.116, 0.122), "times of the paper's Fig. 1 and 2 [s]")
+    figure_times: tuple = param(
+        PAPER_FIGURE_TIMES,
+        "times of the paper's Fig. 1 and 2 [s] (of the default times, those after duration are left out)",
+        ge=0,
+    )
     packing: str = param("", "settled packing to start from (.npz); empty: the cached deposition")
 
     def validate(self) -> None:
@@ -120,12 +126,20 @@ class Params(deposit.Params):
         check_step_kernel(self.step_kernel, self.block_dim)  # before the deposition, not after it
         if self.packing:  # a packing file that cannot be used is refused before anything is written
             given_packing(self)
-        for t in self.figure_times:
+        for t in self.figures_at():
             if not 0.0 <= t <= self.duration:
                 raise ConfigError(f"figure_times entry {t} s must lie in [0, duration = {self.duration} s]")
             steps = t / self.shake_frame_interval
             if abs(steps - round(steps)) > 1e-6:
                 raise ConfigError(f"figure_times entry {t} s must be a multiple of shake_frame_interval")
+
+    def figures_at(self) -> tuple:
+        """The times the run draws Fig. 1 and 2 at: ``figure_times``; of the default (the paper's times,
+        :data:`PAPER_FIGURE_TIMES`) those within ``duration`` only, so that a shortened run keeps the
+        figures inside it.  A time set otherwise after ``duration`` is refused (:meth:`validate`)."""
+        if self.figure_times == PAPER_FIGURE_TIMES:
+            return tuple(t for t in self.figure_times if t <= self.duration)
+        return self.figure_times
 
     def check_table_travel(self) -> None:
         """Kinematic shaking moves the container inside the fixed tank: refuse a table motion that takes
@@ -352,7 +366,7 @@ def paper_claims(p: Params, out: Path) -> dict:
     time = np.atleast_1d(h["time"])
     minus, plus = pm.side_cells(cells["centers"], float(snap["spacing"][0]), snap["container_lo"], snap["container_hi"])
     p1 = pm.contrast_vs_table(
-        time, cells["p_ex"], minus, plus, p.amplitude, p.frequency, p.phase, times=p.figure_times, return_series=True
+        time, cells["p_ex"], minus, plus, p.amplitude, p.frequency, p.phase, times=p.figures_at(), return_series=True
     )
     dp = p1.pop("dp", None)
     flow = cells["flow"].reshape(-1)
@@ -426,7 +440,10 @@ def run(
     # per-frame cell fields and the figures' snapshots, kept in the checkpoint (a resumed run continues them)
     record = FrameRecord(["p_ex", "r_u", "porosity", "velocity", "contact_force", "outside", "flow"])
     flow_faces = container_flow_faces(grid, lo, hi)
-    figure_frames = {round(t / p.shake_frame_interval): t for t in p.figure_times}
+    figure_frames = {round(t / p.shake_frame_interval): t for t in p.figures_at()}
+    dropped = [t for t in p.figure_times if t not in p.figures_at()]
+    if dropped:
+        log.info("no Fig. 1 and 2 at the default figure_times %s s: after duration = %g s", dropped, p.duration)
     usd = None
     if figures:
         usd = UsdWriter(

@@ -308,3 +308,20 @@ def test_errors_print_no_traceback(tmp_path):
         assert proc.returncode == 2, proc.stderr
         assert "Traceback" not in proc.stderr and proc.stderr.startswith("error: "), proc.stderr
         assert proc.stderr.strip().count("\n") == 0, proc.stderr
+
+
+def test_a_shortened_run_keeps_the_default_figure_times_inside_it(tmp_path, capsys, monkeypatch):
+    """``--duration`` below the paper's figure times (0.06, 0.116, 0.122 s) is not refused: the default
+    times within the run are kept, the others left out; times set explicitly after the end are refused."""
+    from warpdem.scenes import seed_shaking
+
+    assert seed_shaking.Params(duration=0.118).figures_at() == (0.06, 0.116)
+    assert seed_shaking.Params(duration=0.05).figures_at() == ()
+    assert seed_shaking.Params().figures_at() == seed_shaking.PAPER_FIGURE_TIMES
+    ran = []
+    monkeypatch.setattr(seed_shaking, "run", lambda p, out, **kw: ran.append(p) or {})
+    argv = ["run", "seed_shaking", "--duration", "0.05", "--device", "cpu", "--quiet", "--no-animation"]
+    assert cli.main([*argv, "--out", str(tmp_path / "a")]) == 0, capsys.readouterr().err
+    assert ran[0].duration == 0.05 and ran[0].figures_at() == ()
+    code, err = _run(capsys, [*argv, "--set", "figure_times=0.01,0.02,0.06"], tmp_path / "b")
+    assert code == 2 and "figure_times entry 0.06 s must lie in [0, duration = 0.05 s]" in err, err

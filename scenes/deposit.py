@@ -123,6 +123,20 @@ def add_container(b: wd.SceneBuilder, p: Params) -> None:
     b.add_plane(point=(0.0, depth, 0.0), normal=(0.0, -1.0, 0.0), material=side)
 
 
+def footprint(p: Params) -> tuple[int, int]:
+    """(particles, fluid cells) of one world, from the parameters alone (warpdem.scene.check_memory): the
+    free particles, the container's fixed ones (as many as ``container_particles`` places, counted without
+    placing them) and the cells of :func:`fluid_grid` in water."""
+    d = p.wall_diameter
+    nx = max(1, round((p.container_width + d) / d)) + 1  # the floor's row, and a side wall's columns
+    nz = max(1, round((p.container_height - d) / d)) + 1
+    fixed = nx + 2 * nz if p.slab else nx * nx + 2 * nx * nz + 2 * (nx - 2) * nz
+    cells = round(p.domain_width / p.cell_size) * round(p.domain_height / p.cell_size)
+    if not p.slab:
+        cells *= round(p.domain_width / p.cell_size)
+    return p.particle_count + fixed, cells if p.water else 0
+
+
 def fluid_grid(p: Params):
     """The fluid grid over the whole domain: cell_size in x and z (and y in 3-D); one cell across a slab."""
     from warpdem.fluid import FluidGrid

@@ -67,6 +67,11 @@ class Params:
         check_params(self)
 
 
+def footprint(p: Params) -> tuple[int, int]:
+    """(particles, fluid cells) of the cavity (warpdem.scene.check_memory): no particles, n x 1 x n cells."""
+    return 0, p.n * p.n
+
+
 def cavity_setup(p: Params) -> tuple[FluidGrid, FluidConfig]:
     h = p.size / p.n
     grid = FluidGrid(shape=(p.n, 1, p.n), spacing=(h, h, h))

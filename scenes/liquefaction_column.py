@@ -87,6 +87,11 @@ class Params:
                 raise ConfigError(f"{name} = {getattr(self, name)} m must be a whole number of cell_size")
 
 
+def footprint(p: Params) -> tuple[int, int]:
+    """(particles, fluid cells) of the column, from the parameters alone (warpdem.scene.check_memory)."""
+    return p.particle_count, round(p.width / p.cell_size) ** 2 * round(p.height / p.cell_size)
+
+
 def build(p: Params, device: str, pore_pressure: str | None) -> wd.SceneBuilder:
     """The column; ``pore_pressure`` None: the settling phase's incompressible fluid with the whole volume source."""
     rng = np.random.default_rng(p.seed)

@@ -168,6 +168,11 @@ def deposit_params(p: Params, preparation: bool = False) -> deposit.Params:
     return dataclasses.replace(dp, friction=p.preparation_friction) if preparation else dp
 
 
+def footprint(p: Params) -> tuple[int, int]:
+    """(particles, fluid cells) of one world (warpdem.scene.check_memory): the deposition's."""
+    return deposit.footprint(deposit_params(p))
+
+
 def cache_dir() -> Path:
     return cache_root() / "packings"
 

@@ -14,6 +14,7 @@ from warpdem.scenes import seed_shaking
 from warpdem.scenes.seed_shaking import (  # noqa: F401 - the scene's entry points
     ENSEMBLE_HISTORY,
     ENSEMBLE_METRICS,
+    footprint,
     plot,
     prepare,
     prepare_key,

@@ -325,3 +325,47 @@ def test_a_shortened_run_keeps_the_default_figure_times_inside_it(tmp_path, caps
     assert ran[0].duration == 0.05 and ran[0].figures_at() == ()
     code, err = _run(capsys, [*argv, "--set", "figure_times=0.01,0.02,0.06"], tmp_path / "b")
     assert code == 2 and "figure_times entry 0.06 s must lie in [0, duration = 0.05 s]" in err, err
+
+
+# ---------------------------------------------------------------------------- memory
+def test_an_ensemble_that_cannot_fit_is_refused_before_any_world_is_made(tmp_path, capsys, monkeypatch):
+    """--replicas 10000000: the estimate (warpdem.scene.check_memory, 1200 bytes per particle and per cell
+    on the device, 3.5 MB per world on the host) exceeds the free memory; refused naming both, before the
+    worlds' parameters are made (world_params is not reached) and before the folder exists."""
+    import warpdem.replicas as replicas
+
+    def no_worlds(*args, **kwargs):
+        raise AssertionError("the worlds were made before the refusal")
+
+    monkeypatch.setattr(replicas, "world_params", no_worlds)
+    out = tmp_path / "out"
+    code, err = _run(capsys, ["run", "seed_shaking", "--replicas", "10000000"], out)
+    assert code == 2, err
+    assert "10000000 worlds of scene seed_shaking (81 particles and 25 fluid cells each) need about" in err, err
+    assert "in system memory, more than the" in err and "free there" in err, err
+    assert not out.exists()
+
+
+def test_the_estimate_against_the_free_memory(tmp_path, capsys, monkeypatch):
+    """With 1 MB free, two deposition worlds in water (81 particles, 25 cells: 2 x (3.5 MB + 127 kB)) are
+    refused, and a sweep's largest world (3-D: 633 particles, 125 cells) is the one counted; a single run
+    too (one world of 3.5 MB + its arrays)."""
+    import warpdem.scene as scene
+
+    monkeypatch.setattr(scene, "available_memory", lambda device: 1_000_000)
+    base = ["run", "deposit", "--set", "water=true"]
+    code, err = _run(capsys, [*base, "--replicas", "2"], tmp_path / "a")
+    assert code == 2 and "2 worlds of scene deposit (81 particles and 25 fluid cells each) need about 7.2" in err, err
+    assert "more than the 1 MB free there" in err, err
+    code, err = _run(capsys, [*base, "--sweep", "slab=true,false"], tmp_path / "b")
+    assert code == 2 and "2 worlds of scene deposit (633 particles and 125 fluid cells each)" in err, err
+    code, err = _run(capsys, base, tmp_path / "c")
+    assert code == 2 and "one world of scene deposit (81 particles and 25 fluid cells) needs about 3.6" in err, err
+    monkeypatch.setattr(scene, "available_memory", lambda device: 7_300_000)  # just enough for two
+    scene.check_memory("deposit", (81, 25), 2, ["cpu"])
+
+
+def test_a_world_too_large_for_the_memory(tmp_path, capsys):
+    code, err = _run(capsys, ["run", "lid_driven_cavity", "--set", "n=200000"], tmp_path / "out")
+    assert code == 2 and "one world of scene lid_driven_cavity (0 particles and 40000000000 fluid cells)" in err
+    assert not (tmp_path / "out").exists()

@@ -27,12 +27,16 @@ from .errors import ConfigError, SimulationError
 from .runner import Interrupted
 from .scene import (
     add_common_arguments,
+    apply_overrides,
+    check_memory,
     config_data,
+    device_bytes,
     load_toml,
     read_toml,
     run_scene,
     scene_precision,
     select_precision,
+    world_footprint,
 )
 
 log = logging.getLogger("warpdem")
@@ -181,7 +185,7 @@ def _cmd_run_ensemble(args, resume: Path | None) -> int:
     params = scene_params(module, args, overrides)
     devices = [resolve_device(d) for d in devices]
     if resume is None:
-        check_ensemble(module, name, params, replicas, sweeps, keep)
+        check_ensemble(module, name, params, replicas, sweeps, keep, devices)
     out = resume.parent if resume is not None else prepare_out(args.out or Path("runs") / name, args.force)
     summary = run_ensemble(
         module, name, params, out, devices, replicas, sweeps, keep, quiet=args.quiet, resume=resume is not None
@@ -191,15 +195,23 @@ def _cmd_run_ensemble(args, resume: Path | None) -> int:
     return 0
 
 
-def check_ensemble(module, name: str, params, replicas: int, sweeps: list[str], keep: str | None) -> None:
-    """What refuses an ensemble from its flags alone, before any world is made: the sweeps and --keep
-    (warpdem/replicas.py), and a --keep that has no effect (a scene whose every world writes its USD and
-    figures: its run takes no ``figures``)."""
+def check_ensemble(
+    module, name: str, params, replicas: int, sweeps: list[str], keep: str | None, devices: list[str]
+) -> None:
+    """What refuses an ensemble from its flags alone, before any world is made (at a cost that does not
+    grow with the number of worlds): the sweeps and --keep (warpdem/replicas.py), a --keep that has no
+    effect (a scene whose every world writes its USD and figures: its run takes no ``figures``), and
+    worlds that cannot fit in the devices' or the host's memory (warpdem.scene.check_memory, for the
+    largest world any swept value makes)."""
     from .replicas import parse_keep, parse_sweeps
 
     if isinstance(replicas, bool) or not isinstance(replicas, int) or replicas < 1:
         return  # refused by name with the worlds (warpdem.replicas.world_params)
-    combinations = math.prod(len(values) for _, values in parse_sweeps(sweeps, params))
+    typed = parse_sweeps(sweeps, params)
+    combinations = math.prod(len(values) for _, values in typed)
+    variants = [params] + [apply_overrides(params, {k: v}) for k, values in typed for v in values]
+    sizes = [world_footprint(module, p) for p in variants]
+    check_memory(name, max(sizes, key=device_bytes), replicas * combinations, devices)
     if keep is not None:
         parse_keep(keep, replicas * combinations)
         if "figures" not in inspect.signature(module.run).parameters:

@@ -240,6 +240,81 @@ def resolve_device(device: str | None) -> str:
     return device
 
 
+#: the memory of one world, on its device per particle and per fluid cell, and on the host (its Python
+#: objects, histories, files being written): measured with benchmarks/world_bytes.py (2-core CPU,
+#: 2026-12-25): the Warp arrays of a batch of deposition worlds in water after 200 steps hold 1228 bytes
+#: per particle and 1216 per cell (44 to 633 particles, 25 and 125 cells a world; a settled packing's
+#: contacts add a little), and each world added to a CPU ensemble of seed_shaking (12 beads) raised the
+#: peak resident memory by 3.7 and 4.3 MB (two runs); the figures below are rounded down, so that the
+#: estimate stays below what a world takes and a command is refused only when it cannot fit
+DEVICE_BYTES_PER_PARTICLE = 1200
+DEVICE_BYTES_PER_CELL = 1200
+HOST_BYTES_PER_WORLD = 3_500_000
+
+
+def world_footprint(module, params) -> tuple[int, int]:
+    """(particles, fluid cells) of one world of the scene: its ``footprint(params)``, else its
+    ``particle_count`` parameter (or one particle) and no cells.  Nothing is built."""
+    if hasattr(module, "footprint"):
+        return module.footprint(params)
+    return int(getattr(params, "particle_count", 1)), 0
+
+
+def device_bytes(footprint: tuple[int, int]) -> int:
+    """The estimated bytes a world of ``footprint`` (particles, cells) holds on its device."""
+    return DEVICE_BYTES_PER_PARTICLE * footprint[0] + DEVICE_BYTES_PER_CELL * footprint[1]
+
+
+def available_memory(device: str) -> int | None:
+    """Bytes free on ``device``: the system's available memory for ``cpu`` (MemAvailable of
+    /proc/meminfo, else the free pages), a CUDA device's free memory (None where it cannot be told)."""
+    if device.startswith("cuda"):
+        import warp as wp
+
+        return int(wp.get_device(device).free_memory) or None
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def _bytes_text(n: float) -> str:
+    for unit, size in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6)):
+        if n >= size:
+            return f"{n / size:.3g} {unit}"
+    return f"{n / 1e3:.3g} kB"
+
+
+def check_memory(name: str, footprint: tuple[int, int], worlds: int, devices: list[str]) -> None:
+    """Refuse, before anything is made, ``worlds`` worlds of ``footprint`` (particles, cells: the largest
+    world's) spread over ``devices`` when the estimate (:data:`DEVICE_BYTES_PER_PARTICLE`, ...) exceeds the
+    free memory of a device or of the host, naming both."""
+    particles, cells = footprint
+    world = device_bytes(footprint)
+    share = -(-worlds // len(devices))  # the most worlds one device holds
+    what, verb, instead = (f"{worlds} worlds", "need", "fewer worlds (--replicas, --sweep) or smaller ones")
+    if worlds == 1:
+        what, verb, instead = "one world", "needs", "a smaller world (fewer particles or cells)"
+    each = f"{particles} particles and {cells} fluid cells" + (" each" if worlds > 1 else "")
+    need = {d: share * world for d in devices if d.startswith("cuda")}
+    need["cpu"] = worlds * HOST_BYTES_PER_WORLD + sum(share * world for d in devices if not d.startswith("cuda"))
+    for device, bytes_needed in need.items():
+        free = available_memory(device)
+        if free is not None and bytes_needed > free:
+            on = "in system memory" if device == "cpu" else f"on {device}"
+            raise ConfigError(
+                f"{what} of scene {name} ({each}) {verb} about {_bytes_text(bytes_needed)} {on}, more than "
+                f"the {_bytes_text(free)} free there: {instead}"
+            )
+
+
 def add_common_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--out", default=None, help="output folder (default: runs/<scene>)")
     ap.add_argument("--device", default=None, help="cpu | cuda | cuda:N (default: cuda:0 if present, else cpu)")
@@ -321,6 +396,7 @@ def run_scene(
     """
     params = scene_params(module, args, flag_overrides)
     device = resolve_device(args.device)
+    check_memory(name, world_footprint(module, params), 1, [device])
     if resume is not None:
         check_resumable(module, name, params, resume)
         out = Path(resume).parent

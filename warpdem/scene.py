@@ -57,6 +57,25 @@ def param_help(f: dataclasses.Field) -> str:
     return f.metadata.get("help", "") + (f" ({allowed})" if allowed else "")
 
 
+def param_allowed(f: dataclasses.Field) -> str:
+    """What a parameter may take, in words: one of its choices; true or false; an integer or a finite
+    number within its bounds; so many comma-separated numbers, each within them."""
+    default = f.default_factory() if f.default is dataclasses.MISSING else f.default
+    if f.metadata.get("choices"):
+        return "one of " + ", ".join(f.metadata["choices"])
+    bounds = range_text(**f.metadata.get("bounds", {}))
+    within = f" {bounds}" if bounds else ""
+    if isinstance(default, bool):
+        return "true or false"
+    if isinstance(default, tuple):
+        return f"{len(default)} comma-separated numbers" + (f", each{within}" if bounds else "")
+    if isinstance(default, int):
+        return "an integer" + within
+    if isinstance(default, float):
+        return "a finite number" + within
+    return "text"
+
+
 def check_params(params) -> None:
     """Every parameter of a scene's ``params`` against what its :func:`param` allows: a float (each float
     of a tuple) finite, a number within its bounds, a string one of its choices; the first that is not
@@ -78,8 +97,9 @@ def _field_types(cls) -> dict[str, dataclasses.Field]:
     return {f.name: f for f in dataclasses.fields(cls)}
 
 
-def coerce_param(name: str, value: Any, example: Any) -> Any:
-    """Convert ``value`` (a string from the command line, or a TOML value) to the type of ``example``."""
+def coerce_param(name: str, value: Any, example: Any, allowed: str = "") -> Any:
+    """Convert ``value`` (a string from the command line, or a TOML value) to the type of ``example``;
+    a value that is not of that kind is refused naming ``allowed`` (:func:`param_allowed`) if given."""
     try:
         if isinstance(example, bool):
             if isinstance(value, bool):
@@ -89,6 +109,8 @@ def coerce_param(name: str, value: Any, example: Any) -> Any:
                 return True
             if text in ("0", "false", "no", "off"):
                 return False
+            raise ValueError
+        if isinstance(value, bool) and isinstance(example, int | float):  # (TOML true for a number)
             raise ValueError
         if isinstance(example, int):
             if isinstance(value, float) and not value.is_integer():
@@ -106,7 +128,8 @@ def coerce_param(name: str, value: Any, example: Any) -> Any:
         kind = type(example).__name__
         if isinstance(example, tuple):
             kind = f"{len(example)} comma-separated numbers"
-        raise ConfigError(f"{name} = {value!r} is not a valid {kind}") from None
+        said = f" (allowed: {allowed})" if allowed else ""
+        raise ConfigError(f"{name} = {value!r} is not a valid {kind}{said}") from None
 
 
 def apply_overrides(params, overrides: dict[str, Any]):
@@ -119,7 +142,7 @@ def apply_overrides(params, overrides: dict[str, Any]):
             close = difflib.get_close_matches(name, list(fields), n=1)
             hint = f"; did you mean '{close[0]}'?" if close else ""
             raise ConfigError(f"unknown parameter '{key}' for this scene{hint} (known: {', '.join(fields)})")
-        changes[name] = coerce_param(name, value, getattr(params, name))
+        changes[name] = coerce_param(name, value, getattr(params, name), param_allowed(fields[name]))
     out = dataclasses.replace(params, **changes)
     if hasattr(out, "validate"):
         out.validate()

@@ -30,7 +30,7 @@ from warpdem.figures import pyplot, save_figure
 from warpdem.files import differences, load_checked_npz, save_checked_npz
 from warpdem.geometry import container_particles, loose_array
 from warpdem.materials import MATERIAL_BOUNDS
-from warpdem.runner import History, run_scene_frames
+from warpdem.runner import History, check_frame_interval, run_scene_frames
 from warpdem.scene import check_params, param, scene_entry, source_digest
 from warpdem.usd import UsdWriter, write_particle_frame
 
@@ -71,6 +71,7 @@ class Params:
 
     def validate(self) -> None:
         check_params(self)
+        check_frame_interval("frame_interval", self.frame_interval, self.dt)
         for name, length in (("domain_width", self.domain_width), ("domain_height", self.domain_height)):
             cells = length / self.cell_size
             if abs(cells - round(cells)) > 1e-6 * cells:

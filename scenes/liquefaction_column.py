@@ -31,7 +31,7 @@ from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid
 from warpdem.geometry import loose_array
 from warpdem.materials import MATERIAL_BOUNDS
 from warpdem.pore_pressure import MODELS, PorePressureConfig
-from warpdem.runner import History, run_frames, run_scene_frames
+from warpdem.runner import History, check_frame_interval, run_frames, run_scene_frames
 from warpdem.scene import atomic_save_npz, check_params, param, scene_entry
 from warpdem.scenes import deposit
 from warpdem.scenes.seed_shaking import effective_stress
@@ -77,6 +77,7 @@ class Params:
 
     def validate(self) -> None:
         check_params(self)
+        check_frame_interval("frame_interval", self.frame_interval, self.dt)
         if not self.max_settle_time >= self.settle_time:
             raise ConfigError(
                 f"max_settle_time = {self.max_settle_time} s must be >= settle_time = {self.settle_time} s"

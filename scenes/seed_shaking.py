@@ -51,7 +51,7 @@ from warpdem.files import CorruptFile, move_aside
 from warpdem.materials import MATERIAL_BOUNDS
 from warpdem.pore_pressure import MODELS, PorePressureConfig
 from warpdem.precision import cache_root, np_real, real
-from warpdem.runner import FrameRecord, History, run_scene_frames
+from warpdem.runner import FrameRecord, History, check_frame_interval, run_scene_frames
 from warpdem.scene import atomic_save_npz, param, scene_entry
 from warpdem.scenes import deposit
 from warpdem.simulation import STEP_KERNELS, check_step_kernel
@@ -121,6 +121,7 @@ class Params(deposit.Params):
 
     def validate(self) -> None:
         super().validate()  # check_params(self) first: every field of this class too
+        check_frame_interval("shake_frame_interval", self.shake_frame_interval, self.dt)
         if self.shaking == "kinematic":
             self.check_table_travel()
         check_step_kernel(self.step_kernel, self.block_dim)  # before the deposition, not after it

@@ -148,3 +148,20 @@ def test_a_flag_that_has_no_effect(run_folder, capsys, argv, needle):
     """A flag that the command's form does not use is refused by name, before anything is written."""
     argv = [a.replace("{D}", str(run_folder)) for a in argv]
     refused(capsys, run_folder, [*argv, "--quiet"], needle.replace("{D}", str(run_folder)))
+
+
+OVER_THE_FOLDER = [  # refusals of a run's own checks, with --force over the finished run's folder
+    (["deposit", "--set", "particle_count=200"], "particle_count = 200: 200 particles need 29 layers"),
+    (["deposit", "--set", "frame_interval=1e-7"], "frame_interval = 1e-07 s must be more than half the time step"),
+    (["seed_shaking", "--set", "shake_frame_interval=4e-7"], "shake_frame_interval = 4e-07 s must be more than"),
+    (["seed_shaking", "--set", "figure_times=0.5,1.0,2.0"], "figure_times entry 2.0 s must lie in [0, duration"),
+]
+
+
+@pytest.mark.parametrize(("argv", "needle"), OVER_THE_FOLDER, ids=[a[2] for a, _ in OVER_THE_FOLDER])
+def test_a_refused_run_over_a_folder_with_force(run_folder, capsys, argv, needle):
+    """--force reuses the folder, but only for a run that starts: one refused by its own checks (the
+    deposit's release region is checked as its particles are placed, after the parameters) writes nothing,
+    its config.toml included."""
+    args = ["run", argv[0], "--out", str(run_folder), "--force", "--device", "cpu", "--no-animation", *argv[1:]]
+    refused(capsys, run_folder, [*args, "--quiet"], needle)

@@ -71,6 +71,21 @@ def check_resume(path, identity: dict | None) -> None:
     refuse_other_run(load_checked_npz(path, "checkpoint", CHECKPOINT_FORMAT), path, identity)
 
 
+def set_first_write(write: Callable[[], None] | None) -> None:
+    """What this thread's run writes first, once every check that can refuse it has passed (its
+    config.toml: :func:`warpdem.scene.run_in_folder`); done by the first :func:`run_frames` to start, or by
+    :func:`first_write`.  A run refused before that writes nothing."""
+    _identity.first_write = write
+
+
+def first_write() -> None:
+    """Do (once) the write of :func:`set_first_write`, if it is still to be done."""
+    write = getattr(_identity, "first_write", None)
+    _identity.first_write = None
+    if write is not None:
+        write()
+
+
 def set_current_batch(batch) -> None:
     """The batch (warpdem.ensemble.Batch) that this thread's new simulations hand their steps to."""
     _identity.batch = batch
@@ -284,6 +299,15 @@ class FrameRecord:
         self.snapshots = {k[len("snap_") :]: np.asarray(v) for k, v in data.items() if k.startswith("snap_")}
 
 
+def check_frame_interval(name: str, frame_interval: float, dt: float) -> None:
+    """A frame every round(frame_interval / dt) steps (:func:`run_frames`): ``frame_interval`` must be > 0
+    and more than half the time step (scenes check it with their parameters, before anything is written)."""
+    if not frame_interval > 0.0:
+        raise ConfigError(f"{name} = {frame_interval!r} s must be > 0")
+    if round(frame_interval / dt) < 1:
+        raise ConfigError(f"{name} = {frame_interval!r} s must be more than half the time step dt = {dt!r} s")
+
+
 def run_frames(
     sim,
     until: float,
@@ -306,13 +330,12 @@ def run_frames(
     the simulation, ``history`` and the frame counter -- is saved every ``checkpoint_every`` frames
     and at the end, with ``record`` (a :class:`FrameRecord` the caller fills at its frames) if given;
     ``resume`` (a path written that way) continues a run from its checkpoint, history and record
-    included.  ``on_start()`` is called once every check that can refuse the run (the checkpoint, the
-    frame interval) has passed, before the first frame.
+    included.  Once every check that can refuse the run (the checkpoint, the frame interval) has passed,
+    before the first frame, the run's first write is done (:func:`first_write`) and ``on_start()`` called.
     On SIGINT/SIGTERM the current frame is finished, the checkpoint written, and :class:`Interrupted`
     raised.
     """
-    if not frame_interval > 0.0:
-        raise ConfigError(f"frame_interval = {frame_interval!r} s must be > 0")
+    check_frame_interval("frame_interval", frame_interval, sim.dt)
     frame = 0
     if resume is not None:
         extra = sim.load_checkpoint(resume, identity=run_identity())
@@ -323,10 +346,6 @@ def run_frames(
             record.restore({k[len("record_") :]: v for k, v in extra.items() if k.startswith("record_")})
         log.info("resumed from %s at t = %.6g s (frame %d)", resume, sim.time, frame)
     steps_per_frame = round(frame_interval / sim.dt)
-    if steps_per_frame < 1:
-        raise ConfigError(
-            f"frame_interval = {frame_interval!r} s must be more than half the time step dt = {sim.dt!r} s"
-        )
     total_steps = max(0, round((until - sim.time) / sim.dt))
     frames = math.ceil(total_steps / steps_per_frame)
 
@@ -340,6 +359,7 @@ def run_frames(
             sim.save_checkpoint(checkpoint, extra, identity=run_identity())
 
     stats = RunStats()
+    first_write()
     if on_start is not None:
         on_start()
     if on_frame is not None and resume is None:

@@ -443,17 +443,27 @@ def check_resumable(module, name: str, params, checkpoint) -> None:
 
 
 def run_in_folder(module, name: str, params, out: Path, device: str, quiet: bool, **kwargs) -> dict:
-    """``module.run(params, out, ...)`` in the folder ``out``: its ``config.toml`` first (what repeats the
-    run), the run's identity for its checkpoints, then ``summary.json`` with wall time, scene, device,
-    build and folder.  ``kwargs`` go to ``module.run`` (``resume``, ``figures``)."""
-    from .runner import set_run_identity
+    """``module.run(params, out, ...)`` in the folder ``out``: its ``config.toml`` (what repeats the run)
+    once the run has passed the checks that can refuse it (the first :func:`warpdem.runner.run_frames` to
+    start, or the end of the run: a run refused on the way there, such as a deposit whose particles do
+    not fit its release region, writes nothing), the run's identity for its checkpoints, then
+    ``summary.json`` with wall time, scene, device, build and folder.  ``kwargs`` go to ``module.run``
+    (``resume``, ``figures``)."""
+    from .runner import first_write, set_first_write, set_run_identity
 
-    atomic_write_text(
-        out / "config.toml", params_to_toml(name, params, {"device": device, "precision": precision.PRECISION})
-    )
+    config = params_to_toml(name, params, {"device": device, "precision": precision.PRECISION})
     start = time.perf_counter()
     set_run_identity(run_identity_of(name, params))
-    summary = module.run(params, out, device=device, quiet=quiet, **kwargs)
+    set_first_write(lambda: atomic_write_text(out / "config.toml", config))
+    try:
+        summary = module.run(params, out, device=device, quiet=quiet, **kwargs)
+    except ConfigError:
+        set_first_write(None)  # refused (before it started, else the config is written already)
+        raise
+    except BaseException:
+        first_write()  # it started, and stopped otherwise: the folder says what ran
+        raise
+    first_write()
     summary.setdefault("wall_time_s", time.perf_counter() - start)
     summary.setdefault("scene", name)
     summary.setdefault("device", device)

@@ -165,3 +165,18 @@ def test_a_refused_run_over_a_folder_with_force(run_folder, capsys, argv, needle
     its config.toml included."""
     args = ["run", argv[0], "--out", str(run_folder), "--force", "--device", "cpu", "--no-animation", *argv[1:]]
     refused(capsys, run_folder, [*args, "--quiet"], needle)
+
+
+@pytest.mark.parametrize(
+    ("flags", "needle"),
+    [
+        (["--set", "friction=0.3"], "--set with --resume of an ensemble: its worlds resume with the parameters"),
+        (["--duration", "0.1"], "--duration with --resume of an ensemble"),
+        (["--replicas", "3"], "--resume of an ensemble takes its replicas, sweeps and --keep from its ensemble.toml"),
+        (["--force"], "--force with --resume"),
+    ],
+)
+def test_an_ensemble_resume_with_a_flag_it_does_not_use(run_folder, capsys, flags, needle):
+    """An ensemble's folder (here: an ensemble.toml beside the run's files) is left as it was."""
+    (run_folder / "ensemble.toml").write_text('scene = "deposit"\nreplicas = 2\n\n[params]\n')
+    refused(capsys, run_folder, ["run", "--resume", str(run_folder / "ensemble.toml"), *flags, "--quiet"], needle)

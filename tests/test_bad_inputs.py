@@ -369,3 +369,20 @@ def test_a_world_too_large_for_the_memory(tmp_path, capsys):
     code, err = _run(capsys, ["run", "lid_driven_cavity", "--set", "n=200000"], tmp_path / "out")
     assert code == 2 and "one world of scene lid_driven_cavity (0 particles and 40000000000 fluid cells)" in err
     assert not (tmp_path / "out").exists()
+
+
+def test_a_piped_config_for_a_run_that_restarts_in_the_other_build(tmp_path, capsys):
+    """A run in the other build restarts the command, which reads --config again: a pipe is refused."""
+    import os
+
+    from warpdem import precision
+
+    other = "float64" if precision.PRECISION == "float32" else "float32"
+    r, w = os.pipe()
+    os.write(w, b"friction = 0.4\n")
+    os.close(w)
+    try:
+        code, err = _run(capsys, ["run", "deposit", "--config", f"/dev/fd/{r}", "--precision", other], tmp_path / "o")
+    finally:
+        os.close(r)
+    assert code == 2 and f"--config /dev/fd/{r} is not a file, and the run restarts in the {other} build" in err, err

@@ -134,6 +134,25 @@ def test_bad_config_file(tmp_path, capsys, text, needle):
         assert str(cfg) in err
 
 
+@pytest.mark.parametrize(
+    ("scene", "text", "needle"),
+    [
+        ("seed_shaking", 'scene = "deposit"\n[params]\nfriction = 0.3\n', "is of scene 'deposit', not 'seed_shaking'"),
+        (None, 'scene = "deposit"\nreplicas = 4\nsweep = ["friction=0.1,0.2"]\n[params]\n', "replicas, sweep would be"),
+        (None, 'scene = "deposit"\ncolour = "red"\n[params]\n', "colour would be ignored (a run reads scene, device"),
+        (None, 'scene = "deposit"\ndevice = "cuda:99"\n[params]\n', "device = 'cuda:99' is not on this machine"),
+    ],
+    ids=["another scene", "an ensemble's file", "an unknown key", "its device is used"],
+)
+def test_what_a_config_file_holds_is_used_or_refused(tmp_path, capsys, scene, text, needle):
+    cfg = tmp_path / "config.toml"
+    cfg.write_text(text)
+    argv = ["run", *([scene] if scene else []), "--config", str(cfg), "--quiet", "--out", str(tmp_path / "out")]
+    code, err = _run(capsys, argv)
+    assert code == 2 and needle in err, err
+    assert not (tmp_path / "out").exists()
+
+
 def test_a_config_file_that_is_missing(tmp_path, capsys):
     code, err = _run(capsys, ["run", "deposit", "--config", str(tmp_path / "none.toml")], tmp_path / "out")
     assert code == 2 and "none.toml: cannot read" in err, err

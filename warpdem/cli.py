@@ -92,13 +92,13 @@ def _cmd_run(args) -> int:
         if not resume.exists() or not cfg.exists():
             raise ConfigError(f"--resume {resume}: needs the checkpoint and the config.toml of its run folder")
         args.config = str(cfg)
+    if args.config:
         name = name or config_data(args).get("scene")
         args.device = args.device or config_data(args).get("device")
-    if args.config and name is None:
-        name = config_data(args).get("scene")
     if name is None:
         raise ConfigError("warpdem run needs a SCENE (or --config of a previous run)")
     module, name = load_scene(name)
+    check_config_keys(args, name)
     _select_precision(args, module, args.device)
     overrides = {}
     if args.duration is not None:
@@ -144,6 +144,31 @@ def refuse_idle_flags(args, ensemble: Path | None) -> None:
         )
 
 
+#: what a --config (a run's config.toml) holds beside its parameters; an ensemble's also ENSEMBLE_KEYS
+CONFIG_KEYS = ("scene", "device", "precision", "params")
+ENSEMBLE_KEYS = ("replicas", "sweep", "keep")
+
+
+def check_config_keys(args, name: str, ensemble: bool = False) -> None:
+    """Everything a --config (with a ``[params]`` table) holds is used or refused: its scene must be the
+    run's, and keys that this run does not read (an ensemble's replicas, sweeps and --keep, unless it is
+    the ensemble.toml being resumed) are refused by name.  Its device is used unless --device is given,
+    its build unless --precision is (:func:`run_precision`)."""
+    data = config_data(args)
+    recorded = data.get("scene")
+    if recorded is not None and recorded != name:
+        raise ConfigError(f"--config {args.config} is of scene {recorded!r}, not {name!r}: name that scene or none")
+    if "params" in data:
+        unused = sorted(set(data) - set(CONFIG_KEYS) - (set(ENSEMBLE_KEYS) if ensemble else set()))
+        if unused:
+            kind = (
+                "an ensemble's file: resume it with --resume; a new ensemble takes --replicas and --sweep"
+                if set(unused) <= set(ENSEMBLE_KEYS)
+                else f"a run reads {', '.join(CONFIG_KEYS)}"
+            )
+            raise ConfigError(f"--config {args.config}: {', '.join(unused)} would be ignored ({kind})")
+
+
 def _ensemble_file(path: str) -> Path | None:
     """``--resume`` of an ensemble: its ensemble.toml, or the folder holding one (else None)."""
     from .replicas import ENSEMBLE_FILE
@@ -174,9 +199,13 @@ def _cmd_run_ensemble(args, resume: Path | None) -> int:
         keep = recorded.get("keep")
     else:
         replicas, sweeps, keep = (1 if args.replicas is None else args.replicas), list(args.sweep), args.keep
+        if args.config:
+            name = name or config_data(args).get("scene")
+            args.device = args.device or config_data(args).get("device")
     if name is None:
         raise ConfigError("warpdem run --replicas needs a SCENE")
     module, name = load_scene(name)
+    check_config_keys(args, name, ensemble=resume is not None)
     devices = [d.strip() for d in (args.device or "").split(",") if d.strip()] or [None]
     _select_precision(args, module, devices[0])
     overrides = {}

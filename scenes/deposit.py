@@ -30,7 +30,7 @@ from warpdem.figures import pyplot, save_figure
 from warpdem.files import differences, load_checked_npz, save_checked_npz
 from warpdem.geometry import container_particles, loose_array
 from warpdem.materials import MATERIAL_BOUNDS
-from warpdem.runner import History, run_scene_frames
+from warpdem.runner import History, check_frame_interval, run_scene_frames
 from warpdem.scene import check_params, param, scene_entry, source_digest
 from warpdem.usd import UsdWriter, write_particle_frame
 
@@ -65,7 +65,7 @@ class Params:
         2.0e-3, "the deposition has settled when every free particle is slower than this [m/s]", gt=0
     )
     frame_interval: float = param(5.0e-3, "time between output frames [s]", gt=0)
-    seed: int = param(1, "random seed of diameters and release positions [-]")
+    seed: int = param(1, "random seed of diameters and release positions [-]", ge=0)
     water: bool = param(False, "deposit in water (coupled fluid, closed domain) instead of dry")
     fluid_density: float = param(1000.0, "water density [kg/m^3]", gt=0)
     fluid_viscosity: float = param(1.0e-6, "kinematic viscosity of water [m^2/s]", gt=0)
@@ -73,6 +73,7 @@ class Params:
 
     def validate(self) -> None:
         check_params(self)
+        check_frame_interval("frame_interval", self.frame_interval, self.dt)
         for name, length in (("domain_width", self.domain_width), ("domain_height", self.domain_height)):
             cells = length / self.cell_size
             if abs(cells - round(cells)) > 1e-6 * cells:
@@ -123,6 +124,20 @@ def add_container(b: wd.SceneBuilder, p: Params) -> None:
     side = dataclasses.replace(mat, friction=0.0) if p.slab else mat
     b.add_plane(point=(0.0, 0.0, 0.0), normal=(0.0, 1.0, 0.0), material=side)
     b.add_plane(point=(0.0, depth, 0.0), normal=(0.0, -1.0, 0.0), material=side)
+
+
+def footprint(p: Params) -> tuple[int, int]:
+    """(particles, fluid cells) of one world, from the parameters alone (warpdem.scene.check_memory): the
+    free particles, the container's fixed ones (as many as ``container_particles`` places, counted without
+    placing them) and the cells of :func:`fluid_grid` in water."""
+    d = p.wall_diameter
+    nx = max(1, round((p.container_width + d) / d)) + 1  # the floor's row, and a side wall's columns
+    nz = max(1, round((p.container_height - d) / d)) + 1
+    fixed = nx + 2 * nz if p.slab else nx * nx + 2 * nx * nz + 2 * (nx - 2) * nz
+    cells = round(p.domain_width / p.cell_size) * round(p.domain_height / p.cell_size)
+    if not p.slab:
+        cells *= round(p.domain_width / p.cell_size)
+    return p.particle_count + fixed, cells if p.water else 0
 
 
 def fluid_grid(p: Params):

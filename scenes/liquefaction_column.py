@@ -31,7 +31,7 @@ from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid
 from warpdem.geometry import loose_array
 from warpdem.materials import MATERIAL_BOUNDS
 from warpdem.pore_pressure import MODELS, PorePressureConfig
-from warpdem.runner import History, run_frames, run_scene_frames
+from warpdem.runner import History, check_frame_interval, run_frames, run_scene_frames
 from warpdem.scene import atomic_save_npz, check_params, param, scene_entry
 from warpdem.scenes import deposit
 from warpdem.scenes.seed_shaking import effective_stress
@@ -73,10 +73,11 @@ class Params:
     fluid_substeps: int = param(1, "advance the fluid every N DEM steps", ge=1)
     gravity: float = param(9.81, "gravitational acceleration [m/s^2]", ge=0)
     frame_interval: float = param(5.0e-3, "time between output frames [s]", gt=0)
-    seed: int = param(3, "random seed [-]")
+    seed: int = param(3, "random seed [-]", ge=0)
 
     def validate(self) -> None:
         check_params(self)
+        check_frame_interval("frame_interval", self.frame_interval, self.dt)
         if not self.max_settle_time >= self.settle_time:
             raise ConfigError(
                 f"max_settle_time = {self.max_settle_time} s must be >= settle_time = {self.settle_time} s"
@@ -85,6 +86,11 @@ class Params:
             n = getattr(self, name) / self.cell_size
             if abs(n - round(n)) > 1e-6 * n:
                 raise ConfigError(f"{name} = {getattr(self, name)} m must be a whole number of cell_size")
+
+
+def footprint(p: Params) -> tuple[int, int]:
+    """(particles, fluid cells) of the column, from the parameters alone (warpdem.scene.check_memory)."""
+    return p.particle_count, round(p.width / p.cell_size) ** 2 * round(p.height / p.cell_size)
 
 
 def build(p: Params, device: str, pore_pressure: str | None) -> wd.SceneBuilder:

@@ -51,10 +51,10 @@ from warpdem.files import CorruptFile, move_aside
 from warpdem.materials import MATERIAL_BOUNDS
 from warpdem.pore_pressure import MODELS, PorePressureConfig
 from warpdem.precision import cache_root, np_real, real
-from warpdem.runner import FrameRecord, History, run_scene_frames
+from warpdem.runner import FrameRecord, History, check_frame_interval, run_scene_frames
 from warpdem.scene import atomic_save_npz, param, scene_entry
 from warpdem.scenes import deposit
-from warpdem.simulation import check_step_kernel
+from warpdem.simulation import STEP_KERNELS, check_step_kernel
 from warpdem.usd import UsdWriter
 
 DESCRIPTION = "the paper's case: 49 particles, 20 mm container, water, 200 gal at 5 Hz for 1 s (slab)"
@@ -73,6 +73,8 @@ ENSEMBLE_METRICS = (
     "packing_porosity",
 )
 ENSEMBLE_HISTORY = ("history.csv", ("max_abs_p_ex", "mean_p_ex"))
+#: the times of the paper's Fig. 1 and 2 [s]: the default figure_times (those after a shorter run's end are left out)
+PAPER_FIGURE_TIMES = (0.06, 0.116, 0.122)
 
 
 @dataclass(frozen=True)
@@ -103,25 +105,42 @@ class Params(deposit.Params):
     )
     fluid_substeps: int = param(1, "advance the fluid every N DEM steps (1 reproduces the paper)", ge=1)
     step_kernel: str = param(
-        "auto", "auto | graph | persistent: how steps are launched (auto: Simulation's, given the run's steps)"
+        "auto",
+        "how steps are launched (auto: Simulation's choice, given the run's steps)",
+        choices=STEP_KERNELS,
     )
-    block_dim: int = param(256, "threads of the persistent step kernel's block (1..1024)")
+    block_dim: int = param(256, "threads of the persistent step kernel's block [-]", ge=1, le=1024)
     contact_lanes: int = param(1, "threads per particle in the contact stage (Simulation contact_lanes)", ge=1, le=64)
     shake_frame_interval: float = param(1.0e-3, "time between output frames while shaking [s]", gt=0)
-    figure_times: tuple = param((0.06, 0.116, 0.122), "times of the paper's Fig. 1 and 2 [s]")
+    figure_times: tuple = param(
+        PAPER_FIGURE_TIMES,
+        "times of the paper's Fig. 1 and 2 [s] (of the default times, those after duration are left out)",
+        ge=0,
+    )
     packing: str = param("", "settled packing to start from (.npz); empty: the cached deposition")
 
     def validate(self) -> None:
         super().validate()  # check_params(self) first: every field of this class too
+        check_frame_interval("shake_frame_interval", self.shake_frame_interval, self.dt)
         if self.shaking == "kinematic":
             self.check_table_travel()
         check_step_kernel(self.step_kernel, self.block_dim)  # before the deposition, not after it
-        for t in self.figure_times:
+        if self.packing:  # a packing file that cannot be used is refused before anything is written
+            given_packing(self)
+        for t in self.figures_at():
             if not 0.0 <= t <= self.duration:
                 raise ConfigError(f"figure_times entry {t} s must lie in [0, duration = {self.duration} s]")
             steps = t / self.shake_frame_interval
             if abs(steps - round(steps)) > 1e-6:
                 raise ConfigError(f"figure_times entry {t} s must be a multiple of shake_frame_interval")
+
+    def figures_at(self) -> tuple:
+        """The times the run draws Fig. 1 and 2 at: ``figure_times``; of the default (the paper's times,
+        :data:`PAPER_FIGURE_TIMES`) those within ``duration`` only, so that a shortened run keeps the
+        figures inside it.  A time set otherwise after ``duration`` is refused (:meth:`validate`)."""
+        if self.figure_times == PAPER_FIGURE_TIMES:
+            return tuple(t for t in self.figure_times if t <= self.duration)
+        return self.figure_times
 
     def check_table_travel(self) -> None:
         """Kinematic shaking moves the container inside the fixed tank: refuse a table motion that takes
@@ -150,6 +169,11 @@ def deposit_params(p: Params, preparation: bool = False) -> deposit.Params:
     return dataclasses.replace(dp, friction=p.preparation_friction) if preparation else dp
 
 
+def footprint(p: Params) -> tuple[int, int]:
+    """(particles, fluid cells) of one world (warpdem.scene.check_memory): the deposition's."""
+    return deposit.footprint(deposit_params(p))
+
+
 def cache_dir() -> Path:
     return cache_root() / "packings"
 
@@ -175,14 +199,7 @@ def settled_packing(p: Params, out: Path, device: str, quiet: bool) -> tuple[dic
     reported, moved aside and made again), else a new deposition."""
     dp = deposit_params(p, preparation=True)
     if p.packing:
-        data = deposit.load_packing(p.packing)
-        differ = deposit.packing_differences(data, dp)
-        if differ:
-            raise ConfigError(
-                f"packing = {p.packing!r} was made for another deposition: {'; '.join(differ)} (set these "
-                "parameters to the packing's, or leave packing empty to deposit one)"
-            )
-        return data, p.packing
+        return given_packing(p), p.packing
     path = Path(prepare_key(p))
     if path.exists():
         try:
@@ -205,6 +222,19 @@ def settled_packing(p: Params, out: Path, device: str, quiet: bool) -> tuple[dic
     shutil.copyfile(folder / "packing.npz", tmp)
     os.replace(tmp, path)
     return deposit.load_packing(path), str(path)
+
+
+def given_packing(p: Params) -> dict:
+    """The packing file ``p.packing`` (npz contents), refused, saying what differs, when it was made for
+    other deposition parameters or another build."""
+    data = deposit.load_packing(p.packing)
+    differ = deposit.packing_differences(data, deposit_params(p, preparation=True))
+    if differ:
+        raise ConfigError(
+            f"packing = {p.packing!r} was made for another deposition: {'; '.join(differ)} (set these "
+            "parameters to the packing's, or leave packing empty to deposit one)"
+        )
+    return data
 
 
 def start_from_packing(sim, packing: dict) -> None:
@@ -343,7 +373,7 @@ def paper_claims(p: Params, out: Path) -> dict:
     time = np.atleast_1d(h["time"])
     minus, plus = pm.side_cells(cells["centers"], float(snap["spacing"][0]), snap["container_lo"], snap["container_hi"])
     p1 = pm.contrast_vs_table(
-        time, cells["p_ex"], minus, plus, p.amplitude, p.frequency, p.phase, times=p.figure_times, return_series=True
+        time, cells["p_ex"], minus, plus, p.amplitude, p.frequency, p.phase, times=p.figures_at(), return_series=True
     )
     dp = p1.pop("dp", None)
     flow = cells["flow"].reshape(-1)
@@ -417,7 +447,10 @@ def run(
     # per-frame cell fields and the figures' snapshots, kept in the checkpoint (a resumed run continues them)
     record = FrameRecord(["p_ex", "r_u", "porosity", "velocity", "contact_force", "outside", "flow"])
     flow_faces = container_flow_faces(grid, lo, hi)
-    figure_frames = {round(t / p.shake_frame_interval): t for t in p.figure_times}
+    figure_frames = {round(t / p.shake_frame_interval): t for t in p.figures_at()}
+    dropped = [t for t in p.figure_times if t not in p.figures_at()]
+    if dropped:
+        log.info("no Fig. 1 and 2 at the default figure_times %s s: after duration = %g s", dropped, p.duration)
     usd = None
     if figures:
         usd = UsdWriter(

@@ -36,7 +36,9 @@ FLAGS = [
     (["run", "seed_shaking", "--set", "figure_times=0.1,0.2"], "figure_times"),
     (["run", "seed_shaking", "--set", "figure_times=2.0,0.1,0.1"], "figure_times entry 2.0 s must lie in"),
     (["run", "seed_shaking", "--set", "step_kernel=fused"], "step_kernel = 'fused' must be one of"),
-    (["run", "seed_shaking", "--set", "block_dim=2048"], "block_dim = 2048 must be in 1..1024"),
+    (["run", "seed_shaking", "--set", "block_dim=2048"], "block_dim = 2048 must be in [1, 1024]"),
+    (["run", "seed_shaking", "--set", "seed=-1"], "seed = -1 must be >= 0"),
+    (["run", "liquefaction_column", "--set", "seed=-3"], "seed = -3 must be >= 0"),
     (["run", "seed_shaking", "--set", "contact_lanes=0"], "contact_lanes"),
     (["run", "seed_shaking", "--set", "fluid_substeps=0"], "fluid_substeps"),
     (["run", "seed_shaking", "--set", "drag=stokes"], "drag = 'stokes' must be one of"),
@@ -67,6 +69,9 @@ FLAGS = [
     (["run", "deposit", "--sweep", "friction=0.1,,0.2"], "every value must be non-empty"),
     (["run", "deposit", "--replicas", "2", "--keep", "7"], "--keep 7: worlds are numbered 0..1"),
     (["run", "--resume", "nowhere/checkpoint.npz"], "needs the checkpoint and the config.toml"),
+    (["run", "--resume", "nowhere/ensemble.toml", "--set", "friction=0.3"], "--set with --resume of an ensemble"),
+    (["run", "--resume", "nowhere/ensemble.toml", "--duration", "0.1"], "--duration with --resume of an ensemble"),
+    (["run", "deposit", "--keep", "0"], "--keep 0: it chooses the worlds of an ensemble"),
     (["run"], "needs a SCENE"),
     (["info", "nowhere"], "nowhere is not a folder"),
     (["plot", "."], "holds no config.toml"),
@@ -127,6 +132,25 @@ def test_bad_config_file(tmp_path, capsys, text, needle):
     assert code == 2 and needle in err, err
     if needle == "line 2":
         assert str(cfg) in err
+
+
+@pytest.mark.parametrize(
+    ("scene", "text", "needle"),
+    [
+        ("seed_shaking", 'scene = "deposit"\n[params]\nfriction = 0.3\n', "is of scene 'deposit', not 'seed_shaking'"),
+        (None, 'scene = "deposit"\nreplicas = 4\nsweep = ["friction=0.1,0.2"]\n[params]\n', "replicas, sweep would be"),
+        (None, 'scene = "deposit"\ncolour = "red"\n[params]\n', "colour would be ignored (a run reads scene, device"),
+        (None, 'scene = "deposit"\ndevice = "cuda:99"\n[params]\n', "device = 'cuda:99' is not on this machine"),
+    ],
+    ids=["another scene", "an ensemble's file", "an unknown key", "its device is used"],
+)
+def test_what_a_config_file_holds_is_used_or_refused(tmp_path, capsys, scene, text, needle):
+    cfg = tmp_path / "config.toml"
+    cfg.write_text(text)
+    argv = ["run", *([scene] if scene else []), "--config", str(cfg), "--quiet", "--out", str(tmp_path / "out")]
+    code, err = _run(capsys, argv)
+    assert code == 2 and needle in err, err
+    assert not (tmp_path / "out").exists()
 
 
 def test_a_config_file_that_is_missing(tmp_path, capsys):
@@ -303,3 +327,81 @@ def test_errors_print_no_traceback(tmp_path):
         assert proc.returncode == 2, proc.stderr
         assert "Traceback" not in proc.stderr and proc.stderr.startswith("error: "), proc.stderr
         assert proc.stderr.strip().count("\n") == 0, proc.stderr
+
+
+def test_a_shortened_run_keeps_the_default_figure_times_inside_it(tmp_path, capsys, monkeypatch):
+    """``--duration`` below the paper's figure times (0.06, 0.116, 0.122 s) is not refused: the default
+    times within the run are kept, the others left out; times set explicitly after the end are refused."""
+    from warpdem.scenes import seed_shaking
+
+    assert seed_shaking.Params(duration=0.118).figures_at() == (0.06, 0.116)
+    assert seed_shaking.Params(duration=0.05).figures_at() == ()
+    assert seed_shaking.Params().figures_at() == seed_shaking.PAPER_FIGURE_TIMES
+    ran = []
+    monkeypatch.setattr(seed_shaking, "run", lambda p, out, **kw: ran.append(p) or {})
+    argv = ["run", "seed_shaking", "--duration", "0.05", "--device", "cpu", "--quiet", "--no-animation"]
+    assert cli.main([*argv, "--out", str(tmp_path / "a")]) == 0, capsys.readouterr().err
+    assert ran[0].duration == 0.05 and ran[0].figures_at() == ()
+    code, err = _run(capsys, [*argv, "--set", "figure_times=0.01,0.02,0.06"], tmp_path / "b")
+    assert code == 2 and "figure_times entry 0.06 s must lie in [0, duration = 0.05 s]" in err, err
+
+
+# ---------------------------------------------------------------------------- memory
+def test_an_ensemble_that_cannot_fit_is_refused_before_any_world_is_made(tmp_path, capsys, monkeypatch):
+    """--replicas 10000000: the estimate (warpdem.scene.check_memory, 1200 bytes per particle and per cell
+    on the device, 3.5 MB per world on the host) exceeds the free memory; refused naming both, before the
+    worlds' parameters are made (world_params is not reached) and before the folder exists."""
+    import warpdem.replicas as replicas
+
+    def no_worlds(*args, **kwargs):
+        raise AssertionError("the worlds were made before the refusal")
+
+    monkeypatch.setattr(replicas, "world_params", no_worlds)
+    out = tmp_path / "out"
+    code, err = _run(capsys, ["run", "seed_shaking", "--replicas", "10000000"], out)
+    assert code == 2, err
+    assert "10000000 worlds of scene seed_shaking (81 particles and 25 fluid cells each) need about" in err, err
+    assert "in system memory, more than the" in err and "free there" in err, err
+    assert not out.exists()
+
+
+def test_the_estimate_against_the_free_memory(tmp_path, capsys, monkeypatch):
+    """With 1 MB free, two deposition worlds in water (81 particles, 25 cells: 2 x (3.5 MB + 127 kB)) are
+    refused, and a sweep's largest world (3-D: 633 particles, 125 cells) is the one counted; a single run
+    too (one world of 3.5 MB + its arrays)."""
+    import warpdem.scene as scene
+
+    monkeypatch.setattr(scene, "available_memory", lambda device: 1_000_000)
+    base = ["run", "deposit", "--set", "water=true"]
+    code, err = _run(capsys, [*base, "--replicas", "2"], tmp_path / "a")
+    assert code == 2 and "2 worlds of scene deposit (81 particles and 25 fluid cells each) need about 7.2" in err, err
+    assert "more than the 1 MB free there" in err, err
+    code, err = _run(capsys, [*base, "--sweep", "slab=true,false"], tmp_path / "b")
+    assert code == 2 and "2 worlds of scene deposit (633 particles and 125 fluid cells each)" in err, err
+    code, err = _run(capsys, base, tmp_path / "c")
+    assert code == 2 and "one world of scene deposit (81 particles and 25 fluid cells) needs about 3.6" in err, err
+    monkeypatch.setattr(scene, "available_memory", lambda device: 7_300_000)  # just enough for two
+    scene.check_memory("deposit", (81, 25), 2, ["cpu"])
+
+
+def test_a_world_too_large_for_the_memory(tmp_path, capsys):
+    code, err = _run(capsys, ["run", "lid_driven_cavity", "--set", "n=200000"], tmp_path / "out")
+    assert code == 2 and "one world of scene lid_driven_cavity (0 particles and 40000000000 fluid cells)" in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_piped_config_for_a_run_that_restarts_in_the_other_build(tmp_path, capsys):
+    """A run in the other build restarts the command, which reads --config again: a pipe is refused."""
+    import os
+
+    from warpdem import precision
+
+    other = "float64" if precision.PRECISION == "float32" else "float32"
+    r, w = os.pipe()
+    os.write(w, b"friction = 0.4\n")
+    os.close(w)
+    try:
+        code, err = _run(capsys, ["run", "deposit", "--config", f"/dev/fd/{r}", "--precision", other], tmp_path / "o")
+    finally:
+        os.close(r)
+    assert code == 2 and f"--config /dev/fd/{r} is not a file, and the run restarts in the {other} build" in err, err

@@ -14,15 +14,30 @@ import dataclasses
 import errno
 import importlib
 import importlib.util
+import inspect
 import json
 import logging
+import math
 import pkgutil
 import sys
 from pathlib import Path
 
+from . import precision
 from .errors import ConfigError, SimulationError
 from .runner import Interrupted
-from .scene import add_common_arguments, load_toml, run_scene, scene_precision, select_precision
+from .scene import (
+    add_common_arguments,
+    apply_overrides,
+    check_memory,
+    config_data,
+    device_bytes,
+    load_toml,
+    read_toml,
+    run_scene,
+    scene_precision,
+    select_precision,
+    world_footprint,
+)
 
 log = logging.getLogger("warpdem")
 #: OSError numbers that mean "cannot write there" (reported in one line, status 2)
@@ -68,8 +83,10 @@ def _cmd_list(_args) -> int:
 def _cmd_run(args) -> int:
     name = args.scene
     resume = None
-    if args.resume and _ensemble_file(args.resume) is not None:
-        return _cmd_run_ensemble(args, _ensemble_file(args.resume))
+    ensemble = _ensemble_file(args.resume) if args.resume else None
+    refuse_idle_flags(args, ensemble)
+    if ensemble is not None:
+        return _cmd_run_ensemble(args, ensemble)
     if args.replicas is not None or args.sweep or args.keep is not None:
         return _cmd_run_ensemble(args, None)
     if args.resume:
@@ -78,14 +95,14 @@ def _cmd_run(args) -> int:
         if not resume.exists() or not cfg.exists():
             raise ConfigError(f"--resume {resume}: needs the checkpoint and the config.toml of its run folder")
         args.config = str(cfg)
-        name = name or load_toml_scene(args.config)
-        args.device = args.device or load_toml_value(args.config, "device")
-    if args.config and name is None:
-        name = load_toml_scene(args.config)
+    if args.config:
+        name = name or config_data(args).get("scene")
+        args.device = args.device or config_data(args).get("device")
     if name is None:
         raise ConfigError("warpdem run needs a SCENE (or --config of a previous run)")
     module, name = load_scene(name)
-    select_precision(scene_precision(module, args.device, run_precision(args)), command_line=args.command_line)
+    check_config_keys(args, name)
+    _select_precision(args, module, args.device)
     overrides = {}
     if args.duration is not None:
         overrides[_duration_key(module, name)] = args.duration
@@ -93,6 +110,66 @@ def _cmd_run(args) -> int:
     print(json.dumps(summary, indent=2, default=str))
     _animate_after(args, Path(summary["out"]))
     return 0
+
+
+def refuse_idle_flags(args, ensemble: Path | None) -> None:
+    """No flag is ignored: a flag that the command's form never uses is refused by name (status 2) before
+    anything is read or written.  With --resume the run continues in the checkpoint's folder with the
+    parameters of its config.toml (or ensemble.toml), so --config, --force and another --out have no
+    effect; a single run's checkpoint takes no ensemble flags, and an ensemble's resume takes neither
+    --set nor --duration (its finished worlds keep the parameters they ran with); --keep chooses among an
+    ensemble's worlds and has no effect without --replicas or --sweep."""
+    given = {"--replicas": args.replicas is not None, "--sweep": bool(args.sweep), "--keep": args.keep is not None}
+    ensemble_flags = [flag for flag, on in given.items() if on]
+    if args.resume:
+        folder = ensemble.parent if ensemble is not None else Path(args.resume).parent
+        kept = f"a resumed run continues in its own folder {folder} with the parameters recorded there"
+        if args.config is not None:
+            raise ConfigError(f"--config {args.config} with --resume: {kept}; drop --config")
+        if args.force:
+            raise ConfigError(f"--force with --resume: {kept}, and --force has no effect")
+        if args.out is not None and Path(args.out).resolve() != folder.resolve():
+            raise ConfigError(f"--out {args.out} with --resume: {kept}")
+        if ensemble is None and ensemble_flags:
+            raise ConfigError(
+                f"{' '.join(ensemble_flags)} with --resume {args.resume}: a single run's checkpoint; an ensemble "
+                "resumes from its ensemble.toml (warpdem run --resume OUT/ensemble.toml)"
+            )
+        if ensemble is not None and (args.set or args.duration is not None):
+            flag = "--set" if args.set else "--duration"
+            raise ConfigError(
+                f"{flag} with --resume of an ensemble: its worlds resume with the parameters of {ensemble}"
+            )
+    elif ensemble_flags == ["--keep"]:
+        raise ConfigError(
+            f"--keep {args.keep}: it chooses the worlds of an ensemble that write USD and figures, and has no "
+            "effect without --replicas or --sweep"
+        )
+
+
+#: what a --config (a run's config.toml) holds beside its parameters; an ensemble's also ENSEMBLE_KEYS
+CONFIG_KEYS = ("scene", "device", "precision", "params")
+ENSEMBLE_KEYS = ("replicas", "sweep", "keep")
+
+
+def check_config_keys(args, name: str, ensemble: bool = False) -> None:
+    """Everything a --config (with a ``[params]`` table) holds is used or refused: its scene must be the
+    run's, and keys that this run does not read (an ensemble's replicas, sweeps and --keep, unless it is
+    the ensemble.toml being resumed) are refused by name.  Its device is used unless --device is given,
+    its build unless --precision is (:func:`run_precision`)."""
+    data = config_data(args)
+    recorded = data.get("scene")
+    if recorded is not None and recorded != name:
+        raise ConfigError(f"--config {args.config} is of scene {recorded!r}, not {name!r}: name that scene or none")
+    if "params" in data:
+        unused = sorted(set(data) - set(CONFIG_KEYS) - (set(ENSEMBLE_KEYS) if ensemble else set()))
+        if unused:
+            kind = (
+                "an ensemble's file: resume it with --resume; a new ensemble takes --replicas and --sweep"
+                if set(unused) <= set(ENSEMBLE_KEYS)
+                else f"a run reads {', '.join(CONFIG_KEYS)}"
+            )
+            raise ConfigError(f"--config {args.config}: {', '.join(unused)} would be ignored ({kind})")
 
 
 def _ensemble_file(path: str) -> Path | None:
@@ -117,30 +194,63 @@ def _cmd_run_ensemble(args, resume: Path | None) -> int:
         if args.replicas is not None or args.sweep or args.keep is not None:
             raise ConfigError("--resume of an ensemble takes its replicas, sweeps and --keep from its ensemble.toml")
         args.config = str(resume)
-        name = name or load_toml_scene(args.config)
-        args.device = args.device or load_toml_value(args.config, "device")
-        replicas = int(load_toml_value(args.config, "replicas"))
-        sweeps = list(load_toml_value(args.config, "sweep") or [])
-        keep = load_toml_value(args.config, "keep")
+        recorded = config_data(args)
+        name = name or recorded.get("scene")
+        args.device = args.device or recorded.get("device")
+        replicas = int(recorded.get("replicas", 1))
+        sweeps = list(recorded.get("sweep") or [])
+        keep = recorded.get("keep")
     else:
         replicas, sweeps, keep = (1 if args.replicas is None else args.replicas), list(args.sweep), args.keep
+        if args.config:
+            name = name or config_data(args).get("scene")
+            args.device = args.device or config_data(args).get("device")
     if name is None:
         raise ConfigError("warpdem run --replicas needs a SCENE")
     module, name = load_scene(name)
+    check_config_keys(args, name, ensemble=resume is not None)
     devices = [d.strip() for d in (args.device or "").split(",") if d.strip()] or [None]
-    select_precision(scene_precision(module, devices[0], run_precision(args)), command_line=args.command_line)
+    _select_precision(args, module, devices[0])
     overrides = {}
     if args.duration is not None:
         overrides[_duration_key(module, name)] = args.duration
     params = scene_params(module, args, overrides)
-    out = resume.parent if resume is not None else prepare_out(args.out or Path("runs") / name, args.force)
     devices = [resolve_device(d) for d in devices]
+    if resume is None:
+        check_ensemble(module, name, params, replicas, sweeps, keep, devices)
+    out = resume.parent if resume is not None else prepare_out(args.out or Path("runs") / name, args.force)
     summary = run_ensemble(
         module, name, params, out, devices, replicas, sweeps, keep, quiet=args.quiet, resume=resume is not None
     )
     print(json.dumps({k: v for k, v in summary.items() if k != "combinations"}, indent=2, default=str))
     _animate_after(args, out)
     return EXIT_FAILED if summary["failed"] else 0
+
+
+def check_ensemble(
+    module, name: str, params, replicas: int, sweeps: list[str], keep: str | None, devices: list[str]
+) -> None:
+    """What refuses an ensemble from its flags alone, before any world is made (at a cost that does not
+    grow with the number of worlds): the sweeps and --keep (warpdem/replicas.py), a --keep that has no
+    effect (a scene whose every world writes its USD and figures: its run takes no ``figures``), and
+    worlds that cannot fit in the devices' or the host's memory (warpdem.scene.check_memory, for the
+    largest world any swept value makes)."""
+    from .replicas import parse_keep, parse_sweeps
+
+    if isinstance(replicas, bool) or not isinstance(replicas, int) or replicas < 1:
+        return  # refused by name with the worlds (warpdem.replicas.world_params)
+    typed = parse_sweeps(sweeps, params)
+    combinations = math.prod(len(values) for _, values in typed)
+    variants = [params] + [apply_overrides(params, {k: v}) for k, values in typed for v in values]
+    sizes = [world_footprint(module, p) for p in variants]
+    check_memory(name, max(sizes, key=device_bytes), replicas * combinations, devices)
+    if keep is not None:
+        parse_keep(keep, replicas * combinations)
+        if "figures" not in inspect.signature(module.run).parameters:
+            raise ConfigError(
+                f"--keep {keep}: every world of scene {name} writes its USD and figures (its run takes no "
+                "'figures'), so --keep has no effect"
+            )
 
 
 def _duration_key(module, name: str) -> str:
@@ -163,29 +273,25 @@ def _duration_key(module, name: str) -> str:
 
 
 def run_precision(args) -> str | None:
-    """The build a run asks for: --precision, else that of the config.toml it repeats or resumes
-    (a resumed run continues in the build it started in)."""
-    cfg = args.config
-    if args.resume:
-        cfg = str(Path(args.resume).parent / "config.toml")
-    recorded = load_toml_value(cfg, "precision") if cfg and Path(cfg).exists() else None
+    """The build a run asks for: --precision, else that of the config.toml (or ensemble.toml) it repeats
+    or resumes (a resumed run continues in the build it started in)."""
+    recorded = config_data(args).get("precision")
     if args.resume and args.precision and recorded and args.precision != recorded:
         raise ConfigError(f"--precision {args.precision}: the checkpoint was written by the {recorded} build")
     return args.precision or recorded
 
 
-def load_toml_value(path: str, key: str):
-    import tomllib
-
-    try:
-        with open(path, "rb") as f:
-            return tomllib.load(f).get(key)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: malformed TOML: {exc}") from None
-
-
-def load_toml_scene(path: str) -> str | None:
-    return load_toml_value(path, "scene")
+def _select_precision(args, module, device: str | None) -> None:
+    """Run in the build the run asks for (:func:`run_precision`, :func:`warpdem.scene.scene_precision`).
+    Another build than this process's restarts the command, which reads --config again: a --config that
+    is not a file (a pipe) could not be read twice, and is refused."""
+    requested = scene_precision(module, device, run_precision(args))
+    if requested not in (None, precision.PRECISION) and args.config and not Path(args.config).is_file():
+        raise ConfigError(
+            f"--config {args.config} is not a file, and the run restarts in the {requested} build, which reads "
+            "it again: write the parameters to a file"
+        )
+    select_precision(requested, command_line=args.command_line)
 
 
 def _cmd_info(args) -> int:
@@ -218,7 +324,7 @@ def _cmd_plot(args) -> int:
     cfg = out / "config.toml"
     if not cfg.exists():
         raise ConfigError(f"{out} holds no config.toml: not a warpdem run folder")
-    module, _ = load_scene(load_toml_scene(str(cfg)))
+    module, _ = load_scene(read_toml(cfg).get("scene"))
     if not hasattr(module, "plot"):
         raise ConfigError(f"scene {module.__name__} draws no figures")
     for path in module.plot(out):

@@ -45,6 +45,47 @@ def run_identity() -> dict | None:
     return getattr(_identity, "value", None)
 
 
+def refuse_other_run(data: dict, path, identity: dict | None) -> None:
+    """Refuse the checkpoint ``data`` (read from ``path``) when the run it stores (its ``meta_identity``:
+    the build, the scene, every parameter) is not ``identity`` (with this process's build), naming what
+    differs ('key = A in the checkpoint, B here')."""
+    import json
+
+    from .files import differences
+    from .precision import PRECISION
+
+    theirs = json.loads(str(data["meta_identity"]))
+    differ = differences(theirs, {"build": PRECISION, **(identity or {})}, "checkpoint")
+    if differ:
+        raise ConfigError(f"checkpoint {path} belongs to another run: {'; '.join(differ)}")
+
+
+def check_resume(path, identity: dict | None) -> None:
+    """What a resume from the checkpoint ``path`` is refused for, checked before anything is written: a
+    file that is not a whole checkpoint of this format (warpdem/files.py), or one of another run
+    (:func:`refuse_other_run`).  Its arrays are read again by
+    :meth:`warpdem.simulation.Simulation.load_checkpoint`."""
+    from .files import load_checked_npz
+    from .simulation import CHECKPOINT_FORMAT
+
+    refuse_other_run(load_checked_npz(path, "checkpoint", CHECKPOINT_FORMAT), path, identity)
+
+
+def set_first_write(write: Callable[[], None] | None) -> None:
+    """What this thread's run writes first, once every check that can refuse it has passed (its
+    config.toml: :func:`warpdem.scene.run_in_folder`); done by the first :func:`run_frames` to start, or by
+    :func:`first_write`.  A run refused before that writes nothing."""
+    _identity.first_write = write
+
+
+def first_write() -> None:
+    """Do (once) the write of :func:`set_first_write`, if it is still to be done."""
+    write = getattr(_identity, "first_write", None)
+    _identity.first_write = None
+    if write is not None:
+        write()
+
+
 def set_current_batch(batch) -> None:
     """The batch (warpdem.ensemble.Batch) that this thread's new simulations hand their steps to."""
     _identity.batch = batch
@@ -283,6 +324,15 @@ def advise_small_scene(sim) -> None:
     )
 
 
+def check_frame_interval(name: str, frame_interval: float, dt: float) -> None:
+    """A frame every round(frame_interval / dt) steps (:func:`run_frames`): ``frame_interval`` must be > 0
+    and more than half the time step (scenes check it with their parameters, before anything is written)."""
+    if not frame_interval > 0.0:
+        raise ConfigError(f"{name} = {frame_interval!r} s must be > 0")
+    if round(frame_interval / dt) < 1:
+        raise ConfigError(f"{name} = {frame_interval!r} s must be more than half the time step dt = {dt!r} s")
+
+
 def run_frames(
     sim,
     until: float,
@@ -295,6 +345,7 @@ def run_frames(
     checkpoint: str | os.PathLike | None = None,
     checkpoint_every: int = 20,
     resume: str | os.PathLike | None = None,
+    on_start: Callable[[], None] | None = None,
 ) -> RunStats:
     """Advance ``sim`` to time ``until`` [s], calling ``on_frame(sim, k)`` every ``frame_interval`` [s]
     (more than half a time step: a frame every round(frame_interval / dt) steps).
@@ -304,12 +355,12 @@ def run_frames(
     the simulation, ``history`` and the frame counter -- is saved every ``checkpoint_every`` frames
     and at the end, with ``record`` (a :class:`FrameRecord` the caller fills at its frames) if given;
     ``resume`` (a path written that way) continues a run from its checkpoint, history and record
-    included.
+    included.  Once every check that can refuse the run (the checkpoint, the frame interval) has passed,
+    before the first frame, the run's first write is done (:func:`first_write`) and ``on_start()`` called.
     On SIGINT/SIGTERM the current frame is finished, the checkpoint written, and :class:`Interrupted`
     raised.  Returns the :class:`RunStats` of the whole run, a resumed run's included.
     """
-    if not frame_interval > 0.0:
-        raise ConfigError(f"frame_interval = {frame_interval!r} s must be > 0")
+    check_frame_interval("frame_interval", frame_interval, sim.dt)
     frame = 0
     stats = RunStats()  # the whole run's, the part before a resume included
     if resume is not None:
@@ -322,10 +373,6 @@ def run_frames(
             record.restore({k[len("record_") :]: v for k, v in extra.items() if k.startswith("record_")})
         log.info("resumed from %s at t = %.6g s (frame %d)", resume, sim.time, frame)
     steps_per_frame = round(frame_interval / sim.dt)
-    if steps_per_frame < 1:
-        raise ConfigError(
-            f"frame_interval = {frame_interval!r} s must be more than half the time step dt = {sim.dt!r} s"
-        )
     total_steps = max(0, round((until - sim.time) / sim.dt))
     frames = math.ceil(total_steps / steps_per_frame)
     advise_small_scene(sim)
@@ -340,6 +387,9 @@ def run_frames(
                 extra.update({f"record_{k}": v for k, v in record.arrays().items()})
             sim.save_checkpoint(checkpoint, extra, identity=run_identity())
 
+    first_write()
+    if on_start is not None:
+        on_start()
     if on_frame is not None and resume is None:
         on_frame(sim, frame)
     start, before = time.perf_counter(), RunStats(stats.steps, stats.frames, stats.wall_time)
@@ -404,8 +454,10 @@ def run_scene_frames(
     """:func:`run_frames` for a scene writing into the folder ``out``: the checkpoint is
     ``out/checkpoint.npz``, and however the run ends (finished, an error, Ctrl-C or SIGTERM) the USD
     writer ``usd`` (if any) is closed and the outputs written: ``write_outputs(history)``, by default the
-    history as ``out/history.csv``."""
+    history as ``out/history.csv``.  A run refused before its first frame (a checkpoint of another run)
+    writes nothing: the folder's files stay as they were."""
     out = Path(out)
+    started: list[bool] = []
     try:
         return run_frames(
             sim,
@@ -418,11 +470,13 @@ def run_scene_frames(
             record=record,
             checkpoint=out / "checkpoint.npz",
             resume=resume,
+            on_start=lambda: started.append(True),
         )
     finally:
-        if usd is not None:
-            usd.close()
-        if write_outputs is None:
-            history.write_csv(out / "history.csv")
-        else:
-            write_outputs(history)
+        if started:
+            if usd is not None:
+                usd.close()
+            if write_outputs is None:
+                history.write_csv(out / "history.csv")
+            else:
+                write_outputs(history)

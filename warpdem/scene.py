@@ -57,6 +57,25 @@ def param_help(f: dataclasses.Field) -> str:
     return f.metadata.get("help", "") + (f" ({allowed})" if allowed else "")
 
 
+def param_allowed(f: dataclasses.Field) -> str:
+    """What a parameter may take, in words: one of its choices; true or false; an integer or a finite
+    number within its bounds; so many comma-separated numbers, each within them."""
+    default = f.default_factory() if f.default is dataclasses.MISSING else f.default
+    if f.metadata.get("choices"):
+        return "one of " + ", ".join(f.metadata["choices"])
+    bounds = range_text(**f.metadata.get("bounds", {}))
+    within = f" {bounds}" if bounds else ""
+    if isinstance(default, bool):
+        return "true or false"
+    if isinstance(default, tuple):
+        return f"{len(default)} comma-separated numbers" + (f", each{within}" if bounds else "")
+    if isinstance(default, int):
+        return "an integer" + within
+    if isinstance(default, float):
+        return "a finite number" + within
+    return "text"
+
+
 def check_params(params) -> None:
     """Every parameter of a scene's ``params`` against what its :func:`param` allows: a float (each float
     of a tuple) finite, a number within its bounds, a string one of its choices; the first that is not
@@ -78,8 +97,9 @@ def _field_types(cls) -> dict[str, dataclasses.Field]:
     return {f.name: f for f in dataclasses.fields(cls)}
 
 
-def coerce_param(name: str, value: Any, example: Any) -> Any:
-    """Convert ``value`` (a string from the command line, or a TOML value) to the type of ``example``."""
+def coerce_param(name: str, value: Any, example: Any, allowed: str = "") -> Any:
+    """Convert ``value`` (a string from the command line, or a TOML value) to the type of ``example``;
+    a value that is not of that kind is refused naming ``allowed`` (:func:`param_allowed`) if given."""
     try:
         if isinstance(example, bool):
             if isinstance(value, bool):
@@ -89,6 +109,8 @@ def coerce_param(name: str, value: Any, example: Any) -> Any:
                 return True
             if text in ("0", "false", "no", "off"):
                 return False
+            raise ValueError
+        if isinstance(value, bool) and isinstance(example, int | float):  # (TOML true for a number)
             raise ValueError
         if isinstance(example, int):
             if isinstance(value, float) and not value.is_integer():
@@ -106,7 +128,8 @@ def coerce_param(name: str, value: Any, example: Any) -> Any:
         kind = type(example).__name__
         if isinstance(example, tuple):
             kind = f"{len(example)} comma-separated numbers"
-        raise ConfigError(f"{name} = {value!r} is not a valid {kind}") from None
+        said = f" (allowed: {allowed})" if allowed else ""
+        raise ConfigError(f"{name} = {value!r} is not a valid {kind}{said}") from None
 
 
 def apply_overrides(params, overrides: dict[str, Any]):
@@ -119,7 +142,7 @@ def apply_overrides(params, overrides: dict[str, Any]):
             close = difflib.get_close_matches(name, list(fields), n=1)
             hint = f"; did you mean '{close[0]}'?" if close else ""
             raise ConfigError(f"unknown parameter '{key}' for this scene{hint} (known: {', '.join(fields)})")
-        changes[name] = coerce_param(name, value, getattr(params, name))
+        changes[name] = coerce_param(name, value, getattr(params, name), param_allowed(fields[name]))
     out = dataclasses.replace(params, **changes)
     if hasattr(out, "validate"):
         out.validate()
@@ -136,16 +159,32 @@ def parse_set(items: list[str]) -> dict[str, str]:
     return out
 
 
-def load_toml(path: str | os.PathLike) -> dict[str, Any]:
-    """Parameters from a TOML file (top level, or the ``[params]`` table of a run's config.toml)."""
+def read_toml(path: str | os.PathLike) -> dict[str, Any]:
+    """The whole TOML document at ``path``; one line naming the file when it cannot be read or parsed."""
     try:
         with open(path, "rb") as f:
-            data = tomllib.load(f)
+            return tomllib.load(f)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: malformed TOML: {exc}") from None
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+
+
+def load_toml(path: str | os.PathLike) -> dict[str, Any]:
+    """Parameters from a TOML file (top level, or the ``[params]`` table of a run's config.toml)."""
+    data = read_toml(path)
     return data.get("params", data)
+
+
+def config_data(args: argparse.Namespace) -> dict[str, Any]:
+    """The whole TOML document of ``--config`` ({} without one), read once per path and kept on ``args``:
+    a pipe or a process substitution (``--config <(...)``) can be read only once."""
+    if not args.config:
+        return {}
+    cached = getattr(args, "config_cache", None)
+    if cached is None or cached[0] != args.config:
+        args.config_cache = cached = (args.config, read_toml(args.config))
+    return cached[1]
 
 
 def _toml_value(v: Any) -> str:
@@ -224,6 +263,81 @@ def resolve_device(device: str | None) -> str:
     return device
 
 
+#: the memory of one world, on its device per particle and per fluid cell, and on the host (its Python
+#: objects, histories, files being written): measured with benchmarks/world_bytes.py (2-core CPU,
+#: 2026-12-25): the Warp arrays of a batch of deposition worlds in water after 200 steps hold 1228 bytes
+#: per particle and 1216 per cell (44 to 633 particles, 25 and 125 cells a world; a settled packing's
+#: contacts add a little), and each world added to a CPU ensemble of seed_shaking (12 beads) raised the
+#: peak resident memory by 3.7 and 4.3 MB (two runs); the figures below are rounded down, so that the
+#: estimate stays below what a world takes and a command is refused only when it cannot fit
+DEVICE_BYTES_PER_PARTICLE = 1200
+DEVICE_BYTES_PER_CELL = 1200
+HOST_BYTES_PER_WORLD = 3_500_000
+
+
+def world_footprint(module, params) -> tuple[int, int]:
+    """(particles, fluid cells) of one world of the scene: its ``footprint(params)``, else its
+    ``particle_count`` parameter (or one particle) and no cells.  Nothing is built."""
+    if hasattr(module, "footprint"):
+        return module.footprint(params)
+    return int(getattr(params, "particle_count", 1)), 0
+
+
+def device_bytes(footprint: tuple[int, int]) -> int:
+    """The estimated bytes a world of ``footprint`` (particles, cells) holds on its device."""
+    return DEVICE_BYTES_PER_PARTICLE * footprint[0] + DEVICE_BYTES_PER_CELL * footprint[1]
+
+
+def available_memory(device: str) -> int | None:
+    """Bytes free on ``device``: the system's available memory for ``cpu`` (MemAvailable of
+    /proc/meminfo, else the free pages), a CUDA device's free memory (None where it cannot be told)."""
+    if device.startswith("cuda"):
+        import warp as wp
+
+        return int(wp.get_device(device).free_memory) or None
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def _bytes_text(n: float) -> str:
+    for unit, size in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6)):
+        if n >= size:
+            return f"{n / size:.3g} {unit}"
+    return f"{n / 1e3:.3g} kB"
+
+
+def check_memory(name: str, footprint: tuple[int, int], worlds: int, devices: list[str]) -> None:
+    """Refuse, before anything is made, ``worlds`` worlds of ``footprint`` (particles, cells: the largest
+    world's) spread over ``devices`` when the estimate (:data:`DEVICE_BYTES_PER_PARTICLE`, ...) exceeds the
+    free memory of a device or of the host, naming both."""
+    particles, cells = footprint
+    world = device_bytes(footprint)
+    share = -(-worlds // len(devices))  # the most worlds one device holds
+    what, verb, instead = (f"{worlds} worlds", "need", "fewer worlds (--replicas, --sweep) or smaller ones")
+    if worlds == 1:
+        what, verb, instead = "one world", "needs", "a smaller world (fewer particles or cells)"
+    each = f"{particles} particles and {cells} fluid cells" + (" each" if worlds > 1 else "")
+    need = {d: share * world for d in devices if d.startswith("cuda")}
+    need["cpu"] = worlds * HOST_BYTES_PER_WORLD + sum(share * world for d in devices if not d.startswith("cuda"))
+    for device, bytes_needed in need.items():
+        free = available_memory(device)
+        if free is not None and bytes_needed > free:
+            on = "in system memory" if device == "cpu" else f"on {device}"
+            raise ConfigError(
+                f"{what} of scene {name} ({each}) {verb} about {_bytes_text(bytes_needed)} {on}, more than "
+                f"the {_bytes_text(free)} free there: {instead}"
+            )
+
+
 def add_common_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--out", default=None, help="output folder (default: runs/<scene>)")
     ap.add_argument("--device", default=None, help="cpu | cuda | cuda:N (default: cuda:0 if present, else cpu)")
@@ -283,7 +397,8 @@ def scene_params(module, args: argparse.Namespace, flag_overrides: dict[str, Any
     """The scene's parameters: defaults < --config < flags < --set."""
     params = module.Params()
     if args.config:
-        params = apply_overrides(params, load_toml(args.config))
+        data = config_data(args)
+        params = apply_overrides(params, data.get("params", data))
     return apply_overrides(params, dict(flag_overrides or {}, **parse_set(args.set)))
 
 
@@ -298,11 +413,15 @@ def run_scene(
     """Resolve parameters (defaults < --config < flags < --set), run the scene, write config and summary.
 
     With ``resume`` (a checkpoint in a previous run's folder) the run continues in that folder with the
-    parameters of its ``config.toml``.
+    parameters of its ``config.toml``.  Every check that can refuse the command (the parameters, the
+    device, the checkpoint, the output folder) runs before anything is written: a refused command leaves
+    the folder's files as they were.
     """
     params = scene_params(module, args, flag_overrides)
     device = resolve_device(args.device)
+    check_memory(name, world_footprint(module, params), 1, [device])
     if resume is not None:
+        check_resumable(module, name, params, resume)
         out = Path(resume).parent
     else:
         out = prepare_out(args.out or Path("runs") / name, args.force)
@@ -311,18 +430,40 @@ def run_scene(
     return run_in_folder(module, name, params, out, device, args.quiet, **kwargs)
 
 
-def run_in_folder(module, name: str, params, out: Path, device: str, quiet: bool, **kwargs) -> dict:
-    """``module.run(params, out, ...)`` in the folder ``out``: its ``config.toml`` first (what repeats the
-    run), the run's identity for its checkpoints, then ``summary.json`` with wall time, scene, device,
-    build and folder.  ``kwargs`` go to ``module.run`` (``resume``, ``figures``)."""
-    from .runner import set_run_identity
+def check_resumable(module, name: str, params, checkpoint) -> None:
+    """Refuse a resume from ``checkpoint`` before anything is written: a scene whose ``run`` takes no
+    ``resume``, a checkpoint that is damaged or of another run (:func:`warpdem.runner.check_resume`)."""
+    import inspect
 
-    atomic_write_text(
-        out / "config.toml", params_to_toml(name, params, {"device": device, "precision": precision.PRECISION})
-    )
+    from .runner import check_resume
+
+    if "resume" not in inspect.signature(module.run).parameters:
+        raise ConfigError(f"--resume: scene {name} does not resume (it writes no checkpoint): run it again")
+    check_resume(checkpoint, run_identity_of(name, params))
+
+
+def run_in_folder(module, name: str, params, out: Path, device: str, quiet: bool, **kwargs) -> dict:
+    """``module.run(params, out, ...)`` in the folder ``out``: its ``config.toml`` (what repeats the run)
+    once the run has passed the checks that can refuse it (the first :func:`warpdem.runner.run_frames` to
+    start, or the end of the run: a run refused on the way there, such as a deposit whose particles do
+    not fit its release region, writes nothing), the run's identity for its checkpoints, then
+    ``summary.json`` with wall time, scene, device, build and folder.  ``kwargs`` go to ``module.run``
+    (``resume``, ``figures``)."""
+    from .runner import first_write, set_first_write, set_run_identity
+
+    config = params_to_toml(name, params, {"device": device, "precision": precision.PRECISION})
     start = time.perf_counter()
     set_run_identity(run_identity_of(name, params))
-    summary = module.run(params, out, device=device, quiet=quiet, **kwargs)
+    set_first_write(lambda: atomic_write_text(out / "config.toml", config))
+    try:
+        summary = module.run(params, out, device=device, quiet=quiet, **kwargs)
+    except ConfigError:
+        set_first_write(None)  # refused (before it started, else the config is written already)
+        raise
+    except BaseException:
+        first_write()  # it started, and stopped otherwise: the folder says what ran
+        raise
+    first_write()
     summary.setdefault("wall_time_s", time.perf_counter() - start)
     summary.setdefault("scene", name)
     summary.setdefault("device", device)

@@ -41,6 +41,7 @@ _init_warp()
 
 precision.install()  # before any kernel module is imported: the float64 build rewrites them
 
+from .dataset import open_ensemble, open_run  # noqa: E402
 from .ensemble import Batch  # noqa: E402
 from .errors import ConfigError, SimulationError  # noqa: E402
 from .materials import Material  # noqa: E402
@@ -59,5 +60,7 @@ __all__ = [
     "SimulationError",
     "Sinusoid",
     "State",
+    "open_ensemble",
+    "open_run",
 ]
 __version__ = "0.1.0"

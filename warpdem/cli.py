@@ -207,6 +207,10 @@ def _cmd_info(args) -> int:
             tcps = stage.GetTimeCodesPerSecond()
             frames = int(stage.GetEndTimeCode() - stage.GetStartTimeCode()) + 1
             print(f"usd: {f.name}: {frames} frames, {tcps:g} frames per simulated second")
+    if (out / "ensemble.zarr").is_dir():
+        from .dataset import describe
+
+        print(describe(out))
     return 0
 
 

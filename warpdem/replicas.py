@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from . import precision
+from .dataset import record_worlds
 from .errors import ConfigError
 from .figures import pyplot, save_figure
 from .runner import Interrupted
@@ -209,6 +210,7 @@ def run_ensemble(
         _world_task(module, name, p, out / "worlds" / f"w{w:05d}", dev, w in keep if takes_figures else None, resume)
         for w, ((p, _swept, _r), dev) in enumerate(zip(worlds, placed, strict=True))
     ]
+    tasks = record_worlds(out, worlds, tasks, name, resume)  # each finished world into OUT/ensemble.zarr
     results = run_worlds(tasks, progress=reporter("finished"))
     wall = time.perf_counter() - start
     interrupted = [r for r in results if isinstance(r, Interrupted | KeyboardInterrupt)]

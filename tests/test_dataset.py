@@ -1,0 +1,189 @@
+"""Runs and ensembles as labelled datasets (warpdem/dataset.py).
+
+Reference: the files the runs wrote themselves, read here with numpy, csv and json: every number of
+a world's history.csv, cells.npz and summary.json must be in ``ensemble.zarr`` at that world, exactly
+(history.csv's numbered p_ex columns are cells.npz's p_ex at 9 significant digits: the dataset holds
+cells.npz's, which must read back as the CSV's text), and :func:`warpdem.open_run` of the world's
+folder must hold the same variables as the ensemble's world.
+"""
+
+import csv
+import json
+import logging
+
+import numpy as np
+import pytest
+
+xr = pytest.importorskip("xarray")
+pytest.importorskip("zarr")
+pytest.importorskip("dask")
+
+import warpdem as wd  # noqa: E402
+from warpdem import dataset  # noqa: E402
+from warpdem.errors import ConfigError  # noqa: E402
+
+WORLDS = 4  # 2 replicas x amplitude = 2, 4
+SHAKE = ["--set", "particle_count=6", "--set", "max_duration=0.01", "--set", "settle_speed=1"]
+SHAKE += ["--set", "shake_frame_interval=0.0005", "--set", "figure_times=0.001,0.002,0.003", "--duration", "0.004"]
+
+
+@pytest.fixture(scope="module")
+def ensemble(tmp_path_factory):
+    """The seed slab, 6 beads, 4 ms of shaking: ``warpdem run --replicas 2 --sweep amplitude=2,4``."""
+    import os
+
+    from warpdem import cli
+
+    tmp = tmp_path_factory.mktemp("dataset")
+    old = os.environ.get("WARPDEM_CACHE")
+    os.environ["WARPDEM_CACHE"] = str(tmp / "cache")
+    out = tmp / "ens"
+    args = ["run", "seed_shaking", *SHAKE, "--device", "cpu", "--quiet", "--no-animation", "--keep", ""]
+    try:
+        assert cli.main([*args, "--replicas", "2", "--sweep", "amplitude=2,4", "--out", str(out)]) == 0
+    finally:
+        if old is None:
+            os.environ.pop("WARPDEM_CACHE")
+        else:
+            os.environ["WARPDEM_CACHE"] = old
+    return out
+
+
+def _folder(out, w):
+    return out / "worlds" / f"w{w:05d}"
+
+
+def test_ensemble_dataset_has_the_worlds_dimensions_coordinates_and_variables(ensemble):
+    ds = wd.open_ensemble(ensemble)
+    frames = len(np.load(_folder(ensemble, 0) / "cells.npz")["time"])
+    cells = len(np.load(_folder(ensemble, 0) / "cells.npz")["centers"])
+    assert dict(ds.sizes) == {"world": WORLDS, "time": frames, "cell": cells, "component": 3, "particle": 6}
+    assert ds["world"].values.tolist() == [0, 1, 2, 3]
+    assert ds["replica"].values.tolist() == [0, 1, 0, 1]
+    assert ds["seed"].values.tolist() == [1, 2, 1, 2]
+    assert ds["amplitude"].values.tolist() == [2.0, 2.0, 4.0, 4.0]
+    assert ds.attrs["scene"] == "seed_shaking" and ds.attrs["worlds"] == WORLDS
+    for name, dims in {
+        "max_abs_p_ex": ("world", "time"),
+        "outside": ("world", "time"),
+        "flow": ("world", "time"),
+        "p_ex": ("world", "time", "cell"),
+        "velocity": ("world", "time", "cell", "component"),
+        "cells_outside": ("world", "time", "particle"),
+        "cell_x": ("world", "cell"),
+        "paper.P1_contrast.corr_with_displacement": ("world",),
+    }.items():
+        assert ds[name].dims == dims, name
+    assert "history_p_ex" not in ds and "amplitude" not in ds.data_vars  # p_ex once; the sweep a coordinate
+    # the per-world numbers are replicas.csv's (9 significant digits there)
+    rows = list(csv.DictReader(open(ensemble / "replicas.csv")))
+    for key in ("peak_p_ex_Pa", "packing_porosity", "paper.P1_contrast.corr_with_displacement"):
+        np.testing.assert_allclose(ds[key].values, [float(r[key]) for r in rows], rtol=1e-8)
+
+
+def test_each_world_holds_its_own_files_exactly(ensemble):
+    ds = wd.open_ensemble(ensemble)
+    for w in range(WORLDS):
+        folder = _folder(ensemble, w)
+        world = ds.sel(world=w).compute()
+        cells = np.load(folder / "cells.npz")
+        with open(folder / "history.csv") as f:
+            header, *lines = [line.strip().split(",") for line in f if line.strip()]
+        text = {c: [row[j] for row in lines] for j, c in enumerate(header)}
+        np.testing.assert_array_equal(world["time"].values, cells["time"])
+        for c in header:
+            if c.startswith("p_ex_"):  # the p_ex family: cells.npz's p_ex, written as history.csv writes
+                assert [f"{v:.9g}" for v in world["p_ex"].values[:, int(c[5:])]] == text[c], (w, c)
+            elif c != "time":
+                np.testing.assert_array_equal(world[c].values, np.array(text[c], np.float64), err_msg=f"{w} {c}")
+        for name in cells.files:
+            if name in ("time", "centers"):
+                continue
+            key = "cells_outside" if name == "outside" else name
+            expect = cells[name][:, 0] if name == "flow" else cells[name]
+            np.testing.assert_array_equal(world[key].values, expect, err_msg=f"{w} {name}")
+        for a, axis in enumerate("xyz"):
+            np.testing.assert_array_equal(world[f"cell_{axis}"].values, cells["centers"][:, a])
+        summary = json.loads((folder / "summary.json").read_text())
+        assert world["peak_p_ex_Pa"].item() == summary["peak_p_ex_Pa"]
+        assert world["paper.P4_ejections.count_ever"].item() == summary["paper"]["P4_ejections"]["count_ever"]
+        assert world["hsmac.courant"].item() == summary["hsmac"]["courant"]
+
+
+def test_open_run_of_a_world_folder_is_that_world_of_the_ensemble(ensemble):
+    ens = wd.open_ensemble(ensemble)
+    for w in (0, 3):
+        run = wd.open_run(_folder(ensemble, w))
+        world = ens.sel(world=w).compute()
+        assert set(run.data_vars) == set(world.data_vars)
+        for name in run.data_vars:
+            assert run[name].dims == world[name].dims, name
+            np.testing.assert_array_equal(run[name].values, world[name].values, err_msg=name)
+        assert int(run["seed"]) == int(world["seed"]) == 1 + w % 2
+        assert run.attrs["scene"] == "seed_shaking"
+
+
+def test_the_ensemble_opens_lazily_one_chunk_per_world(ensemble):
+    import dask.array
+
+    ds = wd.open_ensemble(ensemble)
+    assert isinstance(ds["p_ex"].data, dask.array.Array)
+    assert ds["p_ex"].chunks[0] == (1,) * WORLDS
+    assert ds["peak_p_ex_Pa"].chunks == ((1,) * WORLDS,)
+    peak = np.abs(ds["p_ex"]).max(("time", "cell")).compute()
+    files = [np.abs(np.load(_folder(ensemble, w) / "cells.npz")["p_ex"]).max() for w in range(WORLDS)]
+    np.testing.assert_array_equal(peak.values, files)
+
+
+def test_a_dataset_of_some_worlds_opens_with_those(ensemble, tmp_path):
+    """As a killed run leaves it: the worlds appended so far, in order; a world appended again (a
+    resumed run) is skipped; a shorter world is NaN after its frames, a longer one extends time."""
+    store = tmp_path / "ensemble.zarr"
+
+    def world(w):
+        return dataset.world_dataset(_folder(ensemble, w), w, w % 2, 1 + w % 2, {"amplitude": 2.0 + 2 * (w // 2)})
+
+    short = world(1).isel(time=slice(0, 5))
+    assert dataset.append_worlds(store, [short]) == ([1], {})
+    assert dataset.append_worlds(store, [world(3), world(1)]) == ([3], {})  # world 1 is there: skipped
+    ds = wd.open_ensemble(store)
+    frames = len(np.load(_folder(ensemble, 0) / "cells.npz")["time"])
+    assert ds["world"].values.tolist() == [1, 3] and ds.sizes["time"] == frames
+    mine = ds.sel(world=1).compute()
+    np.testing.assert_array_equal(mine["max_abs_p_ex"].values[:5], short["max_abs_p_ex"].values[0])
+    assert np.isnan(mine["max_abs_p_ex"].values[5:]).all() and np.isnan(mine["p_ex"].values[5:]).all()
+    np.testing.assert_array_equal(ds.sel(world=3)["p_ex"].values, np.load(_folder(ensemble, 3) / "cells.npz")["p_ex"])
+    assert dataset.append_worlds(store, [world(0)]) == ([0], {})
+    assert wd.open_ensemble(store)["world"].values.tolist() == [0, 1, 3]
+    odd = world(2).assign_coords(time=world(2)["time"].values * 1.5)  # another frame interval
+    added, refused = dataset.append_worlds(store, [odd])
+    assert added == [] and "frame times" in refused[2]
+
+
+def test_info_describes_the_ensemble_dataset(ensemble, capsys):
+    from warpdem import cli
+
+    assert cli.main(["info", str(ensemble)]) == 0
+    out = capsys.readouterr().out
+    assert f"{WORLDS} of {WORLDS} worlds of seed_shaking" in out
+    assert "amplitude: 2.0, 4.0" in out and "max_abs_p_ex" in out
+
+
+def test_without_xarray_the_ensemble_runs_and_says_why(monkeypatch, caplog, tmp_path):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "xarray", None)  # import xarray raises ImportError
+    tasks = [lambda: {"x": 1.0}]
+    with caplog.at_level(logging.WARNING, logger="warpdem"):
+        assert dataset.record_worlds(tmp_path, [(None, {}, 0)], tasks, "deposit") == tasks
+    assert len(caplog.records) == 1 and "ensemble.zarr not written" in caplog.text
+    assert 'pip install -e ".[data]"' in caplog.text
+    with pytest.raises(ImportError, match=r"xarray is not installed.*\.\[data\]"):
+        wd.open_run(tmp_path)
+
+
+def test_a_folder_without_the_files_is_refused_by_name(tmp_path):
+    with pytest.raises(ConfigError, match="not a warpdem run folder"):
+        wd.open_run(tmp_path)
+    with pytest.raises(ConfigError, match="holds no ensemble.zarr"):
+        wd.open_ensemble(tmp_path)

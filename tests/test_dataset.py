@@ -133,6 +133,10 @@ def test_the_ensemble_opens_lazily_one_chunk_per_world(ensemble):
     peak = np.abs(ds["p_ex"]).max(("time", "cell")).compute()
     files = [np.abs(np.load(_folder(ensemble, w) / "cells.npz")["p_ex"]).max() for w in range(WORLDS)]
     np.testing.assert_array_equal(peak.values, files)
+    by_amplitude = ds["peak_p_ex_Pa"].groupby("amplitude").max()  # the coordinates are in memory
+    rows = list(csv.DictReader(open(ensemble / "replicas.csv")))
+    expect = [max(float(r["peak_p_ex_Pa"]) for r in rows if float(r["amplitude"]) == a) for a in (2.0, 4.0)]
+    np.testing.assert_allclose(by_amplitude.values, expect, rtol=1e-8)
 
 
 def test_a_dataset_of_some_worlds_opens_with_those(ensemble, tmp_path):

@@ -431,8 +431,9 @@ def record_worlds(out: str | os.PathLike, worlds: list, tasks: list, scene: str,
 
 
 def open_ensemble(path: str | os.PathLike):
-    """An ensemble's dataset (module docstring), lazily: dask arrays of one chunk per world, worlds in
-    order.  ``path``: the ensemble's OUT folder or its ``ensemble.zarr``."""
+    """An ensemble's dataset (module docstring), lazily: dask arrays of one chunk per world (the
+    coordinates along ``world``, replica, seed and the swept values, in memory), worlds in order.
+    ``path``: the ensemble's OUT folder or its ``ensemble.zarr``."""
     xr = _xarray()
     path = Path(path)
     store = path / ZARR_NAME if (path / ZARR_NAME).exists() else path
@@ -441,6 +442,8 @@ def open_ensemble(path: str | os.PathLike):
             f"{path} holds no {ZARR_NAME} (an ensemble run with xarray, zarr and dask installed writes it)"
         )
     ds = xr.open_zarr(store, chunks={})
+    labels = [c for c, v in ds.coords.items() if v.dims == ("world",) and c != "world"]
+    ds = ds.assign_coords({c: ds[c].load() for c in labels})  # in memory: what groupby and sel read
     if not ds.indexes["world"].is_monotonic_increasing:
         ds = ds.sortby("world")
     return ds
@@ -472,7 +475,8 @@ def describe(path: str | os.PathLike) -> str:
     other = [v for v in ds.data_vars if v not in framed and v not in scalars]
     for what, names in (("per frame", framed), ("per world", scalars), ("other", other)):
         if names:
-            lines.append(f"  {what} ({len(names)}): " + ", ".join(names))
+            more = f", ... ({len(names) - 20} more)" if len(names) > 20 else ""
+            lines.append(f"  {what} ({len(names)}): " + ", ".join(names[:20]) + more)
     return "\n".join(lines)
 
 

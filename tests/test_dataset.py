@@ -164,6 +164,32 @@ def test_a_dataset_of_some_worlds_opens_with_those(ensemble, tmp_path):
     assert added == [] and "frame times" in refused[2]
 
 
+def test_a_run_of_layers_reads_its_numbered_columns_per_layer(tmp_path):
+    """liquefaction_column's files (written here with the scene's own writers): history.csv's ``r_u_j``
+    and ``p_ex_j`` as ``r_u`` and ``p_ex`` over (time, layer), layers.npz's ``z`` as ``layer_z``."""
+    from warpdem.files import atomic_save_npz, write_json
+    from warpdem.runner import History
+
+    layers, frames = 3, 4
+    h = History(["time", "settlement", *[f"r_u_{k}" for k in range(layers)], *[f"p_ex_{k}" for k in range(layers)]])
+    rng = np.random.default_rng(1)
+    rows = rng.normal(size=(frames, 2 * layers + 1))
+    for t, row in enumerate(rows):
+        h.add(time=1e-3 * t, settlement=row[0], **{f"r_u_{k}": row[1 + k] for k in range(layers)},
+              **{f"p_ex_{k}": row[1 + layers + k] for k in range(layers)})  # fmt: skip
+    h.write_csv(tmp_path / "history.csv")
+    atomic_save_npz(tmp_path / "layers.npz", z=np.array([0.005, 0.015, 0.025]), sigma_v0=np.array([30.0, 20.0, 10.0]))
+    write_json(tmp_path / "summary.json", {"settlement_m": 1e-4, "inside": {"layers": 2}, "name": "x"})
+    ds = wd.open_run(tmp_path)
+    assert dict(ds.sizes) == {"time": frames, "layer": layers}
+    assert ds["p_ex"].dims == ds["r_u"].dims == ("time", "layer") and ds["sigma_v0"].dims == ("layer",)
+    written = np.loadtxt(tmp_path / "history.csv", delimiter=",", skiprows=1)
+    np.testing.assert_array_equal(ds["r_u"].values, written[:, 2 : 2 + layers])
+    np.testing.assert_array_equal(ds["p_ex"].values, written[:, 2 + layers :])
+    np.testing.assert_array_equal(ds["layer_z"].values, [0.005, 0.015, 0.025])
+    assert ds["settlement_m"].item() == 1e-4 and ds["inside.layers"].item() == 2.0 and "name" not in ds
+
+
 def test_info_describes_the_ensemble_dataset(ensemble, capsys):
     from warpdem import cli
 

@@ -235,6 +235,7 @@ def world_dataset(folder: str | os.PathLike, world: int, replica: int, seed, swe
     (``replica``, ``seed`` and the swept values; a summary number of a swept parameter's name is that
     coordinate)."""
     ds = run_dataset(folder).drop_vars(["seed", *swept], errors="ignore")
+    ds.attrs.pop("device", None)  # the worlds of one ensemble may run on several
     along = [c for c in ds.coords if c not in ds.dims]
     ds = ds.reset_coords(along).expand_dims(world=[int(world)]).set_coords(along)
     coords = {"replica": ("world", [int(replica)])}
@@ -409,18 +410,20 @@ def record_worlds(out: str | os.PathLike, worlds: list, tasks: list, scene: str,
 
     def recorded(w: int, task):
         def run():
+            ds = None
             try:
                 result = task()
                 if isinstance(result, dict):  # a world that finished
                     p, swept, r = worlds[w]
                     try:
                         ds = world_dataset(out / "worlds" / f"w{w:05d}", w, r, getattr(p, "seed", None), swept)
-                        pending.append(ds.assign_attrs(attrs))
                     except Exception as exc:  # its own files and replicas.csv stand
                         log.warning("world %d not added to %s: %s", w, path, exc)
                 return result
             finally:
                 with lock:
+                    if ds is not None:
+                        pending.append(ds.assign_attrs(attrs))
                     state["left"] -= 1
                     if pending and (state["left"] == 0 or time.monotonic() - state["written"] >= FLUSH_SECONDS):
                         write()
@@ -439,7 +442,8 @@ def open_ensemble(path: str | os.PathLike):
     store = path / ZARR_NAME if (path / ZARR_NAME).exists() else path
     if not (store / ".zmetadata").exists():
         raise ConfigError(
-            f"{path} holds no {ZARR_NAME} (an ensemble run with xarray, zarr and dask installed writes it)"
+            f"{path} holds no {ZARR_NAME} with its consolidated metadata (.zmetadata): an ensemble run "
+            "with xarray, zarr and dask installed writes it"
         )
     ds = xr.open_zarr(store, chunks={})
     labels = [c for c, v in ds.coords.items() if v.dims == ("world",) and c != "world"]

@@ -164,6 +164,35 @@ def test_a_dataset_of_some_worlds_opens_with_those(ensemble, tmp_path):
     assert added == [] and "frame times" in refused[2]
 
 
+def test_record_worlds_appends_each_finished_world_and_leaves_out_a_failed_one(ensemble, tmp_path, monkeypatch):
+    """The hook of warpdem/replicas.py with writes not held back (FLUSH_SECONDS = 0): after world 0's
+    task the store holds world 0 alone; a world whose task raised is absent; the rest are there."""
+    import shutil
+    from types import SimpleNamespace
+
+    monkeypatch.setattr(dataset, "FLUSH_SECONDS", 0.0)
+    out = tmp_path / "ens"
+    for w in range(3):
+        shutil.copytree(_folder(ensemble, w), _folder(out, w))
+    worlds = [(SimpleNamespace(seed=1 + w % 2), {"amplitude": 2.0 + 2 * (w // 2)}, w % 2) for w in range(3)]
+
+    def finished(w):
+        return lambda: json.loads((_folder(out, w) / "summary.json").read_text())
+
+    def failed():
+        raise RuntimeError("world 1 blew up")
+
+    tasks = dataset.record_worlds(out, worlds, [finished(0), failed, finished(2)], "seed_shaking")
+    assert tasks[0]()["steps"] == 4000
+    assert wd.open_ensemble(out)["world"].values.tolist() == [0]
+    with pytest.raises(RuntimeError):
+        tasks[1]()
+    tasks[2]()
+    ds = wd.open_ensemble(out)
+    assert ds["world"].values.tolist() == [0, 2] and ds["amplitude"].values.tolist() == [2.0, 4.0]
+    np.testing.assert_array_equal(ds.sel(world=2)["p_ex"].values, np.load(_folder(out, 2) / "cells.npz")["p_ex"])
+
+
 def test_a_run_of_layers_reads_its_numbered_columns_per_layer(tmp_path):
     """liquefaction_column's files (written here with the scene's own writers): history.csv's ``r_u_j``
     and ``p_ex_j`` as ``r_u`` and ``p_ex`` over (time, layer), layers.npz's ``z`` as ``layer_z``."""

@@ -200,9 +200,10 @@ def _families(columns: list[str]) -> list[tuple[str, list[str]]]:
 
 
 def _same_at_9_digits(a, b) -> bool:
-    """``a`` written as history.csv writes a number (9 significant digits) reads back as ``b``."""
+    """``b`` is ``a`` as history.csv writes a number, 9 significant digits: within their rounding,
+    at most 5e-9 of the value (1e-8 taken)."""
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    return a.shape == b.shape and bool(np.all(np.char.mod("%.9g", a) == np.char.mod("%.9g", b)))
+    return a.shape == b.shape and bool(np.allclose(a, b, rtol=1e-8, atol=0.0, equal_nan=True))
 
 
 def _free(name: str, taken: dict, prefix: str) -> str:

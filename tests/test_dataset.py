@@ -164,6 +164,30 @@ def test_a_dataset_of_some_worlds_opens_with_those(ensemble, tmp_path):
     assert added == [] and "frame times" in refused[2]
 
 
+def test_appending_after_a_killed_write_starts_from_its_last_complete_one(ensemble, tmp_path, monkeypatch):
+    """A write killed part-way leaves some arrays one world longer than the consolidated metadata says
+    and arrays it does not list: the next append (a resumed run, a new process) cuts them back first."""
+    import zarr
+
+    store = tmp_path / "ensemble.zarr"
+
+    def world(w):
+        return dataset.world_dataset(_folder(ensemble, w), w, w % 2, 1 + w % 2, {"amplitude": 2.0 + 2 * (w // 2)})
+
+    dataset.append_worlds(store, [world(0), world(1)])
+    group = zarr.open_group(str(store), mode="r+", zarr_format=2, use_consolidated=False)
+    for name in ("p_ex", "peak_p_ex_Pa", "amplitude"):  # as the killed write had left them
+        group[name].resize((3, *group[name].shape[1:]))
+    group.create_array("half_written", shape=(3,), dtype="f8", attributes={"_ARRAY_DIMENSIONS": ["world"]})
+    assert wd.open_ensemble(store)["world"].values.tolist() == [0, 1]  # readable: the consolidated view
+    monkeypatch.setattr(dataset, "_RESTORED", set())  # a new process
+    assert dataset.append_worlds(store, [world(3)]) == ([3], {})
+    ds = wd.open_ensemble(store)
+    assert ds["world"].values.tolist() == [0, 1, 3] and "half_written" not in ds
+    np.testing.assert_array_equal(ds.sel(world=3)["p_ex"].values, np.load(_folder(ensemble, 3) / "cells.npz")["p_ex"])
+    assert ds["amplitude"].values.tolist() == [2.0, 2.0, 4.0]
+
+
 def test_record_worlds_appends_each_finished_world_and_leaves_out_a_failed_one(ensemble, tmp_path, monkeypatch):
     """The hook of warpdem/replicas.py with writes not held back (FLUSH_SECONDS = 0): after world 0's
     task the store holds world 0 alone; a world whose task raised is absent; the rest are there."""

@@ -31,7 +31,8 @@ metadata), the dataset of every world with a leading dimension ``world`` and the
 finishes (:func:`record_worlds`, :func:`append_worlds`; the worlds finished within FLUSH_SECONDS of
 the last write wait for the next, and the last world's end writes every one left), so an interrupted
 or killed ensemble leaves a dataset of the worlds done (the consolidated metadata is rewritten by
-each append, after its data); a resumed one appends the others.  A world that failed is absent
+each append, after its data); a resumed one appends the others, after cutting back what a killed
+write had left beyond the consolidated metadata.  A world that failed is absent
 (replicas.csv's ``status`` says why).  The worlds of one ensemble normally have the same frames; a
 shorter one (a scene that stops early) is padded with NaN, a longer one extends ``time`` (the others
 NaN there).  A world whose frame times differ from the dataset's by more than 1e-6 of the frame
@@ -253,6 +254,9 @@ def append_worlds(path: str | os.PathLike, worlds: list) -> tuple[list[int], dic
     out (frame times not the dataset's).  A world the store holds already is skipped (a resumed run)."""
     xr = _xarray()
     path = Path(path)
+    if (path / ".zmetadata").exists() and str(path.resolve()) not in _RESTORED:
+        _restore_consolidated(path)
+        _RESTORED.add(str(path.resolve()))
     store = xr.open_zarr(path, chunks=None) if (path / ".zmetadata").exists() else None
     have = set() if store is None else {int(v) for v in store["world"].values}
     fresh = [w for w in worlds if int(w["world"].values[0]) not in have]
@@ -288,6 +292,34 @@ def append_worlds(path: str | os.PathLike, worlds: list) -> tuple[list[int], dic
             store = xr.open_zarr(path, chunks=None)
         _conform(batch, store).to_zarr(path, append_dim="world", consolidated=True)
     return [int(v) for v in batch["world"].values], refused
+
+
+#: stores this process has checked against their consolidated metadata (a write that was killed
+#: ended the process that made it, so once per process is enough)
+_RESTORED: set[str] = set()
+
+
+def _restore_consolidated(path: Path) -> None:
+    """Every array back to what the consolidated metadata says: a write that was killed may have
+    lengthened some arrays (appended along ``world``, grown along ``time``) or made new ones that the
+    metadata does not hold yet, and appending after it (xarray reads the arrays' own metadata) would
+    start from there.  Those arrays are cut back and the new ones removed."""
+    import zarr
+
+    consolidated = json.loads((path / ".zmetadata").read_text())["metadata"]
+    shapes = {key[: -len("/.zarray")]: tuple(v["shape"]) for key, v in consolidated.items() if key.endswith("/.zarray")}
+    group = zarr.open_group(str(path), mode="r+", zarr_format=2, use_consolidated=False)
+    changed = False
+    for name, array in list(group.arrays()):
+        if name not in shapes:
+            del group[name]
+            changed = True
+        elif array.shape != shapes[name]:
+            array.resize(shapes[name])
+            changed = True
+    if changed:
+        log.warning("%s: the arrays of an unfinished write were cut back to its last complete one", path)
+        zarr.consolidate_metadata(str(path), zarr_format=2)
 
 
 def _chunks(ds) -> dict:
@@ -446,7 +478,7 @@ def open_ensemble(path: str | os.PathLike):
             f"{path} holds no {ZARR_NAME} with its consolidated metadata (.zmetadata): an ensemble run "
             "with xarray, zarr and dask installed writes it"
         )
-    ds = xr.open_zarr(store, chunks={})
+    ds = xr.open_zarr(store, chunks={}, consolidated=True)
     labels = [c for c, v in ds.coords.items() if v.dims == ("world",) and c != "world"]
     ds = ds.assign_coords({c: ds[c].load() for c in labels})  # in memory: what groupby and sel read
     if not ds.indexes["world"].is_monotonic_increasing:

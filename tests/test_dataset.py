@@ -188,6 +188,48 @@ def test_appending_after_a_killed_write_starts_from_its_last_complete_one(ensemb
     assert ds["amplitude"].values.tolist() == [2.0, 2.0, 4.0]
 
 
+WRITER = """
+import sys
+from warpdem import dataset
+base = dataset.world_dataset(sys.argv[1], 0, 0, 1, {"amplitude": 2.0})
+for k in range(10**6):
+    dataset.append_worlds(sys.argv[2], [base.assign_coords(world=[k])])
+"""
+
+
+def test_a_writer_killed_at_a_random_moment_leaves_a_store_that_opens_and_continues(ensemble, tmp_path):
+    """SIGKILL to a process appending worlds one by one, at a random moment of a write once the store
+    holds two: the store opens with worlds 0..n-1, each that world's p_ex, and takes world n."""
+    import os
+    import random
+    import subprocess
+    import sys
+    import time
+
+    store = tmp_path / "ensemble.zarr"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+    proc = subprocess.Popen([sys.executable, "-c", WRITER, str(_folder(ensemble, 0)), str(store)], env=env)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and proc.poll() is None:
+            if (store / ".zmetadata").exists() and wd.open_ensemble(store).sizes["world"] >= 2:
+                break
+            time.sleep(0.05)
+        time.sleep(random.uniform(0.0, 0.5))
+    finally:
+        proc.kill()
+        proc.wait()
+    ds = wd.open_ensemble(store)
+    n = ds.sizes["world"]
+    assert n >= 2 and ds["world"].values.tolist() == list(range(n))
+    p_ex = np.load(_folder(ensemble, 0) / "cells.npz")["p_ex"]
+    for w in (0, n - 1):
+        np.testing.assert_array_equal(ds.sel(world=w)["p_ex"].values, p_ex)
+    more = dataset.world_dataset(_folder(ensemble, 0), n, 0, 1, {"amplitude": 2.0})
+    assert dataset.append_worlds(store, [more]) == ([n], {})
+    assert wd.open_ensemble(store)["world"].values.tolist() == list(range(n + 1))
+
+
 def test_record_worlds_appends_each_finished_world_and_leaves_out_a_failed_one(ensemble, tmp_path, monkeypatch):
     """The hook of warpdem/replicas.py with writes not held back (FLUSH_SECONDS = 0): after world 0's
     task the store holds world 0 alone; a world whose task raised is absent; the rest are there."""

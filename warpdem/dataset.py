@@ -281,7 +281,8 @@ def append_worlds(path: str | os.PathLike, worlds: list) -> tuple[list[int], dic
     )
     if store is None:
         _create(path, batch)
-    else:
+        return [int(v) for v in batch["world"].values], refused
+    try:
         grow = {d: n for d, n in batch.sizes.items() if d != "world" and n > store.sizes.get(d, n)}
         if grow:
             _grow(path, store, batch, grow)
@@ -291,6 +292,9 @@ def append_worlds(path: str | os.PathLike, worlds: list) -> tuple[list[int], dic
             _add_variables(path, store, batch[new])
             store = xr.open_zarr(path, chunks=None)
         _conform(batch, store).to_zarr(path, append_dim="world", consolidated=True)
+    except BaseException:  # an unfinished write: the next append checks the store again
+        _RESTORED.discard(str(path.resolve()))
+        raise
     return [int(v) for v in batch["world"].values], refused
 
 

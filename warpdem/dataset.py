@@ -521,4 +521,13 @@ def describe(path: str | os.PathLike) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["ZARR_NAME", "append_worlds", "describe", "open_ensemble", "open_run", "record_worlds", "run_dataset"]
+__all__ = [
+    "ZARR_NAME",
+    "append_worlds",
+    "describe",
+    "open_ensemble",
+    "open_run",
+    "record_worlds",
+    "run_dataset",
+    "world_dataset",
+]

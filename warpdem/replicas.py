@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from . import precision
+from .dataset import record_worlds
 from .errors import ConfigError
 from .figures import pyplot, save_figure
 from .runner import Interrupted
@@ -210,6 +211,7 @@ def run_ensemble(
         _world_task(module, name, worlds[w][0], out / "worlds" / f"w{w:05d}", placed[w], figures.get(w), resume)
         for w in todo
     ]
+    tasks = record_worlds(out, worlds, tasks, name, resume, numbers=todo)  # each finished world into ensemble.zarr
     for w, r in zip(todo, run_worlds(tasks, progress=reporter("finished")) if tasks else [], strict=True):
         results[w] = r
     wall = time.perf_counter() - start

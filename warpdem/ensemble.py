@@ -38,10 +38,9 @@ log = logging.getLogger("warpdem")
 
 _local = threading.local()
 
-#: Batch(kernel=...): how the worlds of one step structure are launched
+#: Batch(kernel=...): how the worlds of one step structure are launched ("auto": "persistent", the way
+#: measured on a GPU; "wide" is chosen by name until its GPU rates are measured against it)
 BATCH_KERNELS = ("auto", "persistent", "wide")
-#: from this many worlds of one step structure on, kernel = "auto" takes the wide launches on CUDA
-WIDE_MIN_WORLDS = 256
 
 
 class Batch:
@@ -54,8 +53,8 @@ class Batch:
     kernel  how the worlds of one step structure are launched (:data:`BATCH_KERNELS`): "persistent"
             (one launch of the persistent step kernel per stretch of steps, a thread block per world:
             warpdem/persistent.py), "wide" (every operation of the step one launch over (world, index)
-            for all worlds, replayed as captured graphs: warpdem/wide.py) or "auto" (default: "wide" on
-            CUDA from :data:`WIDE_MIN_WORLDS` worlds of one structure on, else "persistent")
+            for all worlds, replayed as captured graphs: warpdem/wide.py) or "auto" (default:
+            "persistent"; :data:`BATCH_KERNELS`)
     """
 
     def __init__(self, sims: Sequence = (), kernel: str = "auto") -> None:
@@ -162,13 +161,9 @@ class Batch:
         """[(worlds, PersistentSteps or WideSteps)] of every step structure the batch has launched."""
         return [part for plans in self._plans.values() for part in plans]
 
-    def wide(self, count: int, device) -> bool:
-        """Whether ``count`` worlds on ``device`` are launched wide (``kernel``, :data:`WIDE_MIN_WORLDS`)."""
-        if self.kernel != "auto":
-            return self.kernel == "wide"
-        import warp as wp
-
-        return wp.get_device(device).is_cuda and count >= WIDE_MIN_WORLDS
+    def wide(self) -> bool:
+        """Whether the batch's worlds are launched wide (``kernel``)."""
+        return self.kernel == "wide"
 
     def _plans_for(self, group: list) -> list:
         """[(worlds, PersistentSteps or WideSteps)]: one launch per step structure among ``group``."""
@@ -181,7 +176,7 @@ class Batch:
             first = group[0]
             launches = [s.launch_steps for s in group]
             try:
-                if self.wide(len(group), first.device):
+                if self.wide():
                     parts = batched_wide(launches, first.step_period, first.device)
                 else:
                     parts = batched_steps(launches, first.step_period, first.device, first.block_dim)

@@ -19,8 +19,8 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from warpdem import cli
+from warpdem.checkpoint import CHECKPOINT_FORMAT
 from warpdem.files import load_checked_npz
-from warpdem.simulation import CHECKPOINT_FORMAT
 
 TRIALS = 20
 ARGS = ["--set", "particle_count=12", "--set", "frame_interval=0.0005", "--set", "max_duration=0.03"]

@@ -45,32 +45,6 @@ def run_identity() -> dict | None:
     return getattr(_identity, "value", None)
 
 
-def refuse_other_run(data: dict, path, identity: dict | None) -> None:
-    """Refuse the checkpoint ``data`` (read from ``path``) when the run it stores (its ``meta_identity``:
-    the build, the scene, every parameter) is not ``identity`` (with this process's build), naming what
-    differs ('key = A in the checkpoint, B here')."""
-    import json
-
-    from .files import differences
-    from .precision import PRECISION
-
-    theirs = json.loads(str(data["meta_identity"]))
-    differ = differences(theirs, {"build": PRECISION, **(identity or {})}, "checkpoint")
-    if differ:
-        raise ConfigError(f"checkpoint {path} belongs to another run: {'; '.join(differ)}")
-
-
-def check_resume(path, identity: dict | None) -> None:
-    """What a resume from the checkpoint ``path`` is refused for, checked before anything is written: a
-    file that is not a whole checkpoint of this format (warpdem/files.py), or one of another run
-    (:func:`refuse_other_run`).  Its arrays are read again by
-    :meth:`warpdem.simulation.Simulation.load_checkpoint`."""
-    from .files import load_checked_npz
-    from .simulation import CHECKPOINT_FORMAT
-
-    refuse_other_run(load_checked_npz(path, "checkpoint", CHECKPOINT_FORMAT), path, identity)
-
-
 def set_first_write(write: Callable[[], None] | None) -> None:
     """What this thread's run writes first, once every check that can refuse it has passed (its
     config.toml: :func:`warpdem.scene.run_in_folder`); done by the first :func:`run_frames` to start, or by

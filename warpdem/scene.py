@@ -432,10 +432,10 @@ def run_scene(
 
 def check_resumable(module, name: str, params, checkpoint) -> None:
     """Refuse a resume from ``checkpoint`` before anything is written: a scene whose ``run`` takes no
-    ``resume``, a checkpoint that is damaged or of another run (:func:`warpdem.runner.check_resume`)."""
+    ``resume``, a checkpoint that is damaged or of another run (:func:`warpdem.checkpoint.check_resume`)."""
     import inspect
 
-    from .runner import check_resume
+    from .checkpoint import check_resume
 
     if "resume" not in inspect.signature(module.run).parameters:
         raise ConfigError(f"--resume: scene {name} does not resume (it writes no checkpoint): run it again")

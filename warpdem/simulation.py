@@ -14,6 +14,7 @@ import warp as wp
 
 from . import ops
 from .capacity import SpanCopier
+from .checkpoint import CHECKPOINT_FORMAT, refuse_other_run
 from .dem import (
     ALL_PAIRS_MAX,
     CELL_CAPACITY,
@@ -33,8 +34,6 @@ from .timestep import TimeStepReport, report_time_step, time_step_report
 log = logging.getLogger("warpdem")
 
 _UIDS = itertools.count()
-#: format version of Simulation.save_checkpoint files (bumped whenever what they hold changes)
-CHECKPOINT_FORMAT = 3
 #: Simulation(step_kernel=...): how a stretch of steps is launched
 STEP_KERNELS = ("auto", "graph", "persistent")
 #: Simulation(run_steps=...): from this many steps on, step_kernel="auto" takes the persistent kernel on
@@ -681,7 +680,6 @@ class Simulation:
         A truncated or corrupt file, or one of another run (``identity``, the build, the particle count,
         dt) is refused with what is wrong or what differs."""
         from .files import load_checked_npz
-        from .runner import refuse_other_run
 
         data = load_checked_npz(path, "checkpoint", CHECKPOINT_FORMAT)
         refuse_other_run(data, path, identity)

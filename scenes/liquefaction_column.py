@@ -5,10 +5,20 @@ raining ``particle_count`` spheres onto its floor in water and letting them sett
 incompressible fluid, no pore-pressure generation) until no bead moves faster than
 ``settle_speed`` (at least ``settle_time``, at most ``max_settle_time``), then shaken horizontally
 in the table's frame with an excess-pore-pressure model (``pore_pressure``, default "conservative":
-storage 1/K_w and the whole porosity change, warpdem/pore_pressure.py).
+storage 1/K_w and the whole porosity change, warpdem/pore_pressure.py) for ``duration`` and left at rest
+for ``rest_duration`` more (the table stopped: the dissipation).
+
+The deposit forms with the inter-particle friction ``preparation_friction``; where it differs from
+``friction`` the deposit is brought to ``friction`` in water and left to come to rest again before the
+shaking (a higher preparation friction leaves a looser packing).  The settled packing is written as
+``packing.npz``; ``packing`` starts a run from such a file instead of depositing (it must have been made
+with the same deposition parameters).  The pore fluid of the shaking has the viscosity
+``viscosity_factor * fluid_viscosity``: a deposit made in water and saturated with a more viscous fluid
+after it is built, as in centrifuge tests (a slower drainage with the shaking unchanged).
 Recorded at every frame: the excess pore pressure ratio r_u = p_ex / sigma'_v0 averaged over each
 horizontal layer of cells (sigma'_v0 from the settled deposit's buoyant weight), and the settlement of the
-deposit's surface (the mean height of its top particles).  r_u is reported for the layers inside
+deposit's surface (the mean height of its top particles).  ``layers.npz`` holds each layer's height,
+sigma'_v0 and porosity at the start of the shaking.  r_u is reported for the layers inside
 the deposit only, those with sigma'_v0 at least 5 % of the bottom layer's (NaN above): the layer
 that holds the surface carries a few beads, and a ratio to its near-zero stress means nothing.
 
@@ -18,15 +28,19 @@ GPU-sized run; ``--set particle_count=500 --set duration=0.01`` is a CPU smoke r
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 import warpdem as wd
+from warpdem import precision
 from warpdem.coupling import CouplingConfig
 from warpdem.errors import ConfigError
 from warpdem.figures import pyplot, save_figure
+from warpdem.files import differences, load_checked_npz, save_checked_npz
 from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid
 from warpdem.geometry import loose_array
 from warpdem.materials import MATERIAL_BOUNDS
@@ -55,17 +69,22 @@ class Params:
     )
     poisson: float = param(0.3, "Poisson's ratio [-]", **MATERIAL_BOUNDS["poisson"])
     friction: float = param(0.5, "inter-particle friction [-]", **MATERIAL_BOUNDS["friction"])
+    preparation_friction: float = param(
+        0.5, "inter-particle friction while the deposit forms [-]", **MATERIAL_BOUNDS["friction"]
+    )
     damping_ratio: float = param(0.5, "damping ratio h [-]", **MATERIAL_BOUNDS["damping_ratio"])
     width: float = param(40.0e-3, "inner width and depth of the column [m]", gt=0)
     height: float = param(120.0e-3, "height of the water column (the fluid grid) [m]", gt=0)
     cell_size: float = param(5.0e-3, "fluid cell size [m]", gt=0)
     fluid_density: float = param(1000.0, "water density [kg/m^3]", gt=0)
-    fluid_viscosity: float = param(1.0e-6, "kinematic viscosity [m^2/s]", gt=0)
+    fluid_viscosity: float = param(1.0e-6, "kinematic viscosity of the water the deposit forms in [m^2/s]", gt=0)
+    viscosity_factor: float = param(1.0, "the shaking's pore fluid viscosity over fluid_viscosity [-]", gt=0)
     bulk_modulus: float = param(2.04e9, "bulk modulus of water K_w [Pa]", gt=0)
     pore_pressure: str = param("conservative", "excess pore pressure model (warpdem/pore_pressure.py)", choices=MODELS)
     amplitude: float = param(2.0, "table acceleration amplitude [m/s^2]", ge=0)
     frequency: float = param(5.0, "shaking frequency [Hz]", gt=0)
     duration: float = param(1.0, "shaking time [s]", gt=0)
+    rest_duration: float = param(0.0, "time after the shaking, the table at rest [s]", ge=0)
     settle_time: float = param(0.3, "shortest deposition time in water before shaking [s]", gt=0)
     settle_speed: float = param(0.01, "the deposit is at rest when no bead moves faster [m/s]", gt=0)
     max_settle_time: float = param(2.0, "longest deposition time: not at rest by then is an error [s]")
@@ -74,6 +93,7 @@ class Params:
     gravity: float = param(9.81, "gravitational acceleration [m/s^2]", ge=0)
     frame_interval: float = param(5.0e-3, "time between output frames [s]", gt=0)
     seed: int = param(3, "random seed [-]")
+    packing: str = param("", "settled packing to start from (an earlier run's packing.npz); empty: deposit")
 
     def validate(self) -> None:
         check_params(self)
@@ -85,17 +105,56 @@ class Params:
             n = getattr(self, name) / self.cell_size
             if abs(n - round(n)) > 1e-6 * n:
                 raise ConfigError(f"{name} = {getattr(self, name)} m must be a whole number of cell_size")
+        if self.rest_duration > 0.0:
+            cycles = self.duration * self.frequency
+            if abs(cycles - round(cycles)) > 1e-6 * max(1.0, cycles):
+                raise ConfigError(
+                    f"duration = {self.duration} s must be a whole number of periods 1/frequency = "
+                    f"{1.0 / self.frequency:.6g} s when rest_duration > 0 (the table stops at rest)"
+                )
+            frames = self.duration / self.frame_interval
+            if abs(frames - round(frames)) > 1e-6 * frames:
+                raise ConfigError(
+                    f"duration = {self.duration} s must be a whole number of frame_interval = "
+                    f"{self.frame_interval} s when rest_duration > 0 (the table stops at a frame)"
+                )
 
 
-def build(p: Params, device: str, pore_pressure: str | None) -> wd.SceneBuilder:
-    """The column; ``pore_pressure`` None: the settling phase's incompressible fluid with the whole volume source."""
+#: the parameters a settled packing does not depend on (a ``packing`` file is checked on the others)
+SHAKING_ONLY = (
+    "pore_pressure",
+    "bulk_modulus",
+    "amplitude",
+    "frequency",
+    "duration",
+    "rest_duration",
+    "viscosity_factor",
+    "frame_interval",
+    "packing",
+)
+PACKING_KIND, PACKING_FORMAT = "column packing", 1
+
+
+def packing_key(p: Params) -> dict:
+    """The deposition parameters of ``p`` (what a ``packing`` file must have been made with)."""
+    key = {k: v for k, v in dataclasses.asdict(p).items() if k not in SHAKING_ONLY}
+    key["precision"] = precision.PRECISION
+    return key
+
+
+def build(
+    p: Params, device: str, pore_pressure: str | None, friction: float | None = None, viscosity: float | None = None
+) -> wd.SceneBuilder:
+    """The column; ``pore_pressure`` None: the settling phase's incompressible fluid with the whole volume source.
+    ``friction`` (default ``p.friction``) and the fluid's kinematic ``viscosity`` (default ``p.fluid_viscosity``)."""
     rng = np.random.default_rng(p.seed)
     r_max = 0.5 * (p.diameter + p.diameter_spread)
     radii = 0.5 * rng.uniform(p.diameter - p.diameter_spread, p.diameter + p.diameter_spread, p.particle_count)
     x = loose_array(
         p.particle_count, (0, 0, 0), (p.width, p.width, p.height), r_max, rng, slab=False, spacing_factor=1.1
     )
-    mat = wd.Material(p.young, p.poisson, p.density, p.friction, p.damping_ratio)
+    mu = p.friction if friction is None else friction
+    mat = wd.Material(p.young, p.poisson, p.density, mu, p.damping_ratio)
     b = wd.SceneBuilder()
     b.add_particles(x, radii, mat)
     for point, normal in (
@@ -110,7 +169,7 @@ def build(p: Params, device: str, pore_pressure: str | None) -> wd.SceneBuilder:
     grid = FluidGrid(shape=(n_xy, n_xy, n_z), spacing=(p.cell_size,) * 3)
     cfg = FluidConfig(
         density=p.fluid_density,
-        viscosity=p.fluid_viscosity,
+        viscosity=p.fluid_viscosity if viscosity is None else viscosity,
         velocity_scale=0.1,
         boundaries={"z+": FluidBoundary.outlet(0.0)},
         check_interval=2,
@@ -127,47 +186,102 @@ def surface_height(x: np.ndarray, radii: np.ndarray) -> float:
     return float(np.mean(np.sort(top)[-k:]))
 
 
-def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | None = None) -> dict:
-    p.validate()
-    # 1 deposition in water (incompressible, no pore-pressure generation)
-    settle = wd.Simulation(
-        build(p, device, None).finalize(device=device),
-        dt=p.dt,
-        gravity=(0, 0, -p.gravity),
-        fluid_substeps=p.fluid_substeps,
-    )
+def _settle(sim, p: Params, min_time: float, quiet: bool, what: str) -> None:
+    """Run ``sim`` in water until no bead is faster than settle_speed (after ``min_time``); an error if
+    it is not at rest by max_settle_time."""
 
     def at_rest(s) -> bool:
-        return s.time >= p.settle_time - 0.5 * p.dt and deposit.settled(s, p.settle_speed)
+        return s.time >= min_time - 0.5 * p.dt and deposit.settled(s, p.settle_speed)
 
-    settle_stats = run_frames(settle, p.max_settle_time, p.frame_interval, quiet=quiet, stop_when=at_rest)
-    if not at_rest(settle):
-        speed = float(np.linalg.norm(settle.state().v, axis=1).max())
+    run_frames(sim, p.max_settle_time, p.frame_interval, quiet=quiet, stop_when=at_rest)
+    if not at_rest(sim):
+        speed = float(np.linalg.norm(sim.state().v, axis=1).max())
         raise wd.SimulationError(
-            f"the deposit is not at rest after max_settle_time = {p.max_settle_time} s (largest bead speed "
+            f"the deposit is not at rest {what} after max_settle_time = {p.max_settle_time} s (largest bead speed "
             f"{speed:.3g} m/s > settle_speed = {p.settle_speed} m/s): raise max_settle_time or settle_speed"
         )
-    packed = settle.particle_state()
-    # 2 shaking with the excess pore pressure model
+
+
+def settled_packing(p: Params, device: str, quiet: bool) -> tuple[dict, float]:
+    """The settled packing (a :meth:`Simulation.particle_state`) and the deposition time [s]: read from
+    ``p.packing`` (refused, saying what differs, when it was made with other deposition parameters), else
+    deposited in water (incompressible, no pore-pressure generation) with ``preparation_friction``, then,
+    if that differs from ``friction``, brought to ``friction`` and left to come to rest again."""
+    if p.packing:
+        data = load_checked_npz(p.packing, PACKING_KIND, PACKING_FORMAT)
+        ours = json.loads(json.dumps(packing_key(p)))
+        differ = differences(json.loads(str(data.pop("key"))), ours, "packing")
+        if differ:
+            raise ConfigError(
+                f"packing = {p.packing!r} was made for another deposition: {'; '.join(differ)} (set these "
+                "parameters to the packing's, or leave packing empty to deposit one)"
+            )
+        return {k: v for k, v in data.items() if k != "settle_time"}, float(data["settle_time"])
+
+    def water(friction: float) -> wd.Simulation:
+        return wd.Simulation(
+            build(p, device, None, friction=friction).finalize(device=device),
+            dt=p.dt,
+            gravity=(0, 0, -p.gravity),
+            fluid_substeps=p.fluid_substeps,
+        )
+
+    settle = water(p.preparation_friction)
+    _settle(settle, p, p.settle_time, quiet, "")
+    packed, settle_time = settle.particle_state(), settle.time
+    if p.preparation_friction != p.friction:
+        relax = water(p.friction)
+        relax.load_particle_state(packed)
+        _settle(relax, p, min(p.settle_time, 0.05), quiet, f"at friction = {p.friction}")
+        packed, settle_time = relax.particle_state(), settle_time + relax.time
+    return packed, settle_time
+
+
+def save_packing(path: Path, p: Params, packed: dict, settle_time: float) -> None:
+    """``packed`` (a particle state) as a ``packing`` file of ``p``'s deposition (checked on reading)."""
+    key = json.dumps(packing_key(p), sort_keys=True)
+    save_checked_npz(path, PACKING_KIND, PACKING_FORMAT, key=np.array(key), settle_time=settle_time, **packed)
+
+
+def bulk_porosity(x: np.ndarray, radii: np.ndarray, area: float, top: float) -> float:
+    """1 - V_s / (area * top): the porosity of the column below the height ``top`` [m], each sphere cut
+    by that plane exactly (the spherical-cap fraction, as ``deposit.packing_porosity``)."""
+    t = np.clip((top - x[:, 2]) / radii, -1.0, 1.0)
+    solid = float(np.sum(4.0 / 3.0 * np.pi * radii**3 * (2.0 + 3.0 * t - t**3) / 4.0))
+    return 1.0 - solid / (area * top)
+
+
+def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | None = None) -> dict:
+    p.validate()
+    # 1 the deposit in water, or the packing file
+    packed, settle_time = settled_packing(p, device, quiet)
+    if not p.packing:
+        save_packing(out / "packing.npz", p, packed, settle_time)
+    # 2 shaking with the excess pore pressure model, in the pore fluid of viscosity_factor x the water's
     sim = wd.Simulation(
-        build(p, device, p.pore_pressure).finalize(device=device),
+        build(p, device, p.pore_pressure, viscosity=p.viscosity_factor * p.fluid_viscosity).finalize(device=device),
         dt=p.dt,
         gravity=(0, 0, -p.gravity),
         fluid_substeps=p.fluid_substeps,
     )
     sim.load_particle_state(packed)
-    sim.set_body_acceleration(wd.Sinusoid(amplitude=p.amplitude, frequency=p.frequency, direction=(-1, 0, 0)))
+    shaking = wd.Sinusoid(amplitude=p.amplitude, frequency=p.frequency, direction=(-1, 0, 0))
+    sim.set_body_acceleration(shaking)
     grid = sim.fluid.grid
     sigma = effective_stress(sim, p)  # (nx, ny, nz)
     layer_sigma = sigma.mean(axis=(0, 1))
     inside = layer_sigma >= INSIDE_FRACTION * layer_sigma.max()  # the layers r_u is reported for
+    layer_porosity = sim.state_data.fluid.cell_porosity.numpy().astype(np.float64).mean(axis=(0, 1))
     radii = sim.model.host.radius
     h0 = surface_height(sim.state().x, radii)
+    porosity = bulk_porosity(sim.state().x, radii, p.width**2, h0)
     nz = grid.shape[2]
     history = History(["time", "settlement", *[f"r_u_{k}" for k in range(nz)], *[f"p_ex_{k}" for k in range(nz)]])
     usd = UsdWriter(out / "column.usdc", frame_rate=1.0 / p.frame_interval, save_every=20, append=resume is not None)
 
     def on_frame(s, k):
+        if s.time >= p.duration - 0.5 * p.dt:  # the table stops after a whole number of periods, at rest
+            s.set_body_acceleration((0.0, 0.0, 0.0))
         p_layer = s.excess_pressure().mean(axis=(0, 1))
         with np.errstate(divide="ignore", invalid="ignore"):
             r_u = np.where(inside, p_layer / layer_sigma, np.nan)
@@ -177,21 +291,34 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
         history.add(**row)
         write_particle_frame(usd, s, k)
 
-    atomic_save_npz(out / "layers.npz", z=grid.axis_coordinates(2), sigma_v0=layer_sigma)
+    atomic_save_npz(
+        out / "layers.npz", z=grid.axis_coordinates(2), sigma_v0=layer_sigma, porosity=layer_porosity, inside=inside
+    )
     stats = run_scene_frames(
-        sim, p.duration, p.frame_interval, out, history, on_frame=on_frame, quiet=quiet, resume=resume, usd=usd
+        sim,
+        p.duration + p.rest_duration,
+        p.frame_interval,
+        out,
+        history,
+        on_frame=on_frame,
+        quiet=quiet,
+        resume=resume,
+        usd=usd,
     )
     plot(out)
     h = np.genfromtxt(out / "history.csv", delimiter=",", names=True)
     ru = np.stack([h[f"r_u_{j}"] for j in range(nz)], axis=1)
+    during = h["time"] <= p.duration + 0.5 * p.dt
     return {
         "particles": p.particle_count,
         "surface_height_m": h0,
+        "porosity": porosity,
         "final_settlement_m": float(h["settlement"][-1]),
+        "settlement_shaking_m": float(h["settlement"][during][-1]),
         "max_r_u": float(np.nanmax(ru)) if np.isfinite(ru).any() else None,
         "min_r_u": float(np.nanmin(ru)) if np.isfinite(ru).any() else None,
-        "settle_time_s": settle.time,
-        "settle_steps_per_second": settle_stats.steps_per_second,
+        "max_r_u_by_layer": [float(np.nanmax(ru[:, j])) if inside[j] else None for j in range(nz)],
+        "settle_time_s": settle_time,
         "shaking_steps_per_second": stats.steps_per_second,
         "particle_steps_per_second": stats.steps_per_second * p.particle_count,
         "shaking_wall_time_s": stats.wall_time,

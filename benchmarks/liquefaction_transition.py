@@ -49,6 +49,19 @@ def ergun_beta(porosity: float, diameter: float, viscosity: float) -> float:
     return 150.0 * (1.0 - porosity) ** 2 * viscosity / (porosity * diameter**2)
 
 
+#: the largest beta dt_f / (eps rho_f) a run is given (stable_substeps): the fluid receives the drag's
+#: impulse explicitly, once per fluid interval, and its relative velocity over the particles is damped by
+#: that factor each interval, which diverges beyond 2 (a x 1e4 run at 10 steps per interval, factor 25,
+#: was non-finite after 5 ms)
+DRAG_NUMBER_LIMIT = 0.5
+
+
+def stable_substeps(beta: float, porosity: float, fluid_density: float, dt: float, most: int) -> int:
+    """The largest number of DEM steps per fluid interval, at most ``most``, whose drag number
+    beta N dt / (eps rho_f) stays within DRAG_NUMBER_LIMIT (at least 1)."""
+    return max(1, min(most, int(DRAG_NUMBER_LIMIT * porosity * fluid_density / (beta * dt))))
+
+
 def drainage(
     porosity: float,
     diameter: float,
@@ -235,13 +248,18 @@ def main() -> None:
         measured.write_text(json.dumps(modulus, indent=1))
     print(f"constrained modulus M = {modulus['modulus']:.4g} Pa", flush=True)
 
+    x = packed["x"].astype(np.float64) + packed["x_residual"]
+    radii = column.particle_radii(base)
+    porosity = column.bulk_porosity(x, radii, base.width**2, column.surface_height(x, radii))
     runs = []
     for factor in a.factors:
         folder = a.out / f"visc_{factor:g}"
         folder.mkdir(exist_ok=True)
-        p = column.Params(
-            **{**base.__dict__, "viscosity_factor": factor, "duration": a.duration, "rest_duration": a.rest}
-        )
+        mu = base.fluid_density * base.fluid_viscosity * factor
+        beta = ergun_beta(porosity, base.diameter, mu)
+        n = stable_substeps(beta, porosity, base.fluid_density, base.dt, a.fluid_substeps)
+        shaking = {"viscosity_factor": factor, "duration": a.duration, "rest_duration": a.rest}
+        p = column.Params(**{**base.__dict__, **shaking, "shaking_fluid_substeps": n})
         done = folder / "summary.json"
         if done.exists():
             summary = json.loads(done.read_text())
@@ -251,7 +269,6 @@ def main() -> None:
             summary["wall_time_s"] = time.time() - t1
             done.write_text(json.dumps(summary, indent=1))
             print(f"x {factor:g}: {summary['wall_time_s']:.0f} s wall", flush=True)
-        mu = p.fluid_density * p.fluid_viscosity * factor
         d = drainage(summary["porosity"], p.diameter, mu, modulus["modulus"], p.bulk_modulus,
                      summary["surface_height_m"], 1.0 / p.frequency)  # fmt: skip
         figures = analyse(folder, p)
@@ -264,10 +281,13 @@ def main() -> None:
                 "drainage": d,
                 "middle_layer": int(inside[len(inside) // 2]),
                 "porosity": summary["porosity"],
+                "fluid_substeps": n,
+                "drag_number": beta * n * base.dt / (porosity * base.fluid_density),
                 "surface_height_m": summary["surface_height_m"],
                 **figures,
             }
         )
+    runs.sort(key=lambda r: r["factor"])
     result = {
         "particles": a.particles,
         "width_m": a.width,

@@ -90,6 +90,7 @@ class Params:
     max_settle_time: float = param(2.0, "longest deposition time: not at rest by then is an error [s]")
     dt: float = param(4.0e-6, "time step [s]", gt=0)
     fluid_substeps: int = param(1, "advance the fluid every N DEM steps", ge=1)
+    shaking_fluid_substeps: int = param(0, "the same for the shaking; 0: fluid_substeps [-]", ge=0)
     gravity: float = param(9.81, "gravitational acceleration [m/s^2]", ge=0)
     frame_interval: float = param(5.0e-3, "time between output frames [s]", gt=0)
     seed: int = param(3, "random seed [-]")
@@ -131,6 +132,7 @@ SHAKING_ONLY = (
     "viscosity_factor",
     "frame_interval",
     "packing",
+    "shaking_fluid_substeps",
 )
 PACKING_KIND, PACKING_FORMAT = "column packing", 1
 
@@ -142,6 +144,12 @@ def packing_key(p: Params) -> dict:
     return key
 
 
+def particle_radii(p: Params, rng: np.random.Generator | None = None) -> np.ndarray:
+    """The beads' radii [m]: the first draw of the scene's generator (``rng``, else a new one of ``p.seed``)."""
+    rng = np.random.default_rng(p.seed) if rng is None else rng
+    return 0.5 * rng.uniform(p.diameter - p.diameter_spread, p.diameter + p.diameter_spread, p.particle_count)
+
+
 def build(
     p: Params, device: str, pore_pressure: str | None, friction: float | None = None, viscosity: float | None = None
 ) -> wd.SceneBuilder:
@@ -149,7 +157,7 @@ def build(
     ``friction`` (default ``p.friction``) and the fluid's kinematic ``viscosity`` (default ``p.fluid_viscosity``)."""
     rng = np.random.default_rng(p.seed)
     r_max = 0.5 * (p.diameter + p.diameter_spread)
-    radii = 0.5 * rng.uniform(p.diameter - p.diameter_spread, p.diameter + p.diameter_spread, p.particle_count)
+    radii = particle_radii(p, rng)
     x = loose_array(
         p.particle_count, (0, 0, 0), (p.width, p.width, p.height), r_max, rng, slab=False, spacing_factor=1.1
     )
@@ -262,7 +270,7 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
         build(p, device, p.pore_pressure, viscosity=p.viscosity_factor * p.fluid_viscosity).finalize(device=device),
         dt=p.dt,
         gravity=(0, 0, -p.gravity),
-        fluid_substeps=p.fluid_substeps,
+        fluid_substeps=p.shaking_fluid_substeps or p.fluid_substeps,
     )
     sim.load_particle_state(packed)
     shaking = wd.Sinusoid(amplitude=p.amplitude, frequency=p.frequency, direction=(-1, 0, 0))

@@ -79,3 +79,15 @@ def test_a_packing_file_is_reused_only_for_its_own_deposition(tmp_path):
 def test_a_rest_after_the_shaking_needs_whole_periods():
     with pytest.raises(ConfigError, match="duration = 0.11 s must be a whole number of periods"):
         liquefaction_column.Params(duration=0.11, rest_duration=0.1).validate()
+
+
+def test_the_fluid_interval_keeps_the_explicit_drag_stable():
+    """beta N dt / (eps rho_f) <= 0.5: eps = 0.47, rho_f = 1000, dt = 4e-6 s; water's beta = 2.23e4 allows
+    N = 0.5 * 470 / (2.23e4 * 4e-6) = 2634, capped at 10; 1e3 x that, N = 2; 1e4 x, N = 1 (the floor,
+    though its drag number 1.9 is beyond the limit: the caller is told by the number it reports)."""
+    tr = transition()
+    beta = tr.ergun_beta(0.47, 2e-3, 1e-3)
+    assert beta == pytest.approx(150.0 * 0.53**2 * 1e-3 / (0.47 * 4e-6), rel=1e-12)
+    assert tr.stable_substeps(beta, 0.47, 1000.0, 4e-6, 10) == 10
+    assert tr.stable_substeps(1e3 * beta, 0.47, 1000.0, 4e-6, 10) == 2
+    assert tr.stable_substeps(1e4 * beta, 0.47, 1000.0, 4e-6, 10) == 1

@@ -40,7 +40,7 @@ import numpy as np
 #: Terzaghi's time factor at 50 % consolidation, single drainage, uniform initial excess pressure
 T_50 = 0.197
 #: below this r_u at the end of the shaking (in every layer) no dissipation time is read: nothing to dissipate
-MIN_R_U_FOR_DISSIPATION = 0.1
+MIN_R_U_FOR_DISSIPATION = 0.002
 
 
 def ergun_beta(porosity: float, diameter: float, viscosity: float) -> float:
@@ -149,12 +149,14 @@ def analyse(folder: Path, p) -> dict:
     area = p_ex.sum(axis=1) * p.cell_size
     t = h["time"]
     end = int(np.argmin(np.abs(t - p.duration)))
+    last = (t > p.duration - 1.0 / p.frequency + 1e-9) & (t <= p.duration + 1e-9)  # the last period's frames
     pick = {"bottom": 0, "middle": len(inside) // 2, "top": len(inside) - 1}
     return {
         "layers_z_m": layers["z"][inside].tolist(),
         "max_r_u_by_layer": np.nanmax(ru, axis=0).tolist(),
         "max_r_u": {k: float(np.nanmax(ru[:, j])) for k, j in pick.items()},
         "r_u_end_of_shaking": {k: float(ru[end, j]) for k, j in pick.items()},
+        "r_u_mean_last_period": {k: float(np.mean(ru[last, j])) for k, j in pick.items()},
         "settlement_shaking_m": float(h["settlement"][end]),
         "settlement_after_m": float(h["settlement"][-1] - h["settlement"][end]),
         "dissipation_t50_s": dissipation_time(t, area, p.duration)
@@ -164,11 +166,15 @@ def analyse(folder: Path, p) -> dict:
 
 
 def figure(result: dict, path: Path) -> None:
+    """(a) the largest r_u of the top, middle and bottom layers against D; (b) the middle layer's r_u and
+    (c) the surface's settlement against time, every run; (d) r_u by height at the end of the shaking and
+    after it, in the run of the largest viscosity (the isochrones of the dissipation)."""
     from warpdem.figures import pyplot, save_figure
 
     plt = pyplot()
     runs = result["runs"]
-    fig, ax = plt.subplots(1, 3, figsize=(12, 3.6), constrained_layout=True)
+    fig, ax = plt.subplots(2, 2, figsize=(10, 7), constrained_layout=True)
+    ax = ax.ravel()
     d = [r["drainage"]["drainage_number"] for r in runs]
     for key, marker in (("top", "^"), ("middle", "o"), ("bottom", "v")):
         ax[0].semilogx(d, [r["max_r_u"][key] for r in runs], marker=marker, label=f"{key} layer")
@@ -181,26 +187,39 @@ def figure(result: dict, path: Path) -> None:
         label = f"x {r['factor']:g} (D = {r['drainage']['drainage_number']:.2g})"
         ax[1].plot(h["time"], h[f"r_u_{r['middle_layer']}"], lw=1, label=label)
         ax[2].plot(h["time"], 1e3 * h["settlement"], lw=1, label=label)
-    for a in ax[1:]:
+    for a in ax[1:3]:
         a.axvline(result["duration"], color="0.6", lw=0.8, ls=":")
     ax[1].set(xlabel="time [s]", ylabel="r_u, middle layer")
     ax[1].legend(fontsize=7)
     ax[2].set(xlabel="time [s]", ylabel="settlement of the surface [mm]")
+    last = runs[-1]
+    h = np.genfromtxt(Path(last["folder"]) / "history.csv", delimiter=",", names=True)
+    layers = np.load(Path(last["folder"]) / "layers.npz")
+    inside = np.nonzero(layers["inside"])[0]
+    for dt in (0.0, 0.05, 0.1, 0.2):
+        k = int(np.argmin(np.abs(h["time"] - result["duration"] - dt)))
+        ru = [h[f"r_u_{j}"][k] for j in inside]
+        ax[3].plot(ru, 1e3 * layers["z"][inside], marker="o", label=f"t = {h['time'][k]:.2f} s")
+    ax[3].axhline(1e3 * last["surface_height_m"], color="0.6", lw=0.8, ls="--")
+    ax[3].set(xlabel=f"r_u (x {last['factor']:g})", ylabel="height of the layer's centre [mm]")
+    ax[3].legend(fontsize=7)
     save_figure(fig, path, dpi=80)
 
 
 def table(result: dict) -> str:
     rows = [
-        "| viscosity x water | D = t_drain/T_load | r_u,max top / middle / bottom | settlement shaking / after [mm] "
-        "| t_50 measured [s] | t_50 Terzaghi [s] |",
-        "|---|---|---|---|---|---|",
+        "| viscosity x water | N | D = t_drain/T_load | r_u,max top / middle / bottom | r_u middle: last-period mean, "
+        "end of shaking | settlement shaking / after [um] | t_50 measured [s] | t_50 Terzaghi [s] |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in result["runs"]:
         m, t50 = r["max_r_u"], r["dissipation_t50_s"]
         rows.append(
-            f"| {r['factor']:g} | {r['drainage']['drainage_number']:.3g} | {m['top']:.2f} / {m['middle']:.2f} / "
-            f"{m['bottom']:.2f} | {1e3 * r['settlement_shaking_m']:.3f} / {1e3 * r['settlement_after_m']:.3f} | "
-            f"{'-' if t50 is None else f'{t50:.3g}'} | {T_50 * r['drainage']['t_drain']:.3g} |"
+            f"| {r['factor']:g} | {r['fluid_substeps']} | {r['drainage']['drainage_number']:.3g} | {m['top']:.3f} / "
+            f"{m['middle']:.3f} / {m['bottom']:.3f} | {r['r_u_mean_last_period']['middle']:.4f}, "
+            f"{r['r_u_end_of_shaking']['middle']:.4f} | {1e6 * r['settlement_shaking_m']:.2f} / "
+            f"{1e6 * r['settlement_after_m']:.2f} | {'-' if t50 is None else f'{t50:.3g}'} | "
+            f"{T_50 * r['drainage']['t_drain']:.3g} |"
         )
     return "\n".join(rows)
 

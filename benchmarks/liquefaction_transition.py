@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from pathlib import Path
 
@@ -86,12 +87,13 @@ def drainage(
 
 
 def constrained_modulus(column, p, packed: dict, device: str, fraction: float, duration: float) -> dict:
-    """M [Pa] of the settled deposit from a small drained load step (module docstring, 2), with the
-    settlements it is read from."""
+    """M [Pa] of the settled deposit from a small drained load step (module docstring, 2), beside the same
+    time without the added load (the deposit's own creep); both records go on for as long again with the
+    added load taken off (the rebound, if any: the measured deposit shows none, it keeps settling)."""
     import warpdem as wd
     from warpdem.scenes.seed_shaking import effective_stress
 
-    def settle_by(extra_g: float) -> tuple[float, np.ndarray]:
+    def settle_by(extra_g: float) -> tuple[np.ndarray, np.ndarray]:
         sim = wd.Simulation(
             column.build(p, device, None).finalize(device=device),
             dt=p.dt,
@@ -102,24 +104,25 @@ def constrained_modulus(column, p, packed: dict, device: str, fraction: float, d
         radii = sim.model.host.radius
         h0 = column.surface_height(sim.state().x, radii)
         sigma = effective_stress(sim, p).mean(axis=(0, 1))
-        sim.set_body_acceleration((0.0, 0.0, -extra_g))
         steps = round(duration / p.dt)
         settlements = []
-        for _ in range(4):
-            sim.step(steps // 4)
-            settlements.append(h0 - column.surface_height(sim.state().x, radii))
+        for load in (extra_g, 0.0):
+            sim.set_body_acceleration((0.0, 0.0, -load))
+            for _ in range(4):
+                sim.step(steps // 4)
+                settlements.append(h0 - column.surface_height(sim.state().x, radii))
         return np.array(settlements), sigma
 
     s_load, sigma = settle_by(fraction * p.gravity)
     s_rest, _ = settle_by(0.0)
     stress_integral = float(np.sum(sigma) * p.cell_size)  # integral of sigma'_v0 over the height [Pa m]
-    s = float(s_load[-1] - s_rest[-1])
+    s = float(s_load[3] - s_rest[3])
     return {
         "modulus": fraction * stress_integral / s,
         "load_fraction": fraction,
         "load_time": duration,
-        "settlement_loaded_m": s_load.tolist(),
-        "settlement_unloaded_m": s_rest.tolist(),
+        "settlement_loaded_then_unloaded_m": s_load.tolist(),
+        "settlement_without_load_m": s_rest.tolist(),
         "stress_integral_Pa_m": stress_integral,
     }
 
@@ -163,6 +166,29 @@ def analyse(folder: Path, p) -> dict:
         if np.nanmax(ru[end]) >= MIN_R_U_FOR_DISSIPATION
         else None,
     }
+
+
+def skeleton_motion(folder: Path, p, height: float) -> dict:
+    """How much the skeleton deforms, from the run's particle frames (``column_vtk/particles_*.vtu``):
+    the mean horizontal (x) displacement of the beads starting in the top 10 mm minus that of the beads
+    in the bottom 10 mm (the column's shear), and the rms displacement of the beads about the mean of
+    their 5-mm band of starting height (the non-affine part: the rearrangements that compact a
+    packing), as the largest |shear| during the shaking and the rms at the end of the shaking [m]."""
+    import meshio
+
+    files = sorted((folder / "column_vtk").glob("particles_*.vtu"))
+    x0 = meshio.read(files[0]).points
+    top, bottom = x0[:, 2] > height - 0.01, x0[:, 2] < 0.01
+    band = np.floor(x0[:, 2] / 0.005).astype(int)
+    end = round(p.duration / p.frame_interval)
+    shear, rms = [], 0.0
+    for k, path in enumerate(files[: end + 1]):
+        u = meshio.read(path).points - x0
+        shear.append(u[top, 0].mean() - u[bottom, 0].mean())
+        if k == end:
+            dev = sum(float(((u[band == b] - u[band == b].mean(axis=0)) ** 2).sum()) for b in np.unique(band))
+            rms = math.sqrt(dev / len(u))
+    return {"shear_max_m": float(np.max(np.abs(shear))), "nonaffine_rms_end_m": rms}
 
 
 def figure(result: dict, path: Path) -> None:
@@ -209,8 +235,9 @@ def figure(result: dict, path: Path) -> None:
 def table(result: dict) -> str:
     rows = [
         "| viscosity x water | N | D = t_drain/T_load | r_u,max top / middle / bottom | r_u middle: last-period mean, "
-        "end of shaking | settlement shaking / after [um] | t_50 measured [s] | t_50 Terzaghi [s] |",
-        "|---|---|---|---|---|---|---|---|",
+        "end of shaking | settlement shaking / after [um] | skeleton: shear, non-affine [um] | t_50 measured [s] "
+        "| t_50 Terzaghi [s] |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in result["runs"]:
         m, t50 = r["max_r_u"], r["dissipation_t50_s"]
@@ -218,7 +245,9 @@ def table(result: dict) -> str:
             f"| {r['factor']:g} | {r['fluid_substeps']} | {r['drainage']['drainage_number']:.3g} | {m['top']:.3f} / "
             f"{m['middle']:.3f} / {m['bottom']:.3f} | {r['r_u_mean_last_period']['middle']:.4f}, "
             f"{r['r_u_end_of_shaking']['middle']:.4f} | {1e6 * r['settlement_shaking_m']:.2f} / "
-            f"{1e6 * r['settlement_after_m']:.2f} | {'-' if t50 is None else f'{t50:.3g}'} | "
+            f"{1e6 * r['settlement_after_m']:.2f} | {1e6 * r['shear_max_m']:.2f}, "
+            f"{1e6 * r['nonaffine_rms_end_m']:.1f} | "
+            f"{'-' if t50 is None else f'{t50:.3g}'} | "
             f"{T_50 * r['drainage']['t_drain']:.3g} |"
         )
     return "\n".join(rows)
@@ -291,6 +320,7 @@ def main() -> None:
         d = drainage(summary["porosity"], p.diameter, mu, modulus["modulus"], p.bulk_modulus,
                      summary["surface_height_m"], 1.0 / p.frequency)  # fmt: skip
         figures = analyse(folder, p)
+        figures.update(skeleton_motion(folder, p, summary["surface_height_m"]))
         layers = np.load(folder / "layers.npz")
         inside = np.nonzero(layers["inside"])[0]
         runs.append(

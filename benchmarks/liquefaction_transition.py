@@ -239,6 +239,7 @@ def table(result: dict) -> str:
         "| t_50 Terzaghi [s] |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
+    fi = result["frame_interval"]  # a t_50 under two frames is not resolved
     for r in result["runs"]:
         m, t50 = r["max_r_u"], r["dissipation_t50_s"]
         rows.append(
@@ -247,7 +248,7 @@ def table(result: dict) -> str:
             f"{r['r_u_end_of_shaking']['middle']:.4f} | {1e6 * r['settlement_shaking_m']:.2f} / "
             f"{1e6 * r['settlement_after_m']:.2f} | {1e6 * r['shear_max_m']:.2f}, "
             f"{1e6 * r['nonaffine_rms_end_m']:.1f} | "
-            f"{'-' if t50 is None else f'{t50:.3g}'} | "
+            f"{'-' if t50 is None else f'< {2 * fi:g}' if t50 < 2 * fi else f'{t50:.3g}'} | "
             f"{T_50 * r['drainage']['t_drain']:.3g} |"
         )
     return "\n".join(rows)
@@ -349,6 +350,7 @@ def main() -> None:
         "duration": a.duration,
         "rest": a.rest,
         "period": 1.0 / base.frequency,
+        "frame_interval": base.frame_interval,
         "runs": runs,
         "device": a.device,
         "date": time.strftime("%Y-%m-%d", time.gmtime()),

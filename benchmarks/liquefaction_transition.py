@@ -154,6 +154,7 @@ def analyse(folder: Path, p) -> dict:
     end = int(np.argmin(np.abs(t - p.duration)))
     last = (t > p.duration - 1.0 / p.frequency + 1e-9) & (t <= p.duration + 1e-9)  # the last period's frames
     pick = {"bottom": 0, "middle": len(inside) // 2, "top": len(inside) - 1}
+    contrast = h["p_ex_contrast_x"][t <= p.duration + 1e-9] if "p_ex_contrast_x" in h.dtype.names else None
     return {
         "layers_z_m": layers["z"][inside].tolist(),
         "max_r_u_by_layer": np.nanmax(ru, axis=0).tolist(),
@@ -161,6 +162,7 @@ def analyse(folder: Path, p) -> dict:
         "r_u_end_of_shaking": {k: float(ru[end, j]) for k, j in pick.items()},
         "r_u_mean_last_period": {k: float(np.mean(ru[last, j])) for k, j in pick.items()},
         "settlement_shaking_m": float(h["settlement"][end]),
+        "p_ex_contrast_x_max_Pa": None if contrast is None else float(np.max(np.abs(contrast))),
         "settlement_after_m": float(h["settlement"][-1] - h["settlement"][end]),
         "dissipation_t50_s": dissipation_time(t, area, p.duration)
         if np.nanmax(ru[end]) >= MIN_R_U_FOR_DISSIPATION

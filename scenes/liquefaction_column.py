@@ -17,7 +17,9 @@ with the same deposition parameters).  The pore fluid of the shaking has the vis
 after it is built, as in centrifuge tests (a slower drainage with the shaking unchanged).
 Recorded at every frame: the excess pore pressure ratio r_u = p_ex / sigma'_v0 averaged over each
 horizontal layer of cells (sigma'_v0 from the settled deposit's buoyant weight), and the settlement of the
-deposit's surface (the mean height of its top particles).  ``layers.npz`` holds each layer's height,
+deposit's surface (the mean height of its top particles), and ``p_ex_contrast_x``, the mean p_ex of the
+cells inside the deposit along the x- wall minus that along the x+ wall (the horizontal pressure
+gradient the shaking drives).  ``layers.npz`` holds each layer's height,
 sigma'_v0 and porosity at the start of the shaking.  r_u is reported for the layers inside
 the deposit only, those with sigma'_v0 at least 5 % of the bottom layer's (NaN above): the layer
 that holds the surface carries a few beads, and a ratio to its near-zero stress means nothing.
@@ -284,16 +286,19 @@ def run(p: Params, out: Path, device: str, quiet: bool = False, resume: Path | N
     h0 = surface_height(sim.state().x, radii)
     porosity = bulk_porosity(sim.state().x, radii, p.width**2, h0)
     nz = grid.shape[2]
-    history = History(["time", "settlement", *[f"r_u_{k}" for k in range(nz)], *[f"p_ex_{k}" for k in range(nz)]])
+    columns = ["time", "settlement", "p_ex_contrast_x"]
+    history = History([*columns, *[f"r_u_{k}" for k in range(nz)], *[f"p_ex_{k}" for k in range(nz)]])
     usd = UsdWriter(out / "column.usdc", frame_rate=1.0 / p.frame_interval, save_every=20, append=resume is not None)
 
     def on_frame(s, k):
         if s.time >= p.duration - 0.5 * p.dt:  # the table stops after a whole number of periods, at rest
             s.set_body_acceleration((0.0, 0.0, 0.0))
-        p_layer = s.excess_pressure().mean(axis=(0, 1))
+        p_ex = s.excess_pressure()
+        p_layer = p_ex.mean(axis=(0, 1))
+        contrast = float(p_ex[0][:, inside].mean() - p_ex[-1][:, inside].mean())  # the x- cells' minus the x+ cells'
         with np.errstate(divide="ignore", invalid="ignore"):
             r_u = np.where(inside, p_layer / layer_sigma, np.nan)
-        row = {"time": s.time, "settlement": h0 - surface_height(s.state().x, radii)}
+        row = {"time": s.time, "settlement": h0 - surface_height(s.state().x, radii), "p_ex_contrast_x": contrast}
         row.update({f"r_u_{j}": r_u[j] for j in range(nz)})
         row.update({f"p_ex_{j}": p_layer[j] for j in range(nz)})
         history.add(**row)

@@ -108,6 +108,8 @@ class Params:
             n = getattr(self, name) / self.cell_size
             if abs(n - round(n)) > 1e-6 * n:
                 raise ConfigError(f"{name} = {getattr(self, name)} m must be a whole number of cell_size")
+        if self.packing and not Path(self.packing).is_file():
+            raise ConfigError(f"packing = {self.packing!r}: no such file (an earlier run's packing.npz, or empty)")
         if self.rest_duration > 0.0:
             cycles = self.duration * self.frequency
             if abs(cycles - round(cycles)) > 1e-6 * max(1.0, cycles):

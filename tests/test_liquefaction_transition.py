@@ -91,3 +91,9 @@ def test_the_fluid_interval_keeps_the_explicit_drag_stable():
     assert tr.stable_substeps(beta, 0.47, 1000.0, 4e-6, 10) == 10
     assert tr.stable_substeps(1e3 * beta, 0.47, 1000.0, 4e-6, 10) == 2
     assert tr.stable_substeps(1e4 * beta, 0.47, 1000.0, 4e-6, 10) == 1
+
+
+def test_a_missing_packing_file_is_refused_before_the_run(tmp_path):
+    missing = tmp_path / "none.npz"
+    with pytest.raises(ConfigError, match=r"packing = .*none.npz.*: no such file"):
+        liquefaction_column.Params(packing=str(missing)).validate()

@@ -3,6 +3,7 @@
 warpdem run SCENE [--device D] [--precision float32|float64] [--out DIR] [--set k=v ...] [--config F.toml]
             [--force] [--quiet] [--duration T] [--resume CHECKPOINT]
             [--replicas M] [--sweep key=v1,v2,...]... [--keep i,j,...]   (an ensemble: warpdem/replicas.py)
+            [--cluster tcp://HOST:PORT|local:N|slurm:FILE.toml|pbs:FILE.toml]  (on Dask: warpdem/cluster.py)
 warpdem list
 warpdem info DIR
 """
@@ -72,6 +73,8 @@ def _cmd_run(args) -> int:
         return _cmd_run_ensemble(args, _ensemble_file(args.resume))
     if args.replicas is not None or args.sweep or args.keep is not None:
         return _cmd_run_ensemble(args, None)
+    if args.cluster is not None:
+        raise ConfigError("--cluster runs an ensemble: give --replicas M (or --sweep, or --resume OUT/ensemble.toml)")
     if args.resume:
         resume = Path(args.resume)
         cfg = resume.parent / "config.toml"
@@ -107,10 +110,12 @@ def _ensemble_file(path: str) -> Path | None:
 
 def _cmd_run_ensemble(args, resume: Path | None) -> int:
     """``--replicas M --sweep key=v1,v2 --keep i,j`` (warpdem/replicas.py); ``--resume OUT/ensemble.toml``."""
+    from .cluster import cluster_engine
     from .replicas import run_ensemble
     from .scene import prepare_out, resolve_device, scene_params
 
     name = args.scene
+    engine = cluster_engine(args.cluster, args.device, resume)  # --cluster, or the resumed one's (cluster.py)
     if resume is not None:
         if not resume.exists():
             raise ConfigError(f"--resume {resume}: no such file")
@@ -135,9 +140,10 @@ def _cmd_run_ensemble(args, resume: Path | None) -> int:
     params = scene_params(module, args, overrides)
     out = resume.parent if resume is not None else prepare_out(args.out or Path("runs") / name, args.force)
     devices = [resolve_device(d) for d in devices]
-    summary = run_ensemble(
-        module, name, params, out, devices, replicas, sweeps, keep, quiet=args.quiet, resume=resume is not None
-    )
+    with engine as cluster:  # None: in this process
+        summary = run_ensemble(
+            module, name, params, out, devices, replicas, sweeps, keep, args.quiet, resume is not None, cluster
+        )
     print(json.dumps({k: v for k, v in summary.items() if k != "combinations"}, indent=2, default=str))
     _animate_after(args, out)
     return EXIT_FAILED if summary["failed"] else 0
@@ -273,6 +279,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--keep", default=None, metavar="I,J,...", help="ensemble worlds that write USD and figures (default: 0)"
+    )
+    run.add_argument(
+        "--cluster",
+        default=None,
+        metavar="ADDRESS",
+        help="an ensemble on a Dask cluster: tcp://HOST:PORT, local:N, slurm:FILE.toml or pbs:FILE.toml",
     )
     run.add_argument("--no-animation", action="store_true", help="no animation.mp4 at the end of the run")
     add_common_arguments(run)

@@ -31,6 +31,7 @@ continues an interrupted ensemble: finished worlds are kept, the others resume f
 from __future__ import annotations
 
 import csv
+import functools
 import inspect
 import io
 import itertools
@@ -167,25 +168,27 @@ def run_ensemble(
     keep_text: str | None,
     quiet: bool = False,
     resume: bool = False,
+    engine=None,
 ) -> dict:
     """Run the ensemble (module docstring) and write its files; returns summary.json's contents (its
     ``failed`` counts the worlds that failed).  A parameter refused in a world raises ConfigError, a signal
     :class:`~warpdem.runner.Interrupted` (every world stopped at the same frame), after the files are
-    written."""
-    from .ensemble import run_worlds, split_worlds
+    written.  ``engine`` runs the worlds' jobs (:class:`InProcess` on ``devices`` by default;
+    :class:`warpdem.cluster.DaskEngine`: on the workers of a Dask cluster)."""
+    from .ensemble import split_worlds
 
     sweeps = parse_sweeps(sweep_items, params)
     worlds = world_params(params, replicas, sweeps)
     keep = parse_keep(keep_text, len(worlds))
-    devices = [resolve_device(d) for d in devices]
-    placed = split_worlds(len(worlds), devices)
+    engine = engine or InProcess([resolve_device(d) for d in devices])
+    placed = split_worlds(len(worlds), engine.devices)
     atomic_write_text(
         out / ENSEMBLE_FILE,
         params_to_toml(
             name,
             params,
             {
-                "device": ",".join(devices),
+                **engine.record(),
                 "precision": precision.PRECISION,
                 "replicas": replicas,
                 "sweep": list(sweep_items),
@@ -198,19 +201,24 @@ def run_ensemble(
         len(worlds),
         len(worlds) // replicas,
         replicas,
-        ", ".join(devices),
+        engine.where(),
     )
     start = time.perf_counter()
     reporter = _Progress(quiet)
     # per world: what ended it before its run (its preparation failed, or a signal came during it)
-    results = _prepare(module, out, worlds, placed, reporter) if hasattr(module, "prepare") else [None] * len(worlds)
+    results = (
+        _prepare(module, out, worlds, placed, reporter, engine) if hasattr(module, "prepare") else [None] * len(worlds)
+    )
     todo = [w for w, r in enumerate(results) if r is None]
     figures = {w: w in keep for w in todo} if "figures" in inspect.signature(module.run).parameters else {}
-    tasks = [
-        _world_task(module, name, worlds[w][0], out / "worlds" / f"w{w:05d}", placed[w], figures.get(w), resume)
+    jobs = [
+        functools.partial(
+            run_world, module, name, worlds[w][0], out / "worlds" / f"w{w:05d}", figures.get(w), resume=resume
+        )
         for w in todo
     ]
-    for w, r in zip(todo, run_worlds(tasks, progress=reporter("finished")) if tasks else [], strict=True):
+    done = engine.run(jobs, [placed[w] for w in todo], todo, reporter("finished")) if jobs else []
+    for w, r in zip(todo, done, strict=True):
         results[w] = r
     wall = time.perf_counter() - start
     summary = _write_outputs(module, out, worlds, sweeps, results, wall)
@@ -237,22 +245,20 @@ def run_ensemble(
     return summary
 
 
-def _prepare(module, out: Path, worlds, placed, reporter) -> list:
+def _prepare(module, out: Path, worlds, placed, reporter, engine) -> list:
     """The scene's ``prepare`` (e.g. the depositions), once per distinct ``prepare_key`` and device,
     batched; per world: None (prepared), :class:`PreparationFailed`, or Interrupted (a signal came: the
     worlds stop before they start).  A parameter refused there is raised (no world has run)."""
-    from .ensemble import run_worlds
-
     distinct: dict = {}
     for w, ((p, _swept, _r), dev) in enumerate(zip(worlds, placed, strict=True)):
         distinct.setdefault((module.prepare_key(p), dev), (p, []))[1].append(w)
     folders = [out / "prepare" / f"p{k:05d}" for k in range(len(distinct))]
-    tasks = [
-        _bind(module.prepare, p, folder, dev, True)
-        for folder, ((_key, dev), (p, _members)) in zip(folders, distinct.items(), strict=True)
+    jobs = [
+        functools.partial(module.prepare, p, f, quiet=True)
+        for f, (p, _m) in zip(folders, distinct.values(), strict=True)
     ]
-    log.info("preparing %d distinct packing(s)", len(tasks))
-    prepared = run_worlds(tasks, progress=reporter("prepared"))
+    log.info("preparing %d distinct packing(s)", len(jobs))
+    prepared = engine.run(jobs, [dev for _key, dev in distinct], None, reporter("prepared"))
     for r in prepared:
         if isinstance(r, ConfigError):
             raise r
@@ -320,27 +326,48 @@ class _Progress:
         return report
 
 
-def _bind(fn, *args):
-    return lambda: fn(*args)
+class InProcess:
+    """The engine of :func:`run_ensemble` in this process: a job list runs as one
+    :func:`~warpdem.ensemble.run_worlds` call, each job on the device it is placed on (``devices`` dealt
+    out round robin: one batch per device)."""
+
+    def __init__(self, devices: list[str]) -> None:
+        self.devices = list(devices)
+
+    def record(self) -> dict:
+        """What ensemble.toml says of the engine."""
+        return {"device": ",".join(self.devices)}
+
+    def where(self) -> str:
+        return ", ".join(self.devices)
+
+    def run(self, jobs: list, placed: list, worlds: list[int] | None, progress) -> list:
+        """Per job (``job(device=...)``, on its device of ``placed``): what it returned or the exception it
+        raised; ``worlds``: the ensemble's world numbers of the jobs (None for the preparations)."""
+        from .ensemble import run_worlds
+
+        return run_worlds([functools.partial(j, device=d) for j, d in zip(jobs, placed, strict=True)], progress)
 
 
-def _world_task(module, name: str, p, folder: Path, device: str, figures: bool | None, resume: bool):
-    """World ``p``'s run in ``folder``; ``figures``: the scene's ``run(figures=...)`` (None: it takes none)."""
-
-    def task() -> dict:
-        done = folder / "summary.json"
-        if resume and done.exists():
-            return json.loads(done.read_text())
-        kwargs = {}
-        ckpt = folder / "checkpoint.npz"
-        if resume and ckpt.exists():
-            kwargs["resume"] = ckpt
-        if figures is not None:
-            kwargs["figures"] = figures
-        folder.mkdir(parents=True, exist_ok=True)
-        return run_in_folder(module, name, p, folder, device, True, **kwargs)
-
-    return task
+def run_world(module, name: str, p, folder: Path, figures: bool | None, *, resume: bool, device: str) -> dict:
+    """World ``p``'s run in ``folder`` (a job of :func:`run_ensemble`); ``figures``: the scene's
+    ``run(figures=...)`` (None: it takes none); ``resume``: a world whose summary.json is there is kept,
+    one with a checkpoint.npz continues from it (without ``resume``, those of an earlier run in the
+    folder are removed first, so that a later resume cannot take them for this run's)."""
+    done = folder / "summary.json"
+    ckpt = folder / "checkpoint.npz"
+    if resume and done.exists():
+        return json.loads(done.read_text())
+    if not resume:
+        done.unlink(missing_ok=True)
+        ckpt.unlink(missing_ok=True)
+    kwargs = {}
+    if resume and ckpt.exists():
+        kwargs["resume"] = ckpt
+    if figures is not None:
+        kwargs["figures"] = figures
+    folder.mkdir(parents=True, exist_ok=True)
+    return run_in_folder(module, name, p, folder, device, True, **kwargs)
 
 
 def _write_outputs(module, out: Path, worlds, sweeps, results, wall: float) -> dict:

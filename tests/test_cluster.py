@@ -111,13 +111,17 @@ def test_a_killed_worker_loses_nothing(reference, tmp_path):
 
 
 def test_interrupted_cluster_ensemble_resumes_keeping_finished_worlds(reference, tmp_path):
-    """SIGINT to the client once world 2 has written its first checkpoint: exit 130, worlds 0 and 1 'ok',
-    2 and 3 'stopped'.  `--resume OUT/ensemble.toml` (on the recorded cluster, local:2) keeps worlds 0
-    and 1 (their files untouched) and ends with the one-process ensemble's result bit for bit."""
+    """SIGINT to the client once worlds 2 and 3 (one per task) have written their first checkpoints: exit
+    130, worlds 0 and 1 'ok' (finished at their tasks' 10th frame), 2 and 3 'stopped'.  `--resume
+    OUT/ensemble.toml` (on the recorded cluster, local:2) keeps worlds 0 and 1 (their files untouched) and
+    ends with the one-process ensemble's result bit for bit."""
     part = tmp_path / "part"
     cmd = [sys.executable, "-m", "warpdem.cli", "run", "deposit", *FLAGS, "--cluster", "local:2", "--out", str(part)]
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
-    err = interrupt_when_written(proc, part / "worlds" / "w00002" / "checkpoint.npz")
+    deadline = time.time() + 120
+    while not (part / "worlds" / "w00002" / "checkpoint.npz").exists() and time.time() < deadline:
+        time.sleep(0.01)
+    err = interrupt_when_written(proc, part / "worlds" / "w00003" / "checkpoint.npz")
     assert proc.returncode == 130, err
     assert "ensemble.toml" in err
     statuses = [line.split(",")[4] for line in (part / "replicas.csv").read_text().splitlines()[1:]]

@@ -38,7 +38,9 @@ import itertools
 import json
 import logging
 import math
+import shutil
 import signal
+import sys
 import time
 from pathlib import Path
 
@@ -309,18 +311,32 @@ def _world_name(w: int, worlds) -> str:
 
 
 class _Progress:
-    """Progress of the worlds (a line every 2 s at most)."""
+    """Progress of the worlds: a bar (tqdm) of the worlds done, with world-steps/s, when stderr is a
+    terminal; else a line every 2 s at most; nothing when ``quiet``."""
 
     def __init__(self, quiet: bool) -> None:
         self.quiet, self.last, self.start = quiet, 0.0, time.perf_counter()
 
     def __call__(self, what: str):
+        bar = []
+
         def report(done: int, total: int, world_steps: int) -> None:
             now = time.perf_counter()
+            rate = world_steps / max(now - self.start, 1e-9)
+            if not self.quiet and sys.stderr.isatty():
+                if not bar:
+                    from tqdm import tqdm
+
+                    columns = shutil.get_terminal_size(fallback=(100, 24)).columns  # a terminal that says 0
+                    bar.append(tqdm(total=total, desc=f"worlds {what}", unit=" worlds", ncols=columns))
+                bar[0].n = done
+                bar[0].set_postfix_str(f"{rate:.3g} world-steps/s")
+                if done == total:
+                    bar[0].close()
+                return
             if self.quiet or (now - self.last < 2.0 and done < total):
                 return
             self.last = now
-            rate = world_steps / max(now - self.start, 1e-9)
             log.info("worlds %s: %d / %d, %.3g world-steps/s", what, done, total, rate)
 
         return report

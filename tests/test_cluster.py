@@ -111,8 +111,9 @@ def test_a_killed_worker_loses_nothing(reference, tmp_path):
 
 
 def test_interrupted_cluster_ensemble_resumes_keeping_finished_worlds(reference, tmp_path):
-    """SIGINT to the client once worlds 2 and 3 (one per task) have written their first checkpoints: exit
-    130, worlds 0 and 1 'ok' (finished at their tasks' 10th frame), 2 and 3 'stopped'.  `--resume
+    """SIGINT to the client once worlds 2 and 3 (one per task) have written their first checkpoints: the
+    tasks' worlds stop at their next frame, exit 130, worlds 0 and 1 'ok' (finished at their tasks' 10th
+    frame), 2 and 3 'stopped' with their checkpoints.  `--resume
     OUT/ensemble.toml` (on the recorded cluster, local:2) keeps worlds 0 and 1 (their files untouched) and
     ends with the one-process ensemble's result bit for bit."""
     part = tmp_path / "part"
@@ -123,7 +124,9 @@ def test_interrupted_cluster_ensemble_resumes_keeping_finished_worlds(reference,
         time.sleep(0.01)
     err = interrupt_when_written(proc, part / "worlds" / "w00003" / "checkpoint.npz")
     assert proc.returncode == 130, err
-    assert "ensemble.toml" in err
+    assert "the worlds stop at their next frame" in err and "ensemble.toml" in err
+    for w in (2, 3):  # stopped at a frame after the first checkpoint, before the end
+        assert 20_000 <= int(np.load(part / "worlds" / f"w{w:05d}" / "checkpoint.npz")["meta_steps"]) < 80_000
     statuses = [line.split(",")[4] for line in (part / "replicas.csv").read_text().splitlines()[1:]]
     assert statuses == ["ok", "ok", "stopped", "stopped"], statuses
     finished = {w: (part / "worlds" / f"w{w:05d}" / "summary.json").stat().st_mtime_ns for w in (0, 1)}

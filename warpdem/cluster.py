@@ -25,14 +25,17 @@ the outputs (replicas.csv, summary.json, the figures) are written there by the o
 ``OUT/cluster.json`` says which task, worker and device ran each world, and where its last run started
 (from the beginning, from the checkpoint at some step, or kept because it had finished).
 
-Ctrl-C (or SIGTERM) of the client cancels the tasks: the running worlds are ``stopped`` and keep their
-last periodic checkpoint; ``warpdem run --resume OUT/ensemble.toml`` continues them (on the cluster it
-records, or the one ``--cluster`` names).  Dask cannot stop a task that is running: on a scheduler of
-your own (``tcp://``) such tasks run on to their end, so resume once they have.
+Ctrl-C (or SIGTERM) of the client stops every running world at its next output frame, its checkpoint
+written (a :class:`distributed.Event` that the tasks watch: :func:`warpdem.runner.stop_worlds`), as in
+one process; ``warpdem run --resume OUT/ensemble.toml`` continues them (on the cluster it records, or the
+one ``--cluster`` names).  A second Ctrl-C cancels the tasks at once: their worlds keep their last
+periodic checkpoint, and on a scheduler of your own (``tcp://``) a running task, which Dask cannot
+stop, runs on to its end (resume once it has).
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import inspect
 import json
@@ -59,6 +62,8 @@ JOBQUEUE = {"slurm": "SLURMCluster", "pbs": "PBSCluster"}
 RETRIES = 2
 #: seconds between a task's progress reports to the client
 PROGRESS_EVERY = 1.0
+#: seconds between a task's looks at the client's stop event
+STOP_POLL = 0.5
 #: the file of the run's tasks, workers and devices (module docstring)
 CLUSTER_FILE = "cluster.json"
 
@@ -116,8 +121,6 @@ def read_jobqueue_file(path: str, flag: str) -> dict:
 def cluster_engine(address: str | None, device: str | None, resume: Path | None):
     """The engine of ``--cluster ADDRESS`` (``device``: ``--device``, refused beside it), a context manager;
     without ``--cluster``, the cluster that the resumed ensemble.toml records, else None (in this process)."""
-    import contextlib
-
     if address is None and resume is not None and resume.exists():
         import tomllib
 
@@ -160,9 +163,10 @@ class DaskEngine:
         distributed = import_distributed()
         logging.getLogger("distributed").setLevel(logging.WARNING)  # its INFO lines would drown warpdem's
         if self.kind == "local":
-            self.cluster = distributed.LocalCluster(
-                n_workers=self.spec, threads_per_worker=1, processes=True, dashboard_address=None
-            )
+            with _ignoring_sigint():  # the workers ignore a terminal's Ctrl-C: the client stops them
+                self.cluster = distributed.LocalCluster(
+                    n_workers=self.spec, threads_per_worker=1, processes=True, dashboard_address=None
+                )
             expected = self.spec
         elif self.kind in JOBQUEUE:
             import dask_jobqueue
@@ -241,35 +245,50 @@ class DaskEngine:
         log.info("%d %s in %d Dask task(s)", len(jobs), "preparations" if worlds is None else "worlds", count)
         results: list = [None] * len(jobs)
         report = _Report(len(jobs), progress)
+        pending = set(futures)
+
+        def gather() -> None:  # the tasks' results as they finish
+            for future in distributed.as_completed(list(pending)):
+                k = futures[future]
+                try:
+                    out = future.result()
+                except Exception as exc:  # the task itself failed (e.g. KilledWorker): its jobs fail
+                    out = {"results": [exc] * len(parts[k]), "started": [None] * len(parts[k])}
+                for j, r, s in zip(parts[k], out["results"], out["started"], strict=True):
+                    results[j] = r
+                    if worlds is not None:
+                        self.tasks[worlds[j]] = {"task": k, **{x: out.get(x) for x in ("worker", "device")}, "start": s}
+                pending.discard(future)
+                report.finished(k, len(parts[k]))
+
         self.client.subscribe_topic(topic, report.event)
         try:
             with _signals_to_keyboard() as received:
                 try:
-                    for future in distributed.as_completed(list(futures)):
-                        k = futures[future]
-                        try:
-                            out = future.result()
-                        except Exception as exc:  # the task itself failed (e.g. KilledWorker): its jobs fail
-                            out = {"results": [exc] * len(parts[k]), "started": [None] * len(parts[k])}
-                        for j, r, s in zip(parts[k], out["results"], out["started"], strict=True):
-                            results[j] = r
-                            if worlds is not None:
-                                self.tasks[worlds[j]] = {"task": k, **{x: out.get(x) for x in ("worker", "device")}}
-                                self.tasks[worlds[j]]["start"] = s
-                        report.finished(k, len(parts[k]))
+                    gather()
                 except KeyboardInterrupt:
-                    signum = received[0] if received else signal.SIGINT
-                    log.warning("%s: the cluster's tasks are cancelled", signal.Signals(signum).name)
-                    self.client.cancel(list(futures), force=True)
-                    for k, part in enumerate(parts):  # the jobs that a running task reported finished
-                        for i in report.finished_jobs.get(k, ()):
-                            results[part[i]] = _finished_result(jobs[part[i]], worlds is not None)
-                    results = [Interrupted(signum) if r is None else r for r in results]
+                    name = signal.Signals(received[0] if received else signal.SIGINT).name
+                    log.warning("%s: the worlds stop at their next frame (once more: cancel the tasks now)", name)
+                    distributed.Event(f"{topic}-stop", client=self.client).set()
+                    try:
+                        gather()
+                    except KeyboardInterrupt:
+                        self._cancel(list(pending), parts, jobs, worlds, results, report, received[-1])
         finally:
             self.client.unsubscribe_topic(topic)
         if worlds is not None:
             self._write_record(jobs)
         return results
+
+    def _cancel(self, pending: list, parts, jobs, worlds, results: list, report, signum: int) -> None:
+        """Cancel the ``pending`` tasks: the jobs that they reported finished keep their results, the
+        others are stopped (their worlds keep their last periodic checkpoint)."""
+        log.warning("%s: the cluster's tasks are cancelled", signal.Signals(signum).name)
+        self.client.cancel(pending, force=True)
+        for k, part in enumerate(parts):
+            for i in report.finished_jobs.get(k, ()):
+                results[part[i]] = results[part[i]] or _finished_result(jobs[part[i]], worlds is not None)
+        results[:] = [Interrupted(signum) if r is None else r for r in results]
 
     def _write_record(self, jobs: list) -> None:
         from .scene import write_json
@@ -317,9 +336,20 @@ def _finished_result(job, world_job: bool):
     return json.loads(summary.read_text()) if world_job and summary.exists() else None
 
 
+@contextlib.contextmanager
+def _ignoring_sigint():
+    """SIGINT ignored meanwhile (in the main thread): what processes started meanwhile inherit."""
+    main = threading.current_thread() is threading.main_thread()
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    try:
+        yield
+    finally:
+        if main:
+            signal.signal(signal.SIGINT, old)
+
+
 def _signals_to_keyboard():
     """SIGTERM raises KeyboardInterrupt in the client's main thread, as SIGINT does; yields the signals."""
-    import contextlib
 
     @contextlib.contextmanager
     def scope():
@@ -412,6 +442,8 @@ def run_task(jobs: list, world_jobs: bool, build: str, name: str, topic: str) ->
     worker = distributed.get_worker()
     pool = _device_pool()
     device = pool.get()
+    ended = threading.Event()
+    threading.Thread(target=_watch, args=(distributed.Event(f"{topic}-stop"), ended), daemon=True).start()
     try:
         started = [_start_of(j, rerun) if world_jobs else None for j in jobs]
         extra = {"resume": True} if rerun and world_jobs else {}
@@ -429,8 +461,21 @@ def run_task(jobs: list, world_jobs: bool, build: str, name: str, topic: str) ->
 
         results = run_worlds(calls, progress=progress)
     finally:
+        ended.set()
         pool.put(device)
     return {"results": [portable(r) for r in results], "started": started, "worker": worker.address, "device": device}
+
+
+def _watch(stop, ended: threading.Event) -> None:
+    """Until ``ended``: once the client sets the distributed.Event ``stop`` (a signal reached it), the
+    task's worlds stop at their next frame, as the signal would stop them in one process."""
+    from .runner import stop_worlds
+
+    while not ended.wait(STOP_POLL):
+        if stop.is_set():
+            while not stop_worlds(signal.SIGINT) and not ended.wait(0.05):
+                pass
+            return
 
 
 def _noting(job, index: int, finished: list[int], **kwargs):

@@ -111,6 +111,18 @@ def shared_signals():
             _shared_received = None
 
 
+def stop_worlds(signum: int) -> bool:
+    """Stop the worlds of the :func:`warpdem.ensemble.run_worlds` running in this process at their next
+    frame, as the signal ``signum`` would (for a thread that no signal reaches: a Dask task,
+    warpdem/cluster.py); False when none runs."""
+    seen = _shared_received
+    if seen is None:
+        return False
+    if not seen:
+        seen.append(signum)
+    return True
+
+
 @dataclass
 class RunStats:
     """What a run's time loop did: steps, output frames and wall time [s], over the whole run (the parts

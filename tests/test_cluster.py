@@ -6,7 +6,7 @@ batched result does not depend on the other worlds of its batch, so every world 
 one-process ensemble's bit for bit -- also when a worker is killed mid-run and its task is run again
 from the worlds' checkpoints, and when the client is interrupted and the ensemble resumed.
 
-The worlds: the deposition of 12 beads, 2 replicas x max_duration 0.01 and 0.08 s (10 and 80 output
+The worlds: the deposition of 12 beads, 2 replicas x max_duration 0.01 and 0.1 s (10 and 100 output
 frames of 1000 steps; a checkpoint every 20 frames), so that worlds 0 and 1 have finished when the long
 worlds 2 and 3 write their first checkpoint.  Tasks: worlds 0 and 2 in task 0, 1 and 3 in task 1.
 """
@@ -28,7 +28,7 @@ distributed = pytest.importorskip("distributed")
 from warpdem import cli  # noqa: E402
 
 FLAGS = ["--set", "particle_count=12", "--set", "frame_interval=0.001", "--set", "settle_speed=1e-9"]
-FLAGS += ["--quiet", "--no-animation", "--replicas", "2", "--sweep", "max_duration=0.01,0.08"]
+FLAGS += ["--quiet", "--no-animation", "--replicas", "2", "--sweep", "max_duration=0.01,0.1"]
 WORLDS = 4
 
 
@@ -49,12 +49,12 @@ def assert_same_worlds(a, b):
         states = [k for k in ca if k.startswith("state_")]
         assert states and sorted(ca) == sorted(cb), w
         assert all(np.array_equal(ca[k], cb[k]) for k in states), w
-        assert json.loads((fb / "summary.json").read_text())["steps"] == (10_000 if w < 2 else 80_000)
+        assert json.loads((fb / "summary.json").read_text())["steps"] == (10_000 if w < 2 else 100_000)
     rows = [line.split(",")[:5] for line in (b / "replicas.csv").read_text().splitlines()]
     assert rows == [line.split(",")[:5] for line in (a / "replicas.csv").read_text().splitlines()]
     assert [r[4] for r in rows[1:]] == ["ok"] * WORLDS
     sa, sb = (json.loads((f / "summary.json").read_text()) for f in (a, b))
-    assert sb["world_steps"] == sa["world_steps"] == 180_000 and sb["failed"] == sb["stopped"] == 0
+    assert sb["world_steps"] == sa["world_steps"] == 220_000 and sb["failed"] == sb["stopped"] == 0
 
 
 def _record(out):
@@ -107,7 +107,7 @@ def test_a_killed_worker_loses_nothing(reference, tmp_path):
     assert record["w00000"]["start"] == "kept" and record["w00001"]["start"] == "new"
     resumed = record["w00002"]["start"]
     assert resumed.startswith("checkpoint at step "), resumed
-    assert int(resumed.split()[-1]) in (20_000, 40_000, 60_000)  # every 20 frames, before the end (80000)
+    assert int(resumed.split()[-1]) in (20_000, 40_000, 60_000, 80_000)  # every 20 frames, before the end
 
 
 def test_interrupted_cluster_ensemble_resumes_keeping_finished_worlds(reference, tmp_path):
@@ -126,7 +126,7 @@ def test_interrupted_cluster_ensemble_resumes_keeping_finished_worlds(reference,
     assert proc.returncode == 130, err
     assert "the worlds stop at their next frame" in err and "ensemble.toml" in err
     for w in (2, 3):  # stopped at a frame after the first checkpoint, before the end
-        assert 20_000 <= int(np.load(part / "worlds" / f"w{w:05d}" / "checkpoint.npz")["meta_steps"]) < 80_000
+        assert 20_000 <= int(np.load(part / "worlds" / f"w{w:05d}" / "checkpoint.npz")["meta_steps"]) < 100_000
     statuses = [line.split(",")[4] for line in (part / "replicas.csv").read_text().splitlines()[1:]]
     assert statuses == ["ok", "ok", "stopped", "stopped"], statuses
     finished = {w: (part / "worlds" / f"w{w:05d}" / "summary.json").stat().st_mtime_ns for w in (0, 1)}
@@ -185,3 +185,35 @@ def test_missing_packages_name_their_extras(tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "distributed", None)
     err = _refused(tmp_path, capsys, "--replicas", "2", "--cluster", "local:2")
     assert 'needs dask.distributed, an optional dependency: pip install -e ".[cluster]"' in err
+
+
+def test_wrapped_tasks_run_on_the_client_as_results_come_back():
+    """``engine.run(..., wrap=...)`` (what records each world as it finishes): the same results from both
+    engines; on the cluster the wrapped tasks run in the client's main thread, once per job, each returning
+    its job's result as the worker computed it."""
+    import functools
+
+    from warpdem.cluster import DaskEngine
+    from warpdem.replicas import InProcess
+
+    seen = []
+
+    def wrap(tasks):
+        def noted(k, task):
+            def call():
+                result = task()
+                seen.append((k, os.getpid(), threading.current_thread() is threading.main_thread(), result))
+                return result
+
+            return call
+
+        return [noted(k, t) for k, t in enumerate(tasks)]
+
+    jobs = [functools.partial(dict, job=k) for k in range(3)]  # a job: called with device=...
+    expected = [{"job": k, "device": "cpu"} for k in range(3)]
+    assert InProcess(["cpu"]).run(jobs, ["cpu"] * 3, None, None, wrap=wrap) == expected
+    assert sorted((k, r) for k, _pid, _main, r in seen) == list(enumerate(expected))
+    seen.clear()
+    with DaskEngine("local:1") as engine:
+        assert engine.run(jobs, [None] * 3, None, None, wrap=wrap) == expected
+    assert sorted(seen, key=lambda s: s[0]) == [(k, os.getpid(), True, r) for k, r in enumerate(expected)]

@@ -62,8 +62,8 @@ JOBQUEUE = {"slurm": "SLURMCluster", "pbs": "PBSCluster"}
 RETRIES = 2
 #: seconds between a task's progress reports to the client
 PROGRESS_EVERY = 1.0
-#: seconds between a task's looks at the client's stop event
-STOP_POLL = 0.5
+#: seconds a task's watch of the client's stop event waits at a time (it returns when the event is set)
+STOP_WAIT = 1.0
 #: the file of the run's tasks, workers and devices (module docstring)
 CLUSTER_FILE = "cluster.json"
 
@@ -215,9 +215,10 @@ class DaskEngine:
         return sum(len(d) for d in devices.values()), resources
 
     # ------------------------------------------------------------------ the jobs
-    def run(self, jobs: list, placed: list, worlds: list[int] | None, progress) -> list:
+    def run(self, jobs: list, placed: list, worlds: list[int] | None, progress, wrap=None) -> list:
         """Per job (as :meth:`warpdem.replicas.InProcess.run`): the jobs dealt out round robin to one task
-        per slot (:meth:`slots`), gathered as the tasks finish."""
+        per slot (:meth:`slots`), gathered as the tasks finish.  ``wrap``'s tasks run on the client, each
+        when its job's result has come back (its task returns that result), every one by the end."""
         distributed = import_distributed()
         from . import precision
 
@@ -246,6 +247,13 @@ class DaskEngine:
         results: list = [None] * len(jobs)
         report = _Report(len(jobs), progress)
         pending = set(futures)
+        wrapped = None if wrap is None else wrap([functools.partial(results.__getitem__, j) for j in range(len(jobs))])
+        unwrapped = set(range(len(jobs)))
+
+        def arrived(js) -> None:  # the wrapped tasks of jobs whose results are in
+            for j in sorted(unwrapped.intersection(js)) if wrapped is not None else ():
+                unwrapped.discard(j)
+                results[j] = wrapped[j]()
 
         def gather() -> None:  # the tasks' results as they finish
             for future in distributed.as_completed(list(pending)):
@@ -260,6 +268,7 @@ class DaskEngine:
                         self.tasks[worlds[j]] = {"task": k, **{x: out.get(x) for x in ("worker", "device")}, "start": s}
                 pending.discard(future)
                 report.finished(k, len(parts[k]))
+                arrived(parts[k])
 
         self.client.subscribe_topic(topic, report.event)
         try:
@@ -276,6 +285,7 @@ class DaskEngine:
                         self._cancel(list(pending), parts, jobs, worlds, results, report, received[-1])
         finally:
             self.client.unsubscribe_topic(topic)
+        arrived(range(len(jobs)))
         if worlds is not None:
             self._write_record(jobs)
         return results
@@ -471,8 +481,8 @@ def _watch(stop, ended: threading.Event) -> None:
     task's worlds stop at their next frame, as the signal would stop them in one process."""
     from .runner import stop_worlds
 
-    while not ended.wait(STOP_POLL):
-        if stop.is_set():
+    while not ended.is_set():
+        if stop.wait(timeout=STOP_WAIT):  # True as soon as the client sets it
             while not stop_worlds(signal.SIGINT) and not ended.wait(0.05):
                 pass
             return

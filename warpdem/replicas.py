@@ -357,12 +357,15 @@ class InProcess:
     def where(self) -> str:
         return ", ".join(self.devices)
 
-    def run(self, jobs: list, placed: list, worlds: list[int] | None, progress) -> list:
+    def run(self, jobs: list, placed: list, worlds: list[int] | None, progress, wrap=None) -> list:
         """Per job (``job(device=...)``, on its device of ``placed``): what it returned or the exception it
-        raised; ``worlds``: the ensemble's world numbers of the jobs (None for the preparations)."""
+        raised; ``worlds``: the ensemble's world numbers of the jobs (None for the preparations);
+        ``wrap(tasks) -> tasks``: what wraps the jobs' calls (one task of no arguments per job, returning
+        its result), e.g. to record each world as it finishes; here the wrapped calls run the jobs."""
         from .ensemble import run_worlds
 
-        return run_worlds([functools.partial(j, device=d) for j, d in zip(jobs, placed, strict=True)], progress)
+        tasks = [functools.partial(j, device=d) for j, d in zip(jobs, placed, strict=True)]
+        return run_worlds(tasks if wrap is None else wrap(tasks), progress)
 
 
 def run_world(module, name: str, p, folder: Path, figures: bool | None, *, resume: bool, device: str) -> dict:

@@ -482,7 +482,11 @@ def _watch(stop, ended: threading.Event) -> None:
     from .runner import stop_worlds
 
     while not ended.is_set():
-        if stop.wait(timeout=STOP_WAIT):  # True as soon as the client sets it
+        try:
+            stopped = stop.wait(timeout=STOP_WAIT)  # True as soon as the client sets it
+        except Exception:  # the connection closes: the cluster ends (the task has ended, or ends with it)
+            return
+        if stopped:
             while not stop_worlds(signal.SIGINT) and not ended.wait(0.05):
                 pass
             return

@@ -3,6 +3,7 @@
 warpdem run SCENE [--device D] [--precision float32|float64] [--out DIR] [--set k=v ...] [--config F.toml]
             [--force] [--quiet] [--duration T] [--resume CHECKPOINT]
             [--replicas M] [--sweep key=v1,v2,...]... [--keep i,j,...]   (an ensemble: warpdem/replicas.py)
+            [--cluster tcp://HOST:PORT|local:N|slurm:FILE.toml|pbs:FILE.toml]  (on Dask: warpdem/cluster.py)
 warpdem list
 warpdem info DIR
 """
@@ -89,6 +90,8 @@ def _cmd_run(args) -> int:
         return _cmd_run_ensemble(args, ensemble)
     if args.replicas is not None or args.sweep or args.keep is not None:
         return _cmd_run_ensemble(args, None)
+    if args.cluster is not None:
+        raise ConfigError("--cluster runs an ensemble: give --replicas M (or --sweep, or --resume OUT/ensemble.toml)")
     if args.resume:
         resume = Path(args.resume)
         cfg = resume.parent / "config.toml"
@@ -149,7 +152,7 @@ def refuse_idle_flags(args, ensemble: Path | None) -> None:
 
 #: what a --config (a run's config.toml) holds beside its parameters; an ensemble's also ENSEMBLE_KEYS
 CONFIG_KEYS = ("scene", "device", "precision", "params")
-ENSEMBLE_KEYS = ("replicas", "sweep", "keep")
+ENSEMBLE_KEYS = ("replicas", "sweep", "keep", "cluster")
 
 
 def check_config_keys(args, name: str, ensemble: bool = False) -> None:
@@ -184,10 +187,12 @@ def _ensemble_file(path: str) -> Path | None:
 
 def _cmd_run_ensemble(args, resume: Path | None) -> int:
     """``--replicas M --sweep key=v1,v2 --keep i,j`` (warpdem/replicas.py); ``--resume OUT/ensemble.toml``."""
+    from .cluster import cluster_engine
     from .replicas import run_ensemble
     from .scene import prepare_out, resolve_device, scene_params
 
     name = args.scene
+    engine = cluster_engine(args.cluster, args.device, resume)  # --cluster, or the resumed one's (cluster.py)
     if resume is not None:
         if not resume.exists():
             raise ConfigError(f"--resume {resume}: no such file")
@@ -216,25 +221,27 @@ def _cmd_run_ensemble(args, resume: Path | None) -> int:
         overrides[_duration_key(module, name)] = args.duration
     params = scene_params(module, args, overrides)
     devices = [resolve_device(d) for d in devices]
-    if resume is None:
-        check_ensemble(module, name, params, replicas, sweeps, keep, devices)
+    if resume is None:  # the memory check counts this host's devices: with a cluster, the workers' are elsewhere
+        check_ensemble(module, name, params, replicas, sweeps, keep, devices if args.cluster is None else None)
     out = resume.parent if resume is not None else prepare_out(args.out or Path("runs") / name, args.force)
-    summary = run_ensemble(
-        module, name, params, out, devices, replicas, sweeps, keep, quiet=args.quiet, resume=resume is not None
-    )
+    with engine as cluster:  # None: in this process
+        summary = run_ensemble(
+            module, name, params, out, devices, replicas, sweeps, keep, args.quiet, resume is not None, cluster
+        )
     print(json.dumps({k: v for k, v in summary.items() if k != "combinations"}, indent=2, default=str))
     _animate_after(args, out)
     return EXIT_FAILED if summary["failed"] else 0
 
 
 def check_ensemble(
-    module, name: str, params, replicas: int, sweeps: list[str], keep: str | None, devices: list[str]
+    module, name: str, params, replicas: int, sweeps: list[str], keep: str | None, devices: list[str] | None
 ) -> None:
     """What refuses an ensemble from its flags alone, before any world is made (at a cost that does not
     grow with the number of worlds): the sweeps and --keep (warpdem/replicas.py), a --keep that has no
     effect (a scene whose every world writes its USD and figures: its run takes no ``figures``), and
     worlds that cannot fit in the devices' or the host's memory (warpdem.scene.check_memory, for the
-    largest world any swept value makes)."""
+    largest world any swept value makes; ``devices`` None: the worlds run elsewhere, on a cluster's
+    workers, and their memory is not this host's to check)."""
     from .replicas import parse_keep, parse_sweeps
 
     if isinstance(replicas, bool) or not isinstance(replicas, int) or replicas < 1:
@@ -243,7 +250,8 @@ def check_ensemble(
     combinations = math.prod(len(values) for _, values in typed)
     variants = [params] + [apply_overrides(params, {k: v}) for k, values in typed for v in values]
     sizes = [world_footprint(module, p) for p in variants]
-    check_memory(name, max(sizes, key=device_bytes), replicas * combinations, devices)
+    if devices is not None:
+        check_memory(name, max(sizes, key=device_bytes), replicas * combinations, devices)
     if keep is not None:
         parse_keep(keep, replicas * combinations)
         if "figures" not in inspect.signature(module.run).parameters:
@@ -383,6 +391,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--keep", default=None, metavar="I,J,...", help="ensemble worlds that write USD and figures (default: 0)"
+    )
+    run.add_argument(
+        "--cluster",
+        default=None,
+        metavar="ADDRESS",
+        help="an ensemble on a Dask cluster: tcp://HOST:PORT, local:N, slurm:FILE.toml or pbs:FILE.toml",
     )
     run.add_argument("--no-animation", action="store_true", help="no animation.mp4 at the end of the run")
     add_common_arguments(run)

@@ -125,26 +125,17 @@ def allowed_words(f: dataclasses.Field, reason: str) -> list[str]:
     return ["an integer"] if isinstance(default, int) and not isinstance(default, bool) else ["finite number"]
 
 
-def _cases():
+def _cases(wrong):
+    """One pytest case per (scene, parameter, wrong value) that ``wrong(field)`` gives."""
     for scene in cli.scene_names():
         module = importlib.import_module(f"warpdem.scenes.{scene}")
         for f in dataclasses.fields(module.Params):
-            for value, reason in wrong_values(f):
+            for value, reason in wrong(f):
                 yield pytest.param(scene, f.name, value, reason, id=f"{scene}-{f.name}={value}")
 
 
-CASES = list(_cases())
-
-
-def _toml_cases():
-    for scene in cli.scene_names():
-        module = importlib.import_module(f"warpdem.scenes.{scene}")
-        for f in dataclasses.fields(module.Params):
-            for value, reason in wrong_toml_values(f):
-                yield pytest.param(scene, f.name, value, reason, id=f"{scene}-{f.name}={value}")
-
-
-TOML_CASES = list(_toml_cases())
+CASES = list(_cases(wrong_values))
+TOML_CASES = list(_cases(wrong_toml_values))
 
 
 def test_the_generated_cases_cover_every_scene_and_kind():

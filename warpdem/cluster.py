@@ -50,7 +50,7 @@ import uuid
 from pathlib import Path
 
 from .errors import ConfigError, SimulationError
-from .runner import Interrupted
+from .runner import Interrupted, handling_signals
 
 log = logging.getLogger("warpdem")
 
@@ -369,17 +369,8 @@ def _signals_to_keyboard():
             received.append(signum)
             raise KeyboardInterrupt
 
-        old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-        try:
-            for s in old:
-                signal.signal(s, handler)
-        except ValueError:  # not the main thread
-            old = {}
-        try:
+        with handling_signals(handler):
             yield received
-        finally:
-            for s, h in old.items():
-                signal.signal(s, h)
 
     return scope()
 

@@ -83,6 +83,23 @@ _shared_received: list[int] | None = None
 
 
 @contextmanager
+def handling_signals(handler):
+    """``handler`` for SIGINT and SIGTERM while the block runs, the earlier handlers restored after it (in
+    a thread other than the main one, where Python takes no signal handler, nothing changes)."""
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        for s in old:
+            signal.signal(s, handler)
+    except ValueError:  # not the main thread: no signal handling
+        old = {}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+@contextmanager
 def catch_signals():
     """Turn SIGINT/SIGTERM into a flag checked between frames (restored afterwards).  In a thread of
     :func:`warpdem.ensemble.run_worlds` (signals reach the main thread only) the flag is the one the
@@ -98,17 +115,8 @@ def catch_signals():
         received.append(signum)
         log.warning("%s received: finishing the current frame, then stopping", signal.Signals(signum).name)
 
-    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        for s in old:
-            signal.signal(s, handler)
-    except ValueError:  # not the main thread: no signal handling
-        old = {}
-    try:
+    with handling_signals(handler):
         yield received
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
 
 
 @contextmanager

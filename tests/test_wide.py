@@ -76,3 +76,33 @@ def test_a_batch_call_reads_back_once_whatever_the_worlds(packing, kernel, monke
         batch.step(20)  # recorded, compiled, buffers made
         counts[m] = _host_work(batch, 20, monkeypatch)
     assert counts[2] == counts[5] == (1, 2), counts  # copies: the snapshots, then the flags' gather
+
+
+def test_wide_worlds_of_different_sizes_end_as_their_single_runs():
+    """Worlds of 1, 3 and 5 beads dropped onto a plane from heights of up to 24 mm (each world's
+    neighbour list rebuilt at steps of its own, as its beads pass the skin; contacts as they land) in one
+    wide batch: the launches take the most indices any world has, the others' extra threads return,
+    and each world ends in its single run's state bit for bit."""
+    import warpdem as wd
+
+    mat = wd.Material(young=1e7, poisson=0.3, density=2500.0, friction=0.3, damping_ratio=0.5)
+
+    def builders():
+        out = []
+        for w in range(3):
+            b = wd.SceneBuilder()
+            b.add_particles([[0.021 * k, 0.0, 0.0102 + 3e-3 * w * k] for k in range(2 * w + 1)], 0.01, material=mat)
+            b.add_plane(point=(0, 0, 0), normal=(0, 0, 1), material=mat)
+            out.append(b)
+        return out
+
+    kwargs = {"dt": 2e-5, "step_kernel": "graph"}
+    alone = [wd.Simulation(b.finalize("cpu"), **kwargs) for b in builders()]
+    for sim in alone:
+        sim.step(4000)
+    batch = wd.Batch.from_builders(builders(), "cpu", kernel="wide", **kwargs)
+    batch.step(4000)
+    for a, b in zip(alone, batch.sims, strict=True):
+        assert_same_state(a, b)
+    assert [s.model.particle_count for s in batch.sims] == [1, 3, 5]
+    assert all(s.contact_count().sum() > 0 for s in batch.sims), "the beads should have landed"

@@ -69,12 +69,13 @@ class Batch:
             s.batch = None  # stepped through step() of this object, not through its own requests
 
     @classmethod
-    def from_builders(cls, builders: Sequence, device=None, **simulation_kwargs) -> Batch:
+    def from_builders(cls, builders: Sequence, device=None, kernel: str = "auto", **simulation_kwargs) -> Batch:
         """A batch of one world per :class:`~warpdem.model.SceneBuilder` (each finalized on ``device``),
-        every Simulation made with ``simulation_kwargs`` (``dt``, ``gravity``, ...)."""
+        every Simulation made with ``simulation_kwargs`` (``dt``, ``gravity``, ...), launched as ``kernel``
+        says (:data:`BATCH_KERNELS`)."""
         from .simulation import Simulation
 
-        return cls([Simulation(b.finalize(device), **simulation_kwargs) for b in builders])
+        return cls([Simulation(b.finalize(device), **simulation_kwargs) for b in builders], kernel=kernel)
 
     def step(self, steps: int = 1) -> None:
         """Advance every simulation of the batch by ``steps`` steps."""

@@ -489,9 +489,8 @@ def run(
         )
         if usd is not None:
             usd.add_particle_frame(k, st.x, model.host.radius, st.v, st.x - x0, model.host.fixed)
-            total = fluid.total_pressure((0, 0, -p.gravity)).reshape(-1)
-            if s.state_data.cell_p_ex is not None:  # the paper's p_ex, beside the fluid's relative pressure
-                total = total + s.state_data.cell_p_ex.numpy().reshape(-1)
+            # the fluid's pressure and the paper's separate p_ex (zeros in the other models)
+            total = fluid.total_pressure((0, 0, -p.gravity)).reshape(-1) + s.state_data.cell_p_ex.numpy().reshape(-1)
             usd.add_fluid_frame(k, centers, vel, total, p_ex, eps, cell_size=min(grid.spacing))
         if k in figure_frames:
             tag = f"{figure_frames[k]:.3f}"

@@ -9,8 +9,9 @@ from .errors import ConfigError
 from .files import differences, load_checked_npz
 from .precision import PRECISION
 
-#: format version of Simulation.save_checkpoint files (bumped whenever what they hold changes)
-CHECKPOINT_FORMAT = 3
+#: format version of Simulation.save_checkpoint files (bumped whenever what they hold changes; 4: every
+#: run with a fluid grid keeps its pore_pressure_cell_p_ex)
+CHECKPOINT_FORMAT = 4
 
 
 def refuse_other_run(data: dict, path, identity: dict | None) -> None:

@@ -114,8 +114,6 @@ class Coupling:
         velocity_pad, pressure_gradient_pad, porosity_pad, source_pad: the fields with a ghost layer
         cell_force                    the grid of the per-cell contact-force sums the contact stage adds to
                                       (``sum`` is ``state.coupling.cell_force``)
-        zero_p_ex                     (nx, ny, nz) zeros: the p_ex the particles feel beside ``cell_p`` in
-                                      the models without a separate one (``state.cell_p_ex`` is None)
         interval_dt                   (1,) the fluid interval N dt [s]
         low_porosity                  (1,) int, cells found below the floor since the last check
     """
@@ -137,7 +135,6 @@ class Coupling:
         self.fixed_particles_move = False  # (set_fixed_particles_move: a table moves them)
         self.cell_carried = wp.zeros(shape, dtype=wp.float64, device=dev)
         self.table_shift = wp.zeros(1, dtype=wp.vec3d, device=dev)
-        self.zero_p_ex = wp.zeros(shape, dtype=real, device=dev) if state.cell_p_ex is None else None
         self.interval_dt = wp.array([interval_dt], dtype=real, device=dev)
         self.low_porosity = wp.zeros(1, dtype=int, device=dev)
         inert = [fluid.inert_axis(a) for a in range(3)]  # a single pad layer along these (pad_dims)
@@ -225,7 +222,7 @@ class Coupling:
         """The fields the particles sample, with their ghost layer (kernels/coupling.py: pad_fields)."""
         f, fs = self.fluid, state.fluid
         flat, faces = f.flat_view, f.face_field
-        p_ex = self.zero_p_ex if state.cell_p_ex is None else state.cell_p_ex
+        p_ex = state.cell_p_ex  # zeros in the models that generate no separate p_ex
         ops.launch(
             pad_fields,
             dim=self.pad_total,

@@ -424,8 +424,9 @@ class State:
 
     Pore pressure (warpdem/pore_pressure.py):
     cell_p_ex         (nx, ny, nz) real [Pa], the paper's separate excess pore pressure of the current
-                      fluid interval (None in the other models, where p_ex is the fluid's ``cell_p``);
-                      the particles feel the gradient of cell_p + cell_p_ex
+                      fluid interval; zeros in the other models, where p_ex is the fluid's ``cell_p``
+                      (always an array with a fluid grid); the particles feel the gradient of
+                      cell_p + cell_p_ex
     """
 
     model: Model
@@ -477,8 +478,8 @@ class State:
             for k in ("exchange_impulse", "fluid_velocity", "fluid_acceleration", "pressure_force", "porosity"):
                 out[f"particle_{k}"] = getattr(self, f"particle_{k}")
             out.update(self.coupling.arrays())
-            if self.cell_p_ex is not None:
-                out["pore_pressure_cell_p_ex"] = self.cell_p_ex
+        if self.cell_p_ex is not None:  # (with a fluid grid)
+            out["pore_pressure_cell_p_ex"] = self.cell_p_ex
         return out
 
     def __post_init__(self) -> None:

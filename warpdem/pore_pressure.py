@@ -81,10 +81,11 @@ class PorePressure:
         #: the paper's model: a p_ex of its own beside the fluid's relative pressure
         self.separate = config is not None and config.model == "paper"
 
-    def start(self, cell_shape: tuple[int, int, int]) -> wp.array | None:
-        """The State's ``cell_p_ex`` at t = 0: (nx, ny, nz) zeros [Pa] for the paper's model, else None
-        (p_ex is then the fluid's relative pressure ``cell_p``)."""
-        return wp.zeros(cell_shape, dtype=real, device=self.device) if self.separate else None
+    def start(self, cell_shape: tuple[int, int, int]) -> wp.array:
+        """The State's ``cell_p_ex`` at t = 0: (nx, ny, nz) zeros [Pa].  Only the paper's model generates
+        into it; in the others it stays zero (p_ex is then the fluid's relative pressure ``cell_p``) and
+        the particles feel the gradient of cell_p + 0, one field and one code path for every model."""
+        return wp.zeros(cell_shape, dtype=real, device=self.device)
 
     @staticmethod
     def _check_type(config) -> None:

@@ -244,8 +244,8 @@ def pad_fields(
     # State in (flat):
     velocity: FaceField,
     face_porosity: FaceField,
-    cell_p: wp.array(dtype=float),
-    cell_p_ex: wp.array(dtype=float),
+    cell_p_rel_in: wp.array(dtype=float),
+    cell_p_ex_in: wp.array(dtype=float),
     cell_porosity: wp.array(dtype=float),
     # Out (flat views of the pads):
     velocity_pad_out: FaceField,
@@ -263,7 +263,9 @@ def pad_fields(
         porosity_pad_out[t - begin] = cell_porosity[e[0]]
         return
     wt = maps.weight[t]
-    grad = wt[2] * (cell_p[e[1]] + cell_p_ex[e[1]]) - wt[3] * (cell_p[e[2]] + cell_p_ex[e[2]]) + wt[4]
+    grad = (
+        wt[2] * (cell_p_rel_in[e[1]] + cell_p_ex_in[e[1]]) - wt[3] * (cell_p_rel_in[e[2]] + cell_p_ex_in[e[2]]) + wt[4]
+    )
     u = wt[0] * face_load(velocity, c, e[0]) + wt[1]
     if law.particle_fluid == PARTICLE_FLUID_VOLUME:
         u = face_load(face_porosity, c, e[0]) * u  # superficial

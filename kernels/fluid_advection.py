@@ -186,7 +186,7 @@ def predict_face(
     eps_old: FaceField,
     eps_new: FaceField,
     source: FaceField,
-    p_in: wp.array(dtype=float),
+    cell_p_rel_in: wp.array(dtype=float),
     velocity_out: FaceField,
     max_speed_in: wp.array(dtype=wp.float32),
     max_speed_bits_out: wp.array(dtype=wp.int32),
@@ -200,8 +200,8 @@ def predict_face(
     eps1 = face_load(eps_new, a, f)
     xa = idx[a]
     c = cell_flat(grid, idx)
-    p_hi = cell_at(grid, maps, p_in, idx, c, a, xa, 1.0, checked)
-    p_lo = cell_at(grid, maps, p_in, idx, c, a, xa - 1, 1.0, checked)
+    p_hi = cell_at(grid, maps, cell_p_rel_in, idx, c, a, xa, 1.0, checked)
+    p_lo = cell_at(grid, maps, cell_p_rel_in, idx, c, a, xa - 1, 1.0, checked)
     dpdx = (p_hi - p_lo) * grid.inv_spacing[a]
     q1 = q0 + dt * (rhs + eps1 * (body_force - dpdx / density) + face_load(source, a, f))
     u1 = float(0.0)
@@ -235,7 +235,7 @@ def predict_interior(
     eps_old: FaceField,
     eps_new: FaceField,
     source: FaceField,
-    p_in: wp.array(dtype=float),
+    cell_p_rel_in: wp.array(dtype=float),
     max_speed_in: wp.array(dtype=wp.float32),
     # Out:
     velocity_out: FaceField,
@@ -253,19 +253,19 @@ def predict_interior(
         if stencil_inside(grid, 0, idx):
             predict_face(
                 grid, maps, 0, 0, idx, scheme, viscosity, density, body_force[0], dt,
-                velocity_in, eps_old, eps_new, source, p_in, velocity_out, max_speed_in, max_speed_bits_out,
+                velocity_in, eps_old, eps_new, source, cell_p_rel_in, velocity_out, max_speed_in, max_speed_bits_out,
             )  # fmt: skip
     elif a == 1:
         if stencil_inside(grid, 1, idx):
             predict_face(
                 grid, maps, 1, 0, idx, scheme, viscosity, density, body_force[1], dt,
-                velocity_in, eps_old, eps_new, source, p_in, velocity_out, max_speed_in, max_speed_bits_out,
+                velocity_in, eps_old, eps_new, source, cell_p_rel_in, velocity_out, max_speed_in, max_speed_bits_out,
             )  # fmt: skip
     else:
         if stencil_inside(grid, 2, idx):
             predict_face(
                 grid, maps, 2, 0, idx, scheme, viscosity, density, body_force[2], dt,
-                velocity_in, eps_old, eps_new, source, p_in, velocity_out, max_speed_in, max_speed_bits_out,
+                velocity_in, eps_old, eps_new, source, cell_p_rel_in, velocity_out, max_speed_in, max_speed_bits_out,
             )  # fmt: skip
 
 
@@ -286,7 +286,7 @@ def predict_listed(
     eps_old: FaceField,
     eps_new: FaceField,
     source: FaceField,
-    p_in: wp.array(dtype=float),
+    cell_p_rel_in: wp.array(dtype=float),
     max_speed_in: wp.array(dtype=wp.float32),
     # Out:
     velocity_out: FaceField,
@@ -299,15 +299,15 @@ def predict_listed(
     if f[0] == 0:
         predict_face(
             grid, maps, 0, 1, idx, scheme, viscosity, density, body_force[0], dt,
-            velocity_in, eps_old, eps_new, source, p_in, velocity_out, max_speed_in, max_speed_bits_out,
+            velocity_in, eps_old, eps_new, source, cell_p_rel_in, velocity_out, max_speed_in, max_speed_bits_out,
         )  # fmt: skip
     elif f[0] == 1:
         predict_face(
             grid, maps, 1, 1, idx, scheme, viscosity, density, body_force[1], dt,
-            velocity_in, eps_old, eps_new, source, p_in, velocity_out, max_speed_in, max_speed_bits_out,
+            velocity_in, eps_old, eps_new, source, cell_p_rel_in, velocity_out, max_speed_in, max_speed_bits_out,
         )  # fmt: skip
     else:
         predict_face(
             grid, maps, 2, 1, idx, scheme, viscosity, density, body_force[2], dt,
-            velocity_in, eps_old, eps_new, source, p_in, velocity_out, max_speed_in, max_speed_bits_out,
+            velocity_in, eps_old, eps_new, source, cell_p_rel_in, velocity_out, max_speed_in, max_speed_bits_out,
         )  # fmt: skip

@@ -449,7 +449,7 @@ def hsmac_finish(
     dp_step: wp.array(dtype=float),
     eps: FaceField,
     # Out:
-    p_inout: wp.array(dtype=float),
+    cell_p_rel_inout: wp.array(dtype=float),
     eps_prev_out: FaceField,
 ):
     """p^{n+1} = p^n + (accumulated increment of the solve); with ``commit_porosity`` (the end of a fluid
@@ -459,7 +459,7 @@ def hsmac_finish(
     i, j, k = idx[0], idx[1], idx[2]
     if i < nx and j < ny and k < nz:
         c = cell_flat(grid, idx)
-        p_inout[c] = p_inout[c] + dp_step[c]
+        cell_p_rel_inout[c] = cell_p_rel_inout[c] + dp_step[c]
     if commit_porosity != 0:
         if j < ny and k < nz:
             f = face_flat(grid, 0, idx)

@@ -48,7 +48,7 @@ class FluidReference:
         self.u = f64(st.face_velocity)
         self.eps, self.eps_prev = f64(st.face_porosity), f64(st.face_porosity_prev)
         self.source = f64(solver.face_source)
-        self.p, self.s = f64([st.cell_p])[0], f64([solver.cell_source])[0]
+        self.p, self.s = f64([st.cell_p_rel])[0], f64([solver.cell_source])[0]
         self.dp_step = np.zeros(self.n)
         self.iterations: list[int] = []
 

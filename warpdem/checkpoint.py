@@ -10,7 +10,7 @@ from .files import differences, load_checked_npz
 from .precision import PRECISION
 
 #: format version of Simulation.save_checkpoint files (bumped whenever what they hold changes; 4: every
-#: run with a fluid grid keeps its pore_pressure_cell_p_ex)
+#: run with a fluid grid keeps its pore_pressure_cell_p_ex, the relative pressure is fluid_cell_p_rel)
 CHECKPOINT_FORMAT = 4
 
 

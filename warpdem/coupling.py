@@ -232,7 +232,7 @@ class Coupling:
                 ops.struct(state.arguments, FluidForceLaw, **self.force_law()),
                 faces(fs.face_velocity),
                 faces(fs.face_porosity),
-                flat(fs.cell_p),
+                flat(fs.cell_p_rel),
                 flat(p_ex),
                 flat(fs.cell_porosity),
             ],

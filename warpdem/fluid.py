@@ -26,7 +26,7 @@ conditions and ghost cells: :mod:`warpdem.kernels.fluid_bc`.
 
 Array layout (device arrays, the build's real type, shapes with n = (nx, ny, nz) cells):
     face_velocity u (nx+1, ny, nz), v (nx, ny+1, nz), w (nx, ny, nz+1)    [m/s]
-    cell_p, cell_porosity, cell_source  (nx, ny, nz)                      [Pa], [-], [1/s]
+    cell_p_rel, cell_porosity, cell_source  (nx, ny, nz)                      [Pa], [-], [1/s]
 Index (i, j, k) of the u faces is the face at x = x0 + i dx between cells i-1
 and i, at the cell centres y = y0 + (j + 1/2) dy, z = z0 + (k + 1/2) dz.
 """
@@ -685,7 +685,7 @@ class FluidSolver:
         a = np.broadcast_to(np.asarray(p, np.float64), self.cell_shape)
         if not np.all(np.isfinite(a)):
             raise ConfigError("set_pressure: non-finite values")
-        self.state.cell_p.assign(a.astype(np_real))
+        self.state.cell_p_rel.assign(a.astype(np_real))
 
     def set_volume_source(self, s) -> None:
         """Set the per-cell volume source s [1/s] (broadcast to (nx, ny, nz))."""
@@ -741,7 +741,7 @@ class FluidSolver:
 
     def pressure(self) -> np.ndarray:
         """(nx, ny, nz) pressure relative to the frame-hydrostatic pressure [Pa] (p_ex)."""
-        return self.state.cell_p.numpy().astype(np.float64)
+        return self.state.cell_p_rel.numpy().astype(np.float64)
 
     def porosity(self) -> np.ndarray:
         """(nx, ny, nz) cell porosity [-]."""

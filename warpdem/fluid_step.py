@@ -100,7 +100,7 @@ def predict(solver, state, eps_old) -> None:
         faces(eps_old),
         faces(state.face_porosity),
         faces(s.face_source),
-        s.flat_view(state.cell_p),
+        s.flat_view(state.cell_p_rel),
         s.max_speed,
     ]
     outputs = [faces(s.velocity_star), s.max_speed_bits]
@@ -233,7 +233,7 @@ def hsmac_solve(solver, state, commit_porosity: bool = False) -> None:
         hsmac_finish,
         dim=_nodes(s),
         inputs=[s.mac_grid, int(commit_porosity), flat(s.dp_step), faces(state.face_porosity)],
-        outputs=[flat(state.cell_p), faces(state.face_porosity_prev)],
+        outputs=[flat(state.cell_p_rel), faces(state.face_porosity_prev)],
         device=s.device,
     )
 

@@ -313,7 +313,7 @@ class FluidState:
     type; the ``[a]`` lists hold the u, v, w faces, shapes (nx+1, ny, nz), (nx, ny+1, nz), (nx, ny, nz+1)).
 
     face_velocity[a]       interstitial velocity of component a on its faces [m/s]
-    cell_p                 (nx, ny, nz) pressure relative to the frame-hydrostatic pressure [Pa] (the
+    cell_p_rel                 (nx, ny, nz) pressure relative to the frame-hydrostatic pressure [Pa] (the
                            excess pore pressure p_ex of the models without a separate one, docs/model.md)
     face_porosity[a]       eps per face [-] (1 without particles; written by the coupling)
     face_porosity_prev[a]  eps per face at the start of the fluid step (copied at its end)
@@ -322,7 +322,7 @@ class FluidState:
     """
 
     face_velocity: list
-    cell_p: wp.array
+    cell_p_rel: wp.array
     face_porosity: list
     face_porosity_prev: list
     cell_porosity: wp.array
@@ -334,17 +334,17 @@ class FluidState:
         faces = [(nx + 1, ny, nz), (nx, ny + 1, nz), (nx, ny, nz + 1)]
         return cls(
             face_velocity=[wp.zeros(f, dtype=real, device=device) for f in faces],
-            cell_p=wp.zeros(cell_shape, dtype=real, device=device),
+            cell_p_rel=wp.zeros(cell_shape, dtype=real, device=device),
             face_porosity=[wp.ones(f, dtype=real, device=device) for f in faces],
             face_porosity_prev=[wp.ones(f, dtype=real, device=device) for f in faces],
             cell_porosity=wp.ones(cell_shape, dtype=real, device=device),
         )
 
     def arrays(self) -> dict[str, wp.array]:
-        """By the names a checkpoint stores them under (``fluid_face_velocity_u``, ..., ``fluid_cell_p``)."""
+        """By the names a checkpoint stores them under (``fluid_face_velocity_u``, ..., ``fluid_cell_p_rel``)."""
         faces = {n: getattr(self, n) for n in ("face_velocity", "face_porosity", "face_porosity_prev")}
         out = {f"fluid_{name}_{'uvw'[a]}": arrays[a] for name, arrays in faces.items() for a in range(3)}
-        return {**out, "fluid_cell_p": self.cell_p, "fluid_cell_porosity": self.cell_porosity}
+        return {**out, "fluid_cell_p_rel": self.cell_p_rel, "fluid_cell_porosity": self.cell_porosity}
 
 
 @dataclass
@@ -424,9 +424,9 @@ class State:
 
     Pore pressure (warpdem/pore_pressure.py):
     cell_p_ex         (nx, ny, nz) real [Pa], the paper's separate excess pore pressure of the current
-                      fluid interval; zeros in the other models, where p_ex is the fluid's ``cell_p``
+                      fluid interval; zeros in the other models, where p_ex is the fluid's ``cell_p_rel``
                       (always an array with a fluid grid); the particles feel the gradient of
-                      cell_p + cell_p_ex
+                      cell_p_rel + cell_p_ex
     """
 
     model: Model

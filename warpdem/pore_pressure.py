@@ -83,8 +83,8 @@ class PorePressure:
 
     def start(self, cell_shape: tuple[int, int, int]) -> wp.array:
         """The State's ``cell_p_ex`` at t = 0: (nx, ny, nz) zeros [Pa].  Only the paper's model generates
-        into it; in the others it stays zero (p_ex is then the fluid's relative pressure ``cell_p``) and
-        the particles feel the gradient of cell_p + 0, one field and one code path for every model."""
+        into it; in the others it stays zero (p_ex is then the fluid's relative pressure ``cell_p_rel``) and
+        the particles feel the gradient of cell_p_rel + 0, one field and one code path for every model."""
         return wp.zeros(cell_shape, dtype=real, device=self.device)
 
     @staticmethod
@@ -127,5 +127,5 @@ class PorePressure:
     def excess_pressure(self, state) -> np.ndarray:
         """(nx, ny, nz) excess pore pressure p_ex [Pa] (host, float64): the separate field for "paper",
         the fluid's relative pressure otherwise."""
-        p = state.cell_p_ex if self.separate else state.fluid.cell_p
+        p = state.cell_p_ex if self.separate else state.fluid.cell_p_rel
         return p.numpy().astype(np.float64)

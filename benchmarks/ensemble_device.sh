@@ -2,7 +2,8 @@
 # The GPU figures of the ensembles (docs/performance.md, docs/notes/results.md "Ensembles"): one GPU,
 # float64 (the seed scenes' build on CUDA), from the repository root with warpdem importable, in
 # about 8 minutes.  Settled packings (.npz of scenes/deposit.py) in $PACKINGS/slab and $PACKINGS/3d
-# (else the benchmark deposits 4 on the device first, a minute or more each); JSON and text results
+# (`benchmarks/deposit_packings.py` makes them on the CPU; else the benchmark deposits 4 on the device
+# first, a minute or more each); JSON and text results
 # in $RESULTS.  PART=curve (the slab's curve both ways) or PART=profile (the 3-D case and the Nsight
 # Compute profile of the persistent kernel) runs one half, in about 5 minutes each; PART=all (default)
 # both.

@@ -5,7 +5,9 @@ one (contacts, fluid, coupling) can reach another.  What they share is the launc
 have the same structure -- the same operations in the same order, with sizes, pointers and values of
 their own -- run as one launch of the persistent step kernel (:mod:`warpdem.persistent`), world w in
 thread block w.  On CUDA the blocks run side by side; on the CPU one launch runs them one after
-another.  A world's kernel code is the one it runs alone, so its result is the same bit for bit.
+another.  With ``Batch(kernel="wide")`` every operation of the step is instead one launch over
+(world, index) for all the worlds (:mod:`warpdem.wide`).  Either way a world's kernel code is the one
+it runs alone, so its result is the same bit for bit (on the CPU).
 
 Two ways in:
 

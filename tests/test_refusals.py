@@ -180,3 +180,14 @@ def test_an_ensemble_resume_with_a_flag_it_does_not_use(run_folder, capsys, flag
     """An ensemble's folder (here: an ensemble.toml beside the run's files) is left as it was."""
     (run_folder / "ensemble.toml").write_text('scene = "deposit"\nreplicas = 2\n\n[params]\n')
     refused(capsys, run_folder, ["run", "--resume", str(run_folder / "ensemble.toml"), *flags, "--quiet"], needle)
+
+
+def test_an_ensemble_whose_combination_of_swept_values_is_refused(run_folder, capsys, tmp_path):
+    """Each swept value alone is allowed, their combination is not (diameter_spread must stay below
+    diameter): refused before the folder is touched, and a new --out folder is not even made."""
+    sweep = ["--sweep", "diameter=0.002,0.0015", "--sweep", "diameter_spread=0.0001,0.0016"]
+    argv = ["run", "deposit", *SMALL, "--replicas", "2", *sweep]
+    refused(capsys, run_folder, [*argv, "--out", str(run_folder), "--force"], "diameter_spread")
+    fresh = tmp_path / "new"
+    refused(capsys, run_folder, [*argv, "--out", str(fresh)], "diameter_spread")
+    assert not fresh.exists()

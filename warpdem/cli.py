@@ -120,7 +120,8 @@ def refuse_idle_flags(args, ensemble: Path | None) -> None:
     anything is read or written.  With --resume the run continues in the checkpoint's folder with the
     parameters of its config.toml (or ensemble.toml), so --config, --force and another --out have no
     effect; a single run's checkpoint takes no ensemble flags, and an ensemble's resume takes neither
-    --set nor --duration (its finished worlds keep the parameters they ran with); --keep chooses among an
+    those (its ensemble.toml holds them) nor --set or --duration (its finished worlds keep the parameters
+    they ran with); --keep chooses among an
     ensemble's worlds and has no effect without --replicas or --sweep."""
     given = {"--replicas": args.replicas is not None, "--sweep": bool(args.sweep), "--keep": args.keep is not None}
     ensemble_flags = [flag for flag, on in given.items() if on]
@@ -138,6 +139,8 @@ def refuse_idle_flags(args, ensemble: Path | None) -> None:
                 f"{' '.join(ensemble_flags)} with --resume {args.resume}: a single run's checkpoint; an ensemble "
                 "resumes from its ensemble.toml (warpdem run --resume OUT/ensemble.toml)"
             )
+        if ensemble is not None and ensemble_flags:
+            raise ConfigError("--resume of an ensemble takes its replicas, sweeps and --keep from its ensemble.toml")
         if ensemble is not None and (args.set or args.duration is not None):
             flag = "--set" if args.set else "--duration"
             raise ConfigError(
@@ -196,8 +199,6 @@ def _cmd_run_ensemble(args, resume: Path | None) -> int:
     if resume is not None:
         if not resume.exists():
             raise ConfigError(f"--resume {resume}: no such file")
-        if args.replicas is not None or args.sweep or args.keep is not None:
-            raise ConfigError("--resume of an ensemble takes its replicas, sweeps and --keep from its ensemble.toml")
         args.config = str(resume)
         recorded = config_data(args)
         name = name or recorded.get("scene")
@@ -237,12 +238,13 @@ def check_ensemble(
     module, name: str, params, replicas: int, sweeps: list[str], keep: str | None, devices: list[str] | None
 ) -> None:
     """What refuses an ensemble from its flags alone, before any world is made (at a cost that does not
-    grow with the number of worlds): the sweeps and --keep (warpdem/replicas.py), a --keep that has no
-    effect (a scene whose every world writes its USD and figures: its run takes no ``figures``), and
+    grow with the replicas): the sweeps, every combination of their values and --keep
+    (warpdem/replicas.py), a --keep that has no effect (a scene whose every world writes its USD and
+    figures: its run takes no ``figures``), and
     worlds that cannot fit in the devices' or the host's memory (warpdem.scene.check_memory, for the
     largest world any swept value makes; ``devices`` None: the worlds run elsewhere, on a cluster's
     workers, and their memory is not this host's to check)."""
-    from .replicas import parse_keep, parse_sweeps
+    from .replicas import parse_keep, parse_sweeps, world_params
 
     if isinstance(replicas, bool) or not isinstance(replicas, int) or replicas < 1:
         return  # refused by name with the worlds (warpdem.replicas.world_params)
@@ -252,6 +254,7 @@ def check_ensemble(
     sizes = [world_footprint(module, p) for p in variants]
     if devices is not None:
         check_memory(name, max(sizes, key=device_bytes), replicas * combinations, devices)
+    world_params(params, 1, typed)  # each combination of the swept values validated (a replica: its seed)
     if keep is not None:
         parse_keep(keep, replicas * combinations)
         if "figures" not in inspect.signature(module.run).parameters:

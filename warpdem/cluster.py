@@ -98,15 +98,14 @@ def read_jobqueue_file(path: str, flag: str) -> dict:
     """A ``slurm:``/``pbs:`` file: ``jobs`` (int >= 1: the batch jobs to start) and the table ``[cluster]``
     (dask_jobqueue's keyword arguments: ``cores``, ``memory``, ``queue``, ``walltime``,
     ``job_extra_directives``, ``worker_extra_args``, ``job_script_prologue``, ...)."""
-    import tomllib
+    from .scene import read_toml
 
+    if not Path(path).is_file():
+        raise ConfigError(f"--cluster {flag!r}: no such file {path!r}")
     try:
-        with open(path, "rb") as f:
-            table = tomllib.load(f)
-    except FileNotFoundError:
-        raise ConfigError(f"--cluster {flag!r}: no such file {path!r}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"--cluster {flag!r}: {path}: malformed TOML: {exc}") from None
+        table = read_toml(path)
+    except ConfigError as exc:  # malformed or unreadable: the flag that named it, then read_toml's line
+        raise ConfigError(f"--cluster {flag!r}: {exc}") from None
     unknown = sorted(set(table) - {"jobs", "cluster"})
     if unknown:
         raise ConfigError(f"--cluster {flag!r}: {path}: unknown key {unknown[0]!r} (it takes 'jobs' and [cluster])")
@@ -122,13 +121,9 @@ def cluster_engine(address: str | None, device: str | None, resume: Path | None)
     """The engine of ``--cluster ADDRESS`` (``device``: ``--device``, refused beside it), a context manager;
     without ``--cluster``, the cluster that the resumed ensemble.toml records, else None (in this process)."""
     if address is None and resume is not None and resume.exists():
-        import tomllib
+        from .scene import read_toml
 
-        try:
-            with open(resume, "rb") as f:
-                address = tomllib.load(f).get("cluster") or None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{resume}: malformed TOML: {exc}") from None
+        address = read_toml(resume).get("cluster") or None
     elif address is not None and device:
         raise ConfigError(
             "--device with --cluster: each task runs on a GPU of its worker, or its CPU where it has none"

@@ -62,7 +62,7 @@ def stage(fn=None, *, indices: int = 1):
         launcher.__module__, launcher.__qualname__, launcher.__doc__ = fn.__module__, fn.__qualname__, fn.__doc__
         module = wp.get_module(fn.__module__)
         kernel = wp.Kernel(launcher, key=fn.__name__, module=module, options={"enable_backward": False}, source=text)
-        kernel.stage, kernel.indices, kernel.__doc__ = func, indices, fn.__doc__
+        kernel.stage, kernel.inlined, kernel.indices, kernel.__doc__ = func, inlined, indices, fn.__doc__
         return kernel
 
     return build if fn is None else build(fn)

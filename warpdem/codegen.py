@@ -1,5 +1,5 @@
-"""Source text from a recorded step: what the persistent step kernel (:mod:`warpdem.persistent`) and the
-batched wide launches (:mod:`warpdem.wide`) are both written from.
+"""Source text from a recorded step: what the persistent step kernel (:mod:`warpdem.persistent`) is
+written from.
 
 A step is recorded (:func:`record`: ``Simulation.launch_steps`` under :func:`warpdem.ops.recording`) as a
 list of operations.  A :class:`StepWriter` turns one operation into Warp source that reads its arguments
@@ -342,12 +342,6 @@ class StepWriter:
         if condition.dtype is not wp.int32 or condition.size < 1:
             raise UnsupportedStep("a conditional whose flag is not an int32 array")
         a, u = self.flat(depth, condition), self.fresh()
-        return a, f"_c@@_{u}"
-
-    def _flag(self, depth: int, condition) -> tuple[str, str]:
-        if condition.dtype is not wp.int32 or condition.size < 1:
-            raise UnsupportedStep("a conditional whose flag is not an int32 array")
-        a, u = self._flat(depth, condition), self.fresh()
         return a, f"_c@@_{u}"
 
 

@@ -1,11 +1,14 @@
-"""Worlds as an array axis: a batch of worlds stepped by launches over (world, index).
+"""Worlds as an array axis: a batch of worlds stepped by launches over (world, index), as MuJoCo Warp
+steps ``nworld`` worlds.
 
 The persistent step kernel (:mod:`warpdem.persistent`) gives each world a thread block that walks
-the whole step.  Here the same recorded step becomes a program of launches instead: every operation
-of the step (a stage's launch, a ``zero_``, ``fill_`` or ``copy``) is one launch of dimension
-(worlds, lanes) for all worlds at once, thread (w, x) doing index x of world w with world w's
-arguments, read from the tables of :mod:`warpdem.codegen` (the persistent kernel's).  Every stage is
-the function its own kernel calls, so the physics is written once for the three ways a step runs.
+the whole step.  Here the step's program (``warpdem.step.program``, one list of operations per step)
+runs as launches instead: every operation of the step (a stage's launch, a ``zero_``, ``fill_`` or
+``copy``) is one launch of dimension (worlds, lanes) for all worlds at once, thread (w, x) doing index
+x of world w with world w's arguments.  No source is written: each stage has one wide kernel, made
+from its own function (``kernel.inlined``, the body its single kernel runs) by :func:`stage_kernel`,
+which takes one argument struct per world holding that world's arguments of the stage; zero, fill
+and copy are kernels per element type.  The physics is written once for the three ways a step runs.
 
 Conditionals and loops are per world.  A flag kernel copies each world's flag into a per-world
 predicate; every operation inside the branch or the loop body returns at once in the worlds whose
@@ -19,242 +22,317 @@ world's operations run in its step's order: each world's result is its single ru
 On CUDA atomics accumulate in another order, as they do across a single run's launches anyway.
 """
 
-from __future__ import annotations
-
+import functools
+import inspect
 import logging
 import math
+import sys
 
-import numpy as np
 import warp as wp
 
-from .codegen import Generator, StepWriter, UnsupportedStep, check_stages, import_generated, kernels_of, record
+from .codegen import PYTHON_SCALARS, UnsupportedStep, record
 from .ops import Copy, Fill, If, Launch, While, Zero
 
 log = logging.getLogger("warpdem")
 
-#: the parameters every generated kernel takes (one signature: the program launches them all alike)
-_SIGNATURE = (
-    "_P: wp.array(dtype=wp.uint64), _I: wp.array(dtype=wp.int32), _F: wp.array(dtype=wp.float64){structs}, "
-    "_pred: wp.array(dtype=wp.int32), _any: wp.array(dtype=wp.int32), _nP: int, _nI: int, _nF: int, "
-    "_oP: int, _oI: int, _oF: int, _bd: int, _nslot: int, _slot: int, _out: int"
-)
-#: an operation inside a branch or a loop: nothing to do in a world whose predicate is 0
-_GATE = ("    if _slot >= 0:", "        if _pred[_block * _nslot + _slot] == 0:", "            return")
-#: a flag kernel: world w's predicate ``_out`` = its parent predicate ``_slot`` and its flag; for a
-#: branch ``_out + 1`` holds the other branch's; ``_any`` is set when some world takes the branch
-_FLAG = (
-    "    _p = 1",
-    "    if _slot >= 0:",
-    "        _p = _pred[_block * _nslot + _slot]",
-    "    _c = 0",
-    "    if {flag}[0] != 0:",
-    "        _c = 1",
-    "    _pred[_block * _nslot + _out] = _p * _c",
-    "{other}",
-    "    if _p * _c != 0:",
-    "        _any[0] = 1",
-)
+#: the wide kernel of a stage, written from the stage's signature: world ``_w``'s arguments from its
+#: struct, index ``_x`` unravelled row-major (the last index fastest, as ``wp.tid()``), nothing done in a
+#: world whose predicate ``_slot`` is 0 or beyond the world's index count
+_TEMPLATE = """def {name}(_args: wp.array(dtype=_Args), _pred: wp.array(dtype=wp.int32), _any: wp.array(dtype=wp.int32),
+        _nslot: int, _slot: int, _out: int):
+    _w, _x = wp.tid()
+    if _slot >= 0:
+        if _pred[_w * _nslot + _slot] == 0:
+            return
+    _a = _args[_w]
+    if _x >= _a.n_:
+        return
+{unravel}    _stage({call})
+"""
+_UNRAVEL = {
+    0: "",
+    1: "    _i0 = _x\n",
+    2: "    _i1 = _x % _a.d1_\n    _i0 = _x // _a.d1_\n",
+    3: "    _i2 = _x % _a.d2_\n    _r = _x // _a.d2_\n    _i1 = _r % _a.d1_\n    _i0 = _r // _a.d1_\n",
+}
+
+
+def _parameters(kernel) -> list[tuple[str, object]]:
+    """(name, Warp type) of a stage's parameters after its indices (Python scalars as Warp reads them)."""
+    params = inspect.signature(kernel.func).parameters.values()
+    return [(p.name, PYTHON_SCALARS.get(p.annotation, p.annotation)) for p in params]
+
+
+def _struct(name: str, fields: dict, module):
+    cls = type(name, (), {"__annotations__": fields, "__module__": __name__, "__qualname__": name})
+    return wp.struct(cls, module=module)
+
+
+@functools.cache
+def _stage_module(module_name: str) -> dict:
+    """{stage: (wide kernel, argument struct)} of every stage of kernel module ``module_name``, made at
+    once into one Warp module (one compile, the same module in every process)."""
+    stages = [
+        k for k in vars(sys.modules[module_name]).values()
+        if isinstance(k, wp.Kernel) and getattr(k, "inlined", None) is not None and k.func.__module__ == module_name
+    ]  # fmt: skip
+    module = wp.get_module(f"{module_name}_wide")
+    out = {}
+    for kernel in sorted(stages, key=lambda k: k.key):
+        params = _parameters(kernel)
+        fields = {"n_": wp.int32, "d1_": wp.int32, "d2_": wp.int32, **dict(params)}
+        args = _struct(f"{kernel.key}_args", fields, module)
+        index = [f"_i{d}" for d in range(kernel.indices)]
+        name = f"{kernel.key}_wide"
+        text = _TEMPLATE.format(
+            name=name, unravel=_UNRAVEL[kernel.indices], call=", ".join(index + [f"_a.{n}" for n, _t in params])
+        )
+        scope = {"wp": wp, "_Args": args, "_stage": kernel.inlined}
+        exec(compile(text, f"<wide {module_name}.{kernel.key}>", "exec"), scope)  # noqa: S102
+        fn = scope[name]
+        fn.__module__ = __name__
+        wide = wp.Kernel(fn, key=name, module=module, options={"enable_backward": False}, source=text)
+        out[kernel] = (wide, args)
+    return out
+
+
+def stage_kernel(kernel):
+    """(the wide kernel, its argument struct) of stage ``kernel`` (warpdem.kernels.stage)."""
+    if getattr(kernel, "inlined", None) is None:
+        raise UnsupportedStep(f"kernel {kernel.key} is not a stage (warpdem.kernels.stage): it has no function to call")
+    made = _stage_module(kernel.func.__module__).get(kernel)
+    if made is None:
+        raise UnsupportedStep(f"stage {kernel.key} is not a top-level name of its module {kernel.func.__module__}")
+    return made
+
+
+@functools.cache
+def array_kernels(dtype) -> dict:
+    """{"fill": (kernel, struct), "copy": (kernel, struct)} for arrays of ``dtype``, seen flat: a fill
+    (a zero is a fill with ``dtype()``) writes ``v`` to every element; a copy ``n_`` elements from
+    ``src[src_at:]`` to ``dst[dst_at:]``."""
+    module = wp.get_module(f"{__name__}_{wp.types.type_repr(dtype).replace(' ', '')}")
+    fill_args = _struct("fill_args", {"a": wp.array(dtype=dtype), "v": dtype}, module)
+    copy_args = _struct("copy_args", {"dst": wp.array(dtype=dtype), "src": wp.array(dtype=dtype),
+                                      "dst_at": wp.int32, "src_at": wp.int32, "n_": wp.int32}, module)  # fmt: skip
+
+    def fill(_args: wp.array(dtype=fill_args), _pred: wp.array(dtype=wp.int32), _any: wp.array(dtype=wp.int32),
+             _nslot: int, _slot: int, _out: int):  # fmt: skip
+        w, x = wp.tid()
+        if _slot >= 0:
+            if _pred[w * _nslot + _slot] == 0:
+                return
+        a = _args[w]
+        if x < a.a.shape[0]:
+            a.a[x] = a.v
+
+    def copy(_args: wp.array(dtype=copy_args), _pred: wp.array(dtype=wp.int32), _any: wp.array(dtype=wp.int32),
+             _nslot: int, _slot: int, _out: int):  # fmt: skip
+        w, x = wp.tid()
+        if _slot >= 0:
+            if _pred[w * _nslot + _slot] == 0:
+                return
+        a = _args[w]
+        if x < a.n_:
+            a.dst[a.dst_at + x] = a.src[a.src_at + x]
+
+    options = {"enable_backward": False}
+    return {
+        "fill": (wp.Kernel(fill, key="fill_wide", module=module, options=options), fill_args),
+        "copy": (wp.Kernel(copy, key="copy_wide", module=module, options=options), copy_args),
+    }
+
+
+@wp.struct
+class FlagArgs:
+    flag: wp.array(dtype=wp.int32)
+
+
+@wp.kernel(enable_backward=False)
+def world_flags(
+    args: wp.array(dtype=FlagArgs),
+    pred: wp.array(dtype=wp.int32),
+    any_taken: wp.array(dtype=wp.int32),
+    nslot: int,
+    slot: int,
+    out: int,
+    both: int,
+):
+    """World w's predicate ``out``: its parent predicate ``slot`` and its flag; with ``both`` the
+    predicate ``out + 1`` of the other branch too; ``any_taken`` set when some world takes it."""
+    w = wp.tid()
+    p = 1
+    if slot >= 0:
+        p = pred[w * nslot + slot]
+    c = 0
+    if args[w].flag[0] != 0:
+        c = 1
+    pred[w * nslot + out] = p * c
+    if both != 0:
+        pred[w * nslot + out + 1] = p * (1 - c)
+    if p * c != 0:
+        any_taken[0] = 1
+
+
+def structure(ops: list) -> tuple:
+    """What the worlds launched together must share: the operations' kinds, stages and element types,
+    in order, with the branches and loop bodies (sizes, arrays and values are each world's own)."""
+    out = []
+    for op in ops:
+        if isinstance(op, Launch):
+            out.append(("launch", op.kernel, len(op.dim)))
+        elif isinstance(op, (Zero, Fill)):
+            out.append(("fill", op.array.dtype))
+        elif isinstance(op, Copy):
+            out.append(("copy", op.dest.dtype, op.src.dtype))
+        elif isinstance(op, If):
+            out.append(("if", structure(op.on_true), structure(op.on_false)))
+        elif isinstance(op, While):
+            out.append(("while", structure(op.body)))
+        else:
+            raise UnsupportedStep(f"operation {type(op).__name__}")
+    return tuple(out)
+
+
+def _flat(array):
+    if not array.is_contiguous:
+        raise UnsupportedStep("a non-contiguous array in a zero, fill or copy")
+    return array.flatten() if array.ndim > 1 else array
+
+
+def _arguments(op):
+    """(kernel, argument struct type, the world's argument struct, index count) of one world's operation."""
+    if isinstance(op, Launch):
+        kernel, args = stage_kernel(op.kernel)
+        params = _parameters(op.kernel)
+        if len(params) != len(op.args):
+            raise UnsupportedStep(f"kernel {op.kernel.key}: {len(op.args)} arguments for {len(params)} parameters")
+        if op.kernel.indices not in (0, 1, len(op.dim)):
+            raise UnsupportedStep(
+                f"kernel {op.kernel.key} unpacks {op.kernel.indices} indices from a {len(op.dim)}-d launch"
+            )
+        a = args()
+        dims = [*op.dim, 1, 1]
+        a.n_, a.d1_, a.d2_ = math.prod(op.dim), dims[1], dims[2]
+        for (name, _t), value in zip(params, op.args, strict=True):
+            if value is not None:
+                setattr(a, name, value)
+        return kernel, args, a, a.n_
+    if isinstance(op, (Zero, Fill)):
+        kernel, args = array_kernels(op.array.dtype)["fill"]
+        a = args()
+        a.a = _flat(op.array)
+        a.v = op.array.dtype() if isinstance(op, Zero) else op.value
+        return kernel, args, a, op.array.size
+    if op.dest.dtype != op.src.dtype:
+        raise UnsupportedStep("wp.copy between arrays of different types")
+    if op.dest_offset + op.count > op.dest.size or op.src_offset + op.count > op.src.size:
+        raise UnsupportedStep("wp.copy out of the arrays' bounds")
+    kernel, args = array_kernels(op.dest.dtype)["copy"]
+    a = args()
+    a.dst, a.src, a.dst_at, a.src_at, a.n_ = _flat(op.dest), _flat(op.src), op.dest_offset, op.src_offset, op.count
+    return kernel, args, a, op.count
 
 
 class _Op:
-    """One operation: generated kernel ``kernel`` with table offsets ``offsets``, ``lanes`` threads per
-    world (the largest index count among the worlds) in the worlds whose predicate ``slot`` is set."""
+    """One operation: ``kernel`` over (worlds, ``lanes``) with the worlds' argument structs ``args``, in
+    the worlds whose predicate ``slot`` is set (-1: all)."""
 
-    def __init__(self, kernel: int, offsets: tuple, lanes: int, slot: int) -> None:
-        self.kernel, self.offsets, self.lanes, self.slot = kernel, offsets, lanes, slot
-
-    def shape(self) -> tuple:
-        return ("op", self.kernel, self.offsets, self.slot)
+    def __init__(self, kernel, args, lanes: int, slot: int, label: str) -> None:
+        self.kernel, self.args, self.lanes, self.slot, self.label = kernel, args, lanes, slot, label
 
 
-class _Branch:
-    """``capture_if``: flag kernel ``kernel`` writes predicates ``out`` (taken) and ``out + 1`` (not)."""
+class _Flagged:
+    """``capture_if`` (``bodies``: on_true, on_false; predicates ``out`` and ``out + 1``) or
+    ``capture_while`` (``bodies``: the loop body; predicate ``out``) on the worlds' flags ``args``."""
 
-    def __init__(self, kernel: int, offsets: tuple, slot: int, out: int, on_true: list, on_false: list) -> None:
-        self.kernel, self.offsets, self.slot, self.out = kernel, offsets, slot, out
-        self.on_true, self.on_false = on_true, on_false
-        self.flag = 0  # index of its any-flag
-
-    def shape(self) -> tuple:
-        branches = tuple(tuple(n.shape() for n in b) for b in (self.on_true, self.on_false))
-        return ("if", self.kernel, self.offsets, self.slot, self.out, branches)
+    def __init__(self, loop: bool, args, slot: int, out: int, bodies: list, device) -> None:
+        self.loop, self.args, self.slot, self.out, self.bodies = loop, args, slot, out, bodies
+        self.any = wp.zeros(1, dtype=wp.int32, device=device)  # some world takes it
 
 
-class _Loop:
-    """``capture_while``: flag kernel ``kernel`` sets predicate ``out`` before each pass over ``body``."""
+class _Builder:
+    """The nodes of the worlds' programs (one recorded list of operations per world), walked side by
+    side: one node per operation, holding every world's arguments."""
 
-    def __init__(self, kernel: int, offsets: tuple, slot: int, out: int, body: list) -> None:
-        self.kernel, self.offsets, self.slot, self.out, self.body = kernel, offsets, slot, out, body
-        self.flag = 0
-
-    def shape(self) -> tuple:
-        return ("while", self.kernel, self.offsets, self.slot, self.out, tuple(n.shape() for n in self.body))
-
-
-def _index_count(op) -> int:
-    if isinstance(op, Launch):
-        return int(math.prod(op.dim))
-    return int(op.count if isinstance(op, Copy) else op.array.size)
-
-
-class _WorldProgram:
-    """One world's period of steps as a program: [nodes per step], the generated kernels' bodies (the
-    same for every world of one step structure) and the world's table entries."""
-
-    def __init__(self, steps: list[list], gen: Generator) -> None:
-        self.gen = gen
-        self.P: list[int] = []
-        self.I: list[int] = []
-        self.F: list[float] = []
-        self.bodies: dict[str, int] = {}
-        self.labels: dict[int, str] = {}  # kernel -> what it does (a stage's name, zero_(), a flag)
+    def __init__(self, device) -> None:
+        self.device = device
         self.slots = 0
-        self.steps = [self.ops(ops, -1) for ops in steps]
-        self.structure = (
-            tuple(self.bodies),
-            *gen.names(),
-            len(self.P),
-            len(self.I),
-            len(self.F),
-            self.slots,
-            tuple(tuple(n.shape() for n in s) for s in self.steps),
-        )
+        self.keep: list = []  # the worlds' operations: every array a struct points to stays alive
 
-    def _kernel(self, lines: list[str], label: str) -> int:
-        body = "\n".join(lines).replace("@@", "0")
-        k = self.bodies.setdefault(body, len(self.bodies))
-        self.labels.setdefault(k, label)
-        return k
-
-    def _entries(self, w: StepWriter) -> tuple[int, int, int]:
-        offsets = (len(self.P), len(self.I), len(self.F))
-        self.P += w.P
-        self.I += w.I
-        self.F += w.F
-        return offsets
-
-    def ops(self, ops: list, slot: int) -> list:
-        nodes = []
-        for op in ops:
-            w = StepWriter(self.gen)
-            if isinstance(op, (Launch, Zero, Fill, Copy)):
-                label, count, body = getattr(w, "part_" + type(op).__name__.lower())(1, op)
-                w.emit(1, f"for _x in range(_lane, {count}, _bd):")
-                body(2, "_x")
-                kernel = self._kernel([*_GATE, *w.lines], label)
-                nodes.append(_Op(kernel, self._entries(w), _index_count(op), slot))
+    def nodes(self, worlds: list[list], slot: int) -> list:
+        out = []
+        for ops in zip(*worlds, strict=True):
+            first = ops[0]
+            if isinstance(first, (If, While)):
+                flags = []
+                for op in ops:
+                    if op.condition.dtype is not wp.int32 or op.condition.size < 1:
+                        raise UnsupportedStep("a conditional whose flag is not an int32 array")
+                    f = FlagArgs()
+                    f.flag = _flat(op.condition)
+                    flags.append(f)
+                out_slot = self.slots
+                self.slots += 1 if isinstance(first, While) else 2
+                if isinstance(first, While):
+                    bodies = [self.nodes([op.body for op in ops], out_slot)]
+                else:
+                    bodies = [self.nodes([op.on_true for op in ops], out_slot),
+                              self.nodes([op.on_false for op in ops], out_slot + 1)]  # fmt: skip
+                flag_args = wp.array(flags, dtype=FlagArgs, device=self.device)
+                out.append(_Flagged(isinstance(first, While), flag_args, slot, out_slot, bodies, self.device))
                 continue
-            if not isinstance(op, (If, While)):
-                raise UnsupportedStep(f"operation {type(op).__name__}")
-            flag, _c = w.flag(1, op.condition)
-            out = self.slots
-            self.slots += 2 if isinstance(op, If) else 1
-            other = "    _pred[_block * _nslot + _out + 1] = _p * (1 - _c)" if isinstance(op, If) else ""
-            lines = [line.format(flag=flag, other=other) for line in _FLAG]
-            kernel = self._kernel([*w.lines, *(line for line in lines if line)], f"{type(op).__name__.lower()} flag")
-            offsets = self._entries(w)
-            if isinstance(op, If):
-                on_true, on_false = self.ops(op.on_true, out), self.ops(op.on_false, out + 1)
-                nodes.append(_Branch(kernel, offsets, slot, out, on_true, on_false))
-            else:
-                nodes.append(_Loop(kernel, offsets, slot, out, self.ops(op.body, out)))
-        return nodes
+            made = [_arguments(op) for op in ops]
+            kernel, args = made[0][0], wp.array([m[2] for m in made], dtype=made[0][1], device=self.device)
+            label = first.kernel.key if isinstance(first, Launch) else type(first).__name__.lower() + "_"
+            out.append(_Op(kernel, args, max(max(m[3] for m in made), 1), slot, label))
+        self.keep.append(worlds)
+        return out
 
 
-def _nodes(steps: list[list]):
-    for nodes in steps:
-        for n in nodes:
-            yield n
-            if isinstance(n, _Branch):
-                yield from _nodes([n.on_true, n.on_false])
-            elif isinstance(n, _Loop):
-                yield from _nodes([n.body])
+def _walk(nodes: list):
+    for n in nodes:
+        yield n
+        if isinstance(n, _Flagged):
+            for body in n.bodies:
+                yield from _walk(body)
 
 
-def batched_wide(worlds, period: int, device) -> list[tuple[list[int], WideSteps]]:
+def batched_wide(worlds, period: int, device) -> list[tuple[list[int], "WideSteps"]]:
     """The worlds (``launch_steps`` callables) as one :class:`WideSteps` per step structure:
     [(indices of its worlds, in order), program], the structures in the order of their first world."""
     recorded = [record(f, int(period)) for f in worlds]
-    kernels: dict = {}
-    for steps in recorded:
-        kernels_of([op for s in steps for op in s], kernels)
-    check_stages(kernels)
-    programs = [_WorldProgram(steps, Generator(struct_at_use=True)) for steps in recorded]
     groups: dict = {}
-    for w, program in enumerate(programs):
-        groups.setdefault(program.structure, []).append(w)
-    return [(members, WideSteps([programs[w] for w in members], period, device)) for members in groups.values()]
+    for w, steps in enumerate(recorded):
+        groups.setdefault(tuple(structure(s) for s in steps), []).append(w)
+    return [(members, WideSteps([recorded[w] for w in members], period, device)) for members in groups.values()]
 
 
 class WideSteps:
-    """A batch of worlds of one step structure (:class:`_WorldProgram` each, from :func:`batched_wide`)
+    """A batch of worlds of one step structure (each world's recorded steps, from :func:`batched_wide`)
     stepped by launches over (world, index); :meth:`launch` runs any number of steps from any phase of
     the period, as a captured graph per (phase, count), made at its first use."""
 
-    def __init__(self, programs: list[_WorldProgram], period: int, device) -> None:
-        first = programs[0]
-        for w, program in enumerate(programs[1:], 1):
-            if program.structure != first.structure:
+    def __init__(self, recorded: list[list[list]], period: int, device) -> None:
+        first = [tuple(structure(s) for s in recorded[0])]
+        for w, steps in enumerate(recorded[1:], 1):
+            if [tuple(structure(s) for s in steps)] != first:
                 raise UnsupportedStep(f"world {w} does not share world 0's step structure")
         self.device = wp.get_device(device)
         self.period = int(period)
-        self.worlds = len(programs)
-        gen = first.gen
-        structs = "".join(f", _S{k}: wp.array(dtype={t})" for k, t in enumerate(gen.struct_types))
-        header = (
-            "    _block, _lane = wp.tid()\n"
-            "    _bp = _block * _nP + _oP\n"
-            "    _bi = _block * _nI + _oI\n"
-            "    _bf = _block * _nF + _oF\n"
-        )
-        text = (
-            "# Generated by warpdem.wide: each operation of a step as a launch over (world, index).\n"
-            "# Do not edit; it is written from the recorded launches of Simulation.launch_steps.\n"
-            "import warp as wp\n"
-            "wp.set_module_options({'enable_backward': False})\n"
-            + "".join(line + "\n" for line in gen.imports)
-            + "".join(f"{alias} = {expr}\n" for expr, alias in gen.types.items() if ":" not in expr)
-            + "".join(
-                f"\n\n@wp.kernel\ndef _w{k}({_SIGNATURE.format(structs=structs)}):\n{header}{body}\n"
-                for body, k in first.bodies.items()
-            )
-        )
-        module = import_generated("_warpdem_wide", text)
-        self.kernels = [getattr(module, f"_w{k}") for k in range(len(first.bodies))]
-        self.steps = first.steps
-        self.labels = [first.labels[k] for k in range(len(self.kernels))]
-        # lanes per operation: the most indices any world has there (the others' extra threads return)
-        for nodes_of_worlds in zip(*(list(_nodes(p.steps)) for p in programs), strict=True):
-            if isinstance(nodes_of_worlds[0], _Op):
-                nodes_of_worlds[0].lanes = max(n.lanes for n in nodes_of_worlds)
-        dev = self.device
-        self.lengths = [max(len(first.P), 1), max(len(first.I), 1), max(len(first.F), 1)]
-
-        def table(name: str, dtype, np_type, length: int):
-            rows = np.zeros((len(programs), length), np_type)  # an empty table gets one unread entry
-            for row, p in zip(rows, programs, strict=True):
-                row[: len(getattr(p, name))] = getattr(p, name)
-            return wp.array(rows.reshape(-1), dtype=dtype, device=dev)
-
-        self.P = table("P", wp.uint64, np.uint64, self.lengths[0])
-        self.I = table("I", wp.int32, np.int32, self.lengths[1])
-        self.F = table("F", wp.float64, np.float64, self.lengths[2])
-        self.structs = [
-            wp.array([p.gen.structs[k] for p in programs], dtype=gen.struct_classes[k], device=dev)
-            for k in range(len(gen.struct_types))
-        ]
-        self._keep = [p.gen.keep for p in programs]
-        self.slots = max(first.slots, 1)
-        self.pred = wp.zeros(self.worlds * self.slots, dtype=wp.int32, device=dev)
-        flagged = [n for n in _nodes(self.steps) if not isinstance(n, _Op)]
-        for k, n in enumerate(flagged):
-            n.flag = k
-        self.flags = [wp.zeros(1, dtype=wp.int32, device=dev) for _ in range(max(len(flagged), 1))]
+        self.worlds = len(recorded)
+        builder = _Builder(self.device)
+        self.steps = [builder.nodes([r[k] for r in recorded], -1) for k in range(self.period)]
+        self._keep = builder.keep
+        self.slots = max(builder.slots, 1)
+        self.pred = wp.zeros(self.worlds * self.slots, dtype=wp.int32, device=self.device)
+        self._none = wp.zeros(1, dtype=wp.int32, device=self.device)
         self._graphs: dict = {}
+        nodes = [n for s in self.steps for n in _walk(s)]
         log.info(
             "wide step: %d launches of %d kernels per period of %d steps, %d world(s)",
-            sum(isinstance(n, _Op) for n in _nodes(self.steps)),
-            len(self.kernels),
+            sum(isinstance(n, _Op) for n in nodes),
+            len({n.kernel for n in nodes if isinstance(n, _Op)}),
             self.period,
             self.worlds,
         )
@@ -279,23 +357,23 @@ class WideSteps:
             for n in nodes:
                 pad = "  " * depth
                 if isinstance(n, _Op):
-                    lines.append(f"{pad}{self.labels[n.kernel]} x {n.lanes}")
-                elif isinstance(n, _Branch):
-                    lines.append(f"{pad}if (per world):")
-                    walk(n.on_true, depth + 1)
-                    if n.on_false:
-                        lines.append(f"{pad}else:")
-                        walk(n.on_false, depth + 1)
-                else:
+                    lines.append(f"{pad}{n.label} x {n.lanes}")
+                elif n.loop:
                     lines.append(f"{pad}while (any world):")
-                    walk(n.body, depth + 1)
+                    walk(n.bodies[0], depth + 1)
+                else:
+                    lines.append(f"{pad}if (per world):")
+                    walk(n.bodies[0], depth + 1)
+                    if n.bodies[1]:
+                        lines.append(f"{pad}else:")
+                        walk(n.bodies[1], depth + 1)
 
         walk(self.steps[step % self.period], 0)
         return "\n".join(lines)
 
     def profile(self, first: int, count: int) -> list[tuple[str, float, int]]:
-        """(what, total ms, launches) per generated kernel, most time first, over ``count`` steps from
-        step ``first`` of the period, launched one by one under Warp's CUDA timing (benchmarks)."""
+        """(what, total ms, launches) per kernel, most time first, over ``count`` steps from step
+        ``first`` of the period, launched one by one under Warp's CUDA timing (benchmarks)."""
         wp.synchronize_device(self.device)
         wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
         for r in range(int(count)):
@@ -303,44 +381,35 @@ class WideSteps:
         wp.synchronize_device(self.device)
         total: dict[str, list] = {}
         for result in wp.timing_end():
-            tail = result.name.rsplit("_w", 1)[-1].split("_")[0]
-            k = int(tail) if tail.isdigit() and int(tail) < len(self.labels) else -1
-            entry = total.setdefault(self.labels[k] if k >= 0 else result.name, [0.0, 0])
+            name = result.name.removesuffix("_wide")
+            entry = total.setdefault(name, [0.0, 0])
             entry[0] += result.elapsed
             entry[1] += 1
         return sorted(((name, ms, n) for name, (ms, n) in total.items()), key=lambda row: -row[1])
 
-    def _kernel(self, kernel: int, offsets, lanes: int, slot: int, out: int, flag) -> None:
-        wp.launch(
-            self.kernels[kernel],
-            dim=(self.worlds, lanes),
-            inputs=[self.P, self.I, self.F, *self.structs, self.pred, flag, *self.lengths, *offsets]
-            + [lanes, self.slots, slot, out],
-            device=self.device,
-        )
+    def _flags(self, n: _Flagged, slot: int) -> None:
+        n.any.zero_()
+        inputs = [n.args, self.pred, n.any, self.slots, slot, n.out, 0 if n.loop else 1]
+        wp.launch(world_flags, dim=self.worlds, inputs=inputs, device=self.device)
 
     def _run(self, nodes: list) -> None:
         for n in nodes:
             if isinstance(n, _Op):
-                self._kernel(n.kernel, n.offsets, n.lanes, n.slot, -1, self.flags[0])
-            elif isinstance(n, _Branch):
-                flag = self.flags[n.flag]
-                flag.zero_()
-                self._kernel(n.kernel, n.offsets, 1, n.slot, n.out, flag)
-                if n.on_true:
-                    wp.capture_if(flag, on_true=lambda n=n: self._run(n.on_true))
-                self._run(n.on_false)
+                inputs = [n.args, self.pred, self._none, self.slots, n.slot, -1]
+                wp.launch(n.kernel, dim=(self.worlds, n.lanes), inputs=inputs, device=self.device)
+            elif not n.loop:
+                self._flags(n, n.slot)
+                if n.bodies[0]:
+                    wp.capture_if(n.any, on_true=lambda n=n: self._run(n.bodies[0]))
+                self._run(n.bodies[1])
             else:
-                flag = self.flags[n.flag]
-                flag.zero_()
-                self._kernel(n.kernel, n.offsets, 1, n.slot, n.out, flag)
+                self._flags(n, n.slot)
 
-                def body(n=n, flag=flag) -> None:
-                    self._run(n.body)
-                    flag.zero_()
-                    self._kernel(n.kernel, n.offsets, 1, n.out, n.out, flag)
+                def body(n=n) -> None:
+                    self._run(n.bodies[0])
+                    self._flags(n, n.out)
 
-                wp.capture_while(flag, while_body=body)
+                wp.capture_while(n.any, while_body=body)
 
 
-__all__ = ["WideSteps", "batched_wide"]
+__all__ = ["WideSteps", "batched_wide", "stage_kernel"]

@@ -18,10 +18,10 @@ PART=${PART:-all}
 if [ "$PART" = curve ] || [ "$PART" = all ]; then
 # the curve: world-steps/s against M, launched wide (every operation over (world, index)), with the
 # kernels of the wide step at M = 1024 by time
-timeout 330 $B --kernel wide --worlds 256 1024 4096 --steps 1000 --warmup 200 --wide-profile 1024 \
+timeout 330 $B --kernel wide --worlds 64 256 1024 4096 --steps 1000 --warmup 200 --wide-profile 1024 \
   $(files slab) --json "$RESULTS/slab-wide.json"
 # the same worlds with the persistent kernel (a block of 64 threads per world) on the same card
-timeout 180 $B --kernel persistent --block-dim 64 --worlds 1 256 1024 --steps 1000 --warmup 200 \
+timeout 180 $B --kernel persistent --block-dim 64 --worlds 1 64 256 1024 --steps 1000 --warmup 200 \
   $(files slab) --json "$RESULTS/slab-persistent.json"
 fi
 if [ "$PART" = e2e ] || [ "$PART" = all ]; then

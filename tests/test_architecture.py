@@ -481,8 +481,7 @@ def misnamed_state_parameters(sim, steps: int = 2, launch_steps=None) -> list[st
     ``<field>_in``, ``_out``, ``_inout``; MuJoCo Warp's provenance rule)."""
     import inspect
 
-    from warpdem.codegen import record
-    from warpdem.ops import If, Launch, While
+    from warpdem.ops import If, Launch, While, record
 
     names = _field_names(sim.state_data)
     views = sim.work.fluid.views if sim.work.fluid is not None else {}

@@ -1,11 +1,12 @@
 """Source text from a recorded step: what the persistent step kernel (:mod:`warpdem.persistent`) is
 written from.
 
-A step is recorded (:func:`record`: ``Simulation.launch_steps`` under :func:`warpdem.ops.recording`) as a
-list of operations.  A :class:`StepWriter` turns one operation into Warp source that reads its arguments
-from three device tables (``_P`` uint64 pointers, ``_I`` int32, ``_F`` float64) at offsets ``_bp``,
-``_bi``, ``_bf`` of a world's own entries, and appends those entries; a :class:`Generator` holds what the
-operations of a world share (imports, type aliases, struct arguments).  Every launched kernel is a stage
+A step is recorded (:func:`warpdem.ops.record`: ``Simulation.launch_steps`` under
+:func:`warpdem.ops.recording`) as a list of operations.  A :class:`StepWriter` turns one operation
+into Warp source that reads its arguments from three device tables (``_P`` uint64 pointers, ``_I``
+int32, ``_F`` float64) at offsets ``_bp``, ``_bi``, ``_bf`` of a world's own entries, and appends
+those entries; a :class:`Generator` holds what the operations of a world share (imports, type
+aliases, struct arguments).  Every launched kernel is a stage
 (:mod:`warpdem.kernels.stage`): the text calls its ``wp.func`` for one index.
 """
 
@@ -20,30 +21,10 @@ import sys
 import numpy as np
 import warp as wp
 
-from .errors import SimulationError
-from .ops import Copy, Fill, If, Launch, While, Zero, recording
+from .ops import PYTHON_SCALARS, Copy, Fill, If, Launch, UnsupportedStep, While, Zero
 from .precision import cache_root, write_generated
 
-
-class UnsupportedStep(SimulationError):
-    """The step does something the persistent kernel cannot replay (named in the message)."""
-
-
-# ---------------------------------------------------------------------------- 1. recording
-def record(launch_steps, count: int) -> list[list]:
-    """The operations of steps 0 .. count - 1, one list per step (``launch_steps(count, first)`` launches
-    through :mod:`warpdem.ops`, which records instead of running inside :func:`warpdem.ops.recording`)."""
-    steps = []
-    for k in range(count):
-        with recording() as recorded:
-            launch_steps(1, k)
-        steps.append(recorded)
-    return steps
-
-
 # ---------------------------------------------------------------------------- 2. the stages
-#: the Python scalar annotations of a kernel parameter and the Warp types they stand for (Warp's rule)
-PYTHON_SCALARS = {int: wp.int32, float: wp.float32, bool: wp.bool}
 
 
 def check_stages(kernels) -> None:

@@ -265,7 +265,7 @@ class FrameGather:
         """The health measure of ``sims``: one wide launch per operation per step structure."""
         if not sims:
             return
-        from .codegen import UnsupportedStep
+        from .ops import UnsupportedStep
         from .wide import batched_wide
 
         key = ("measure", *((s.uid, s.layout_version) for s in sims))

@@ -21,6 +21,17 @@ from contextlib import contextmanager
 import numpy as np
 import warp as wp
 
+from .errors import SimulationError
+
+
+class UnsupportedStep(SimulationError):
+    """The step does something a batched launch (the persistent kernel, the wide launches) cannot replay
+    (named in the message)."""
+
+
+#: the Python scalar annotations of a kernel parameter and the Warp types they stand for (Warp's rule)
+PYTHON_SCALARS = {int: wp.int32, float: wp.float32, bool: wp.bool}
+
 
 class Launch:
     def __init__(self, kernel, dim, args, device=None):
@@ -137,6 +148,17 @@ def capture_while(condition, body) -> None:
         wp.capture_while(condition, while_body=body)
     else:
         stack[-1].append(While(condition, _nested(body)))
+
+
+def record(launch_steps, count: int) -> list[list]:
+    """The operations of steps 0 .. count - 1, one list per step (``launch_steps(count, first)`` launches
+    through :mod:`warpdem.ops`, which records instead of running inside :func:`warpdem.ops.recording`)."""
+    steps = []
+    for k in range(count):
+        with recording() as recorded:
+            launch_steps(1, k)
+        steps.append(recorded)
+    return steps
 
 
 def run(program: list) -> None:

@@ -40,17 +40,9 @@ import logging
 import numpy as np
 import warp as wp
 
-from .codegen import (
-    Generator,
-    StepWriter,
-    UnsupportedStep,
-    check_stages,
-    import_generated,
-    kernels_of,
-    record,
-)
+from .codegen import Generator, StepWriter, check_stages, import_generated, kernels_of
 from .errors import ConfigError, check_int_range
-from .ops import Copy, Fill, If, Launch, While, Zero
+from .ops import Copy, Fill, If, Launch, UnsupportedStep, While, Zero, record
 
 log = logging.getLogger("warpdem")
 

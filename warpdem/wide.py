@@ -30,8 +30,7 @@ import sys
 
 import warp as wp
 
-from .codegen import PYTHON_SCALARS, UnsupportedStep, record
-from .ops import Copy, Fill, If, Launch, While, Zero
+from .ops import PYTHON_SCALARS, Copy, Fill, If, Launch, UnsupportedStep, While, Zero, record
 
 log = logging.getLogger("warpdem")
 

@@ -52,11 +52,12 @@ import subprocess
 import tempfile
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import warp as wp
 
-from warpdem import precision
+from warpdem import ops, precision
 from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid, FluidSolver, stable_time_step
 from warpdem.fluid_step import hsmac_sweep, predict
 from warpdem.scene import select_precision
@@ -75,11 +76,16 @@ def make_solver(n: int, device: str, sweep: str) -> FluidSolver:
     return solver
 
 
+def stage_args(solver: FluidSolver) -> tuple:
+    """(m, s, w) of the fluid's stages (warpdem.fluid_step) for a standalone solver."""
+    return SimpleNamespace(fluid=solver.model), SimpleNamespace(fluid=solver.state), SimpleNamespace(fluid=solver.work)
+
+
 def predictor_pass(solver: FluidSolver) -> None:
     """The predictor into u* and u* into the state (held faces of the lid box are 0 in both)."""
-    predict(solver, solver.state, solver.state.face_porosity_prev)
+    ops.run(predict(*stage_args(solver)))
     for axis in range(3):
-        wp.copy(solver.state.face_velocity[axis], solver.velocity_star[axis])
+        wp.copy(solver.state.face_velocity[axis], solver.work.velocity_star[axis])
 
 
 def time_per_call(device: str, fn, reps: int, replays: int, trials: int = 7) -> float:
@@ -147,11 +153,11 @@ def bench(n: int, device: str, bandwidth: float, cuda: bool) -> dict:
     solver = make_solver(n, device, "red_black")
     t = time_per_call(device, lambda: predictor_pass(solver), reps, replays)
     row["predictor"] = {"seconds": t, "cell_updates_per_s": cells / t}
-    t = time_per_call(device, lambda: hsmac_sweep(solver, solver.state), reps * 5, replays)
+    t = time_per_call(device, lambda: ops.run(hsmac_sweep(*stage_args(solver))), reps * 5, replays)
     row["red_black"] = {"seconds": t, "sweeps_per_s": 1.0 / t, "cell_updates_per_s": cells / t}
     del solver
     solver = make_solver(n, device, "jacobi")
-    t = time_per_call(device, lambda: hsmac_sweep(solver, solver.state), reps * 5, replays)
+    t = time_per_call(device, lambda: ops.run(hsmac_sweep(*stage_args(solver))), reps * 5, replays)
     row["jacobi"] = {"seconds": t, "sweeps_per_s": 1.0 / t, "cell_updates_per_s": cells / t}
     for key, per_cell in BYTES_PER_CELL.items():
         moved = per_cell * cells * wp.types.type_size_in_bytes(precision.real) / 4  # the table counts float32

@@ -31,8 +31,8 @@ from fluid_throughput import resources, run_ptxas
 from seed_common import add_case_arguments, running_case, start
 
 from warpdem import precision
-from warpdem.ops import If, Launch, While
-from warpdem.persistent import PersistentSteps, record
+from warpdem.ops import If, Launch, While, record
+from warpdem.persistent import PersistentSteps
 
 
 def text_sections(cubin: Path) -> dict[str, int]:
@@ -110,7 +110,7 @@ def main() -> None:
             )
             sim = running_case(p, "cpu")
             plan = PersistentSteps(  # built on the CPU, written for CUDA
-                sim.launch_steps, sim.step_period, "cpu", args.block_dim, written_for="cuda"
+                sim.program, sim.step_period, "cpu", args.block_dim, written_for="cuda"
             )
             folder = tmp / f"k{len(kernels)}"
             folder.mkdir()
@@ -121,7 +121,7 @@ def main() -> None:
             row = {"contact_lanes": lanes, "bytes": size, **res}
             kernels.append(row)
             if lanes == args.contact_lanes[0]:
-                steps = record(sim.launch_steps, sim.step_period)
+                steps = record(sim.program, sim.step_period)
         print(f"\n{'lanes':>5} {'kB':>7} {'regs':>5} {'stack B':>8} {'spill st':>8} {'spill ld':>8}")
         for r in kernels:
             print(

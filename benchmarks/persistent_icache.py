@@ -67,10 +67,8 @@ def main() -> None:
         )
         for name, ks in variants:
 
-            def fn(count, first, ks=ks):
-                for _ in range(count):
-                    for kernel in ks:
-                        ops.launch(kernel, dim=1, inputs=[1.5, out], device=dev)
+            def fn(first, count, ks=ks):
+                return [ops.Launch(kernel, dim=1, inputs=[1.5, out], device=dev) for _ in range(count) for kernel in ks]
 
             plan = PersistentSteps(fn, 1, dev, args.block_dim)
             per_op = seconds_per_step(plan, dev, args.steps) / k

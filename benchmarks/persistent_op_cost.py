@@ -70,11 +70,9 @@ def hop_cost(dev, block_dim: int, steps: int, written: bool) -> float:
     per_step = {}
     for hops in (1, RING + 1):
 
-        def fn(count, first, hops=hops):
-            for _ in range(count):
-                if written:
-                    ops.launch(rewrite, dim=RING, inputs=[ring], device=dev)
-                ops.launch(chase, dim=1, inputs=[ring, hops, out], device=dev)
+        def fn(first, count, hops=hops):
+            step = [ops.Launch(rewrite, dim=RING, inputs=[ring], device=dev)] if written else []
+            return (step + [ops.Launch(chase, dim=1, inputs=[ring, hops, out], device=dev)]) * count
 
         per_step[hops] = seconds_per_step(PersistentSteps(fn, 1, dev, block_dim), dev, steps)
     return (per_step[RING + 1] - per_step[1]) / RING * 1e9
@@ -91,14 +89,15 @@ def main() -> None:
     dev, k, n = args.device, args.ops, 96
     a, b = wp.zeros(n, dtype=float, device=dev), wp.zeros(n, dtype=float, device=dev)
 
-    def one_thread(count, first):
-        for _ in range(count * k):
-            ops.launch(bump, dim=1, inputs=[a], device=dev)
+    def one_thread(first, count):
+        return [ops.Launch(bump, dim=1, inputs=[a], device=dev)] * (count * k)
 
-    def many_threads(count, first):
-        for _ in range(count * k // 2):
-            ops.launch(shift, dim=n, inputs=[a, b], device=dev)
-            ops.launch(shift, dim=n, inputs=[b, a], device=dev)
+    def many_threads(first, count):
+        pair = [
+            ops.Launch(shift, dim=n, inputs=[a, b], device=dev),
+            ops.Launch(shift, dim=n, inputs=[b, a], device=dev),
+        ]
+        return pair * (count * k // 2)
 
     print(f"device: {dev} ({wp.get_device(dev).name}), block {args.block_dim}, {k} operations per step")
     for name, fn in (("1-thread operation", one_thread), (f"{n}-thread operation", many_threads)):

@@ -42,7 +42,7 @@ def main() -> None:
         contact_lanes=args.contact_lanes,
     )
     sim = running_case(p, dev)
-    plan = PersistentSteps(sim.launch_steps, sim.step_period, sim.device, args.block_dim, profile_steps=args.steps)
+    plan = PersistentSteps(sim.program, sim.step_period, sim.device, args.block_dim, profile_steps=args.steps)
     phase = sim.step_count % sim.step_period
     plan.launch(phase, 2)  # compiles
     wp.synchronize_device(dev)

@@ -19,7 +19,7 @@ import time
 import warp as wp
 from seed_common import add_case_arguments, running_case, start
 
-from warpdem import coupling, pore_pressure, precision
+from warpdem import coupling, ops, pore_pressure, precision
 from warpdem.dem import eval_contacts, integrate, tick, update_neighbors
 from warpdem.fluid_step import hsmac, predict
 from warpdem.persistent import PersistentSteps
@@ -48,10 +48,11 @@ def main() -> None:
         f"stages as {args.step_kernel}" + (f" (block {args.block_dim})" if args.step_kernel == "persistent" else "")
     )
 
-    def timeit(name: str, launch) -> None:
-        if args.step_kernel == "persistent":  # the stage's launches, replayed by one block
+    def timeit(name: str, make) -> None:
+        """``make(k)``: the operations of the stage at step k (warpdem.ops)."""
+        if args.step_kernel == "persistent":  # the stage's operations, replayed by one block
             plan = PersistentSteps(
-                lambda count, first: [launch(first + j) for j in range(count)], 2, dev, args.block_dim
+                lambda first, count: [op for j in range(count) for op in make(first + j)], 2, dev, args.block_dim
             )
 
             def replay():
@@ -59,7 +60,7 @@ def main() -> None:
         else:
             with wp.ScopedCapture(device=dev) as capture:
                 for k in range(args.repeat):
-                    launch(k)
+                    ops.run(make(k))
 
             def replay():
                 wp.capture_launch(capture.graph)
@@ -75,7 +76,7 @@ def main() -> None:
         sim.rewind()
         print(f"{name:34s} {best * 1e6:8.2f} us")
 
-    timeit("whole step", lambda k: sim.launch_steps(1, k))
+    timeit("whole step", lambda k: sim.program(k, 1))
     timeit("1 neighbours (no rebuild)", lambda k: update_neighbors(m, s, w))
     timeit("2 contacts + cell force sums", lambda k: eval_contacts(m, s, w, k % 2, cell_forces=True))
     timeit("3-4 fluid forces + integrate", lambda k: integrate(m, s, w))

@@ -475,8 +475,8 @@ def _field_names(state) -> dict[int, set[str]]:
     return names
 
 
-def misnamed_state_parameters(sim, steps: int = 2, launch_steps=None) -> list[str]:
-    """The kernel parameters of ``sim``'s recorded step (or of ``launch_steps(count, first)``) that receive a
+def misnamed_state_parameters(sim, steps: int = 2, program=None) -> list[str]:
+    """The kernel parameters of ``sim``'s program (or of ``program(first, count)``) that receive a
     State array (directly, or as a face field of three) under a name other than its field's (``<field>``,
     ``<field>_in``, ``_out``, ``_inout``; MuJoCo Warp's provenance rule)."""
     import inspect
@@ -499,7 +499,7 @@ def misnamed_state_parameters(sim, steps: int = 2, launch_steps=None) -> list[st
                 yield from launches(op.body)
 
     found = set()
-    for op in (op for step in record(launch_steps or sim.launch_steps, steps) for op in launches(step)):
+    for op in (op for step in record(program or sim.program, steps) for op in launches(step)):
         kernel = op.kernel.func.__name__
         for param, arg in zip(inspect.signature(op.kernel.func).parameters, op.args, strict=False):
             target = getattr(arg, "u", arg)  # a FaceField: its u-faces' array
@@ -542,7 +542,7 @@ def test_state_arrays_keep_their_names_into_the_kernels():
 def test_the_step_is_data_in_the_order_of_its_stages():
     """``step.program`` is one step as data (the operations the stages launch): for a coupled step at the end
     of a fluid interval its launches come in the order of docs/architecture.md, and the persistent kernel,
-    the captured graph and the wide launches are made from the same list (``Simulation.launch_steps``)."""
+    the captured graph and the wide launches are made from the same list (``Simulation.program``)."""
     import numpy as np
 
     import warpdem as wd
@@ -576,6 +576,4 @@ def test_the_step_is_data_in_the_order_of_its_stages():
              "predict_listed", "hsmac_begin", "While", "hsmac_finish", "sample_fluid", "advance_clock"]  # fmt: skip
     assert [n for n in stages if n in order] == order, stages
     assert stages[0] == "If" and stages[1] == "Zero"  # neighbours when the skin demands; the gate's sums cleared
-    with ops.recording() as again:
-        sim.launch_steps(2, 0)
-    assert names(again) == names(first) + stages
+    assert names(sim.program(0, 2)) == names(first) + stages

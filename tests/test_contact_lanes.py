@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import warpdem as wd
+from warpdem import ops
 from warpdem.capacity import contact_lane_buffers, set_capacity
 from warpdem.dem import eval_contacts
 from warpdem.errors import ConfigError
@@ -41,7 +42,7 @@ def _evaluate(sim, lanes):
     overlap0 = s.particle_overlap.numpy().copy()
     sim.work.contact_lanes = contact_lane_buffers(m.particle_count, lanes, c.capacity, sim.device)
     sim.overflow.zero_()
-    eval_contacts(m, s, sim.work, parity, cell_forces=True)
+    ops.run(eval_contacts(m, s, sim.work, parity, cell_forces=True))
     dst = c.buffers[1 - parity]
     out = {
         "count": dst.count.numpy().copy(),

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import warpdem as wd
+from warpdem import ops
 from warpdem.coupling import CouplingConfig, sample
 from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid
 from warpdem.scenes import packed_bed, settling_sphere
@@ -167,7 +168,7 @@ def test_pressure_gradient_force_and_buoyancy_on_a_bead_at_rest(device, gradient
     sim = wd.Simulation(b.finalize(device=device), dt=dt, gravity=(0.0, 0.0, -G))
     x_cells = (np.arange(n) + 0.5) * h
     sim.fluid.set_pressure(slope * x_cells[:, None, None] * np.ones((n, n, n)))
-    sample(sim.model, sim.state_data, sim.work)  # what the particle sees in the next interval
+    ops.run(sample(sim.model, sim.state_data, sim.work))  # what the particle sees in the next interval
     sim.step(1)
     dv = sim.state().v[0]
     inertia = RHO_P + C_M * RHO_F

@@ -165,10 +165,10 @@ def test_a_world_failing_in_the_batched_call_fails_alone(packing, how):
             sim.repeat_after_overflow = repeat_after_overflow
         else:
 
-            def launch_steps(count, first):
+            def program(first, count):
                 raise RuntimeError("world 1's step cannot be recorded")
 
-            sim.launch_steps = launch_steps
+            sim.program = program
 
     results = run_worlds(_shaking_worlds(p, data, variants, steps, spoil))
     if how == "overflowing":

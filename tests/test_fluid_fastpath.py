@@ -17,6 +17,7 @@ import pytest
 import warp as wp
 from fluid_reference import FluidReference
 
+from warpdem import ops
 from warpdem.fluid import FluidBoundary, FluidConfig, FluidGrid, FluidSolver
 from warpdem.fluid_step import hsmac_sweep, measure_residual, predict
 
@@ -114,7 +115,7 @@ def test_predictor_matches_reference(device, case, advection, use_interior):
     ref = FluidReference(f)
     for a in range(3):
         f.work.velocity_star[a].fill_(float("nan"))
-    predict(*_msw(f))
+    ops.run(predict(*_msw(f)))
     want, speed = ref.predict(ref.eps_prev)
     for a in range(3):
         got = f.work.velocity_star[a].numpy()
@@ -138,12 +139,12 @@ def test_sweep_and_residual_match_reference(device, case, sweep):
     f.work.dp_step.assign(dp)
     ref = FluidReference(f)
     ref.dp_step = dp.astype(np.float64)
-    hsmac_sweep(*_msw(f))
+    ops.run(hsmac_sweep(*_msw(f)))
     ref.sweep()
     for a, b in zip(f.face_velocities(), ref.u, strict=True):
         assert_close(a, b, np.abs(b).max(), 1e-5)
     assert_close(f.work.dp_step.numpy(), ref.dp_step, np.abs(ref.dp_step).max(), 1e-5)
-    measure_residual(*_msw(f))
+    ops.run(measure_residual(*_msw(f)))
     got = f.work.residual_scratch.numpy().view(np.float32).max()
     want = ref.residual()
     assert want > 0.0

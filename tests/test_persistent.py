@@ -65,14 +65,14 @@ def test_a_stage_is_a_kernel_and_the_function_it_calls():
 def test_a_kernel_that_is_not_a_stage_or_not_importable_is_refused():
     a = wp.zeros(4, dtype=int)
     with pytest.raises(UnsupportedStep, match="kernel _plain_kernel is not a stage"):
-        PersistentSteps(lambda count, first: ops.launch(_plain_kernel, dim=4, inputs=[a]), 1, "cpu", 1)
+        PersistentSteps(lambda first, count: [ops.Launch(_plain_kernel, dim=4, inputs=[a])], 1, "cpu", 1)
 
     @stage
     def local(i: int, a: wp.array(dtype=int)):
         a[i] = 2
 
     with pytest.raises(UnsupportedStep, match="stage local is not a top-level name of its module"):
-        PersistentSteps(lambda count, first: ops.launch(local, dim=4, inputs=[a]), 1, "cpu", 1)
+        PersistentSteps(lambda first, count: [ops.Launch(local, dim=4, inputs=[a])], 1, "cpu", 1)
 
 
 @pytest.mark.parametrize("lanes", [1, 64])
@@ -85,14 +85,17 @@ def test_barrier_between_stages_and_device_loop(lanes, monkeypatch):
     g = wp.zeros((3, 7), dtype=int)
     flag, counter = wp.ones(1, dtype=int), wp.zeros(1, dtype=int)
 
-    def launch_steps(count, first):
+    def program(first, count):
+        out = []
         for k in range(first, first + count):
-            ops.launch(_write_index, dim=n, inputs=[a, 10 * k])
-            ops.launch(_read_neighbour, dim=n, inputs=[a, b])
-        ops.launch(_grid_index, dim=(3, 7), inputs=[g])
-        ops.capture_while(flag, lambda: ops.launch(_count_down, dim=1, inputs=[flag, counter]))
+            out += [
+                ops.Launch(_write_index, dim=n, inputs=[a, 10 * k]),
+                ops.Launch(_read_neighbour, dim=n, inputs=[a, b]),
+            ]
+        out.append(ops.Launch(_grid_index, dim=(3, 7), inputs=[g]))
+        return out + [ops.While(flag, [ops.Launch(_count_down, dim=1, inputs=[flag, counter])])]
 
-    plan = PersistentSteps(launch_steps, 1, "cpu", lanes)
+    plan = PersistentSteps(program, 1, "cpu", lanes)
     assert plan.source_variants == 1
     # each step launches with offset 10 * (its step index within the period) = 0
     plan.launch(0, 3)
@@ -105,13 +108,15 @@ def test_barrier_between_stages_and_device_loop(lanes, monkeypatch):
 def test_steps_of_another_structure_get_their_own_code():
     a, b = wp.zeros(8, dtype=int), wp.zeros(8, dtype=int)
 
-    def launch_steps(count, first):
+    def program(first, count):
+        out = []
         for k in range(first, first + count):
-            ops.launch(_write_index, dim=8, inputs=[a, k])
+            out.append(ops.Launch(_write_index, dim=8, inputs=[a, k]))
             if k % 2:
-                ops.launch(_read_neighbour, dim=8, inputs=[a, b])
+                out.append(ops.Launch(_read_neighbour, dim=8, inputs=[a, b]))
+        return out
 
-    plan = PersistentSteps(launch_steps, 4, "cpu", 1)
+    plan = PersistentSteps(program, 4, "cpu", 1)
     assert plan.source_variants == 2
     plan.launch(2, 2)  # steps 2 and 3 of the pattern: a = i + 3 after step 3, b read from it
     np.testing.assert_array_equal(a.numpy(), np.arange(8) + 3)
@@ -123,17 +128,16 @@ def test_cpu_builds_of_every_block_size_are_one_kernel():
     share one generated module (one compile); the build written for CUDA carries the block's bound."""
     a = wp.zeros(8, dtype=int)
 
-    def launch_steps(count, first):
-        for k in range(first, first + count):
-            ops.launch(_write_index, dim=8, inputs=[a, k])
+    def program(first, count):
+        return [ops.Launch(_write_index, dim=8, inputs=[a, k]) for k in range(first, first + count)]
 
-    one, many = (PersistentSteps(launch_steps, 1, "cpu", block) for block in (1, 64))
+    one, many = (PersistentSteps(program, 1, "cpu", block) for block in (1, 64))
     assert one.module is many.module
-    cuda = PersistentSteps(launch_steps, 1, "cpu", 64, written_for="cuda")
+    cuda = PersistentSteps(program, 1, "cpu", 64, written_for="cuda")
     assert "@wp.kernel(launch_bounds=(64, 1))" in Path(cuda.module.__file__).read_text()
     assert "launch_bounds" not in Path(one.module.__file__).read_text()
     with pytest.raises(ValueError, match="written_for = 'gpu'"):
-        PersistentSteps(launch_steps, 1, "cpu", 1, written_for="gpu")
+        PersistentSteps(program, 1, "cpu", 1, written_for="gpu")
 
 
 def test_profiling_build_stamps_every_operation_and_changes_no_result():
@@ -143,13 +147,15 @@ def test_profiling_build_stamps_every_operation_and_changes_no_result():
     a, b = wp.zeros(n, dtype=int), wp.zeros(n, dtype=int)
     flag = wp.zeros(1, dtype=int)
 
-    def launch_steps(count, first):
+    def program(first, count):
+        out = []
         for k in range(first, first + count):
-            ops.launch(_write_index, dim=n, inputs=[a, k])
-            ops.capture_if(flag, lambda: ops.launch(_write_index, dim=n, inputs=[b, 100]))
-            ops.launch(_read_neighbour, dim=n, inputs=[a, b])
+            out.append(ops.Launch(_write_index, dim=n, inputs=[a, k]))
+            out.append(ops.If(flag, [ops.Launch(_write_index, dim=n, inputs=[b, 100])]))
+            out.append(ops.Launch(_read_neighbour, dim=n, inputs=[a, b]))
+        return out
 
-    plan = PersistentSteps(launch_steps, 2, "cpu", 1, profile_steps=5)
+    plan = PersistentSteps(program, 2, "cpu", 1, profile_steps=5)
     assert plan.source_variants == 1  # the two phases differ in a value only
     labels = [label for label, _c, _n in plan.profile(0)]
     assert labels == ["step start", _write_index.key, "capture_if flag", _write_index.key, _read_neighbour.key]

@@ -1,13 +1,12 @@
-"""Source text from a recorded step: what the persistent step kernel (:mod:`warpdem.persistent`) is
+"""Source text from a step's program: what the persistent step kernel (:mod:`warpdem.persistent`) is
 written from.
 
-A step is recorded (:func:`warpdem.ops.record`: ``Simulation.launch_steps`` under
-:func:`warpdem.ops.recording`) as a list of operations.  A :class:`StepWriter` turns one operation
-into Warp source that reads its arguments from three device tables (``_P`` uint64 pointers, ``_I``
-int32, ``_F`` float64) at offsets ``_bp``, ``_bi``, ``_bf`` of a world's own entries, and appends
-those entries; a :class:`Generator` holds what the operations of a world share (imports, type
-aliases, struct arguments).  Every launched kernel is a stage
-(:mod:`warpdem.kernels.stage`): the text calls its ``wp.func`` for one index.
+A step is a list of operations (``Simulation.program``; :func:`warpdem.ops.record`: one list per
+step).  A :class:`StepWriter` turns one operation into Warp source that reads its arguments from
+three device tables (``_P`` uint64 pointers, ``_I`` int32, ``_F`` float64) at offsets ``_bp``,
+``_bi``, ``_bf`` of a world's own entries, and appends those entries; a :class:`Generator` holds
+what the operations of a world share (imports, type aliases, struct arguments).  Every launched
+kernel is a stage (:mod:`warpdem.kernels.stage`): the text calls its ``wp.func`` for one index.
 """
 
 from __future__ import annotations

@@ -266,206 +266,231 @@ def _check_grid_covers_particles(grid, model) -> None:
 
 # ---------------------------------------------------------------------- a new start
 def reset(m, s, w) -> None:
-    """Porosity, fluid samples and no source from the particles' current positions (a new start)."""
+    """Porosity, fluid samples and no source from the particles' current positions (a new start), run now."""
+    out = []
     c, f = s.coupling, s.fluid
     if not m.coupling.fixed_particles_move:  # (else _solid_volume recomputes it)
-        _static_volume(m, s)
-    _solid_volume(m, s)
-    ops.copy(c.cell_solid_prev, c.cell_solid)
+        out += _static_volume(m, s)
+    out += _solid_volume(m, s)
+    out.append(ops.Copy(c.cell_solid_prev, c.cell_solid))
     if m.coupling.fixed_particles_move:
-        ops.copy(c.table_travel_prev, s.clock.table_travel)
-    _porosity_from_solid(m, s, w, carried=c.cell_solid)
+        out.append(ops.Copy(c.table_travel_prev, s.clock.table_travel))
+    out += _porosity_from_solid(m, s, w, carried=c.cell_solid)
     for a in range(3):
-        ops.copy(f.face_porosity_prev[a], f.face_porosity[a])
-    ops.zero(w.fluid.cell_source)
-    sample(m, s, w, first=True)
+        out.append(ops.Copy(f.face_porosity_prev[a], f.face_porosity[a]))
+    out.append(ops.Zero(w.fluid.cell_source))
+    out += sample(m, s, w, first=True)
+    ops.run(out)
     check(m, s)  # a start denser than the porosity floor is refused at once
 
 
 # ---------------------------------------------------------------------- stage 5
-def porosity(m, s, w) -> None:
+def porosity(m, s, w) -> list:
     """Stage 5: porosity, gate and volume source at the new positions (the solid volume and contact-force
     sums of this step then become the "last" ones); the interval's momentum exchange onto the faces."""
+    out = []
     mc, fluid = m.coupling, m.fluid
     if mc.fixed_particles_move:
-        _carried_volume(m, s, w)
-    _solid_volume(m, s)
+        out += _carried_volume(m, s, w)
+    out += _solid_volume(m, s)
     carried = w.coupling.cell_carried if mc.fixed_particles_move else s.coupling.cell_solid
-    _porosity_from_solid(m, s, w, carried)  # (and the faces' momentum sources cleared)
-    ops.launch(
-        scatter_exchange,
-        dim=m.particle_count,
-        inputs=[fluid.mac_grid, mc.origin, fluid.config.density, mc.interval_dt, s.particle_x],
-        outputs=[s.particle_exchange_impulse, faces(w, w.coupling.source_pad)],
-        device=m.device,
-    )
-    ops.launch(
-        fold_exchange,
-        dim=mc.face_pad_total,
-        inputs=[mc.pad_maps],
-        outputs=[faces(w, w.coupling.source_pad), faces(w, w.fluid.face_source)],
-        device=m.device,
-    )
+    out += _porosity_from_solid(m, s, w, carried)  # (and the faces' momentum sources cleared)
+    return out + [
+        ops.Launch(
+            scatter_exchange,
+            dim=m.particle_count,
+            inputs=[fluid.mac_grid, mc.origin, fluid.config.density, mc.interval_dt, s.particle_x],
+            outputs=[s.particle_exchange_impulse, faces(w, w.coupling.source_pad)],
+            device=m.device,
+        ),
+        ops.Launch(
+            fold_exchange,
+            dim=mc.face_pad_total,
+            inputs=[mc.pad_maps],
+            outputs=[faces(w, w.coupling.source_pad), faces(w, w.fluid.face_source)],
+            device=m.device,
+        ),
+    ]
 
 
-def _porosity_from_solid(m, s, w, carried) -> None:
+def _porosity_from_solid(m, s, w, carried) -> list:
     """Porosity of cells and faces, gate and volume source from ``cell_solid`` and ``carried`` (the last
     step's solids carried by the table: ``cell_carried``, or ``cell_solid`` while no table moves); the solid
     volume and contact-force sums become the "last" ones; the faces' momentum sources are cleared."""
     mc, c, fs = m.coupling, s.coupling, s.fluid
     mode = {"full": SOURCE_FULL, "gated": SOURCE_GATED, "none": SOURCE_NONE}[mc.config.volume_source]
-    ops.launch(
-        porosity_from_solid,
-        dim=tuple(mc.grid.shape),
-        inputs=[
-            wp.float64(mc.cell_volume),
-            mc.config.porosity_floor,
-            mc.interval_dt,
-            mode,
-            c.cell_solid,
-            carried,
-            c.cell_force,
-        ],
-        outputs=[
-            c.cell_solid_prev,
-            c.cell_force_prev,
-            c.cell_gate,
-            fs.cell_porosity,
-            w.fluid.cell_source,
-            c.cell_delta_porosity,
-            c.low_porosity,
-        ],
-        device=m.device,
-    )
     nx, ny, nz = mc.grid.shape
-    ops.launch(
-        face_porosity_from_cells,
-        dim=(nx + 1) * (ny + 1) * (nz + 1),
-        inputs=[m.fluid.mac_grid, flat(w, fs.cell_porosity)],
-        outputs=[faces(w, fs.face_porosity), faces(w, w.fluid.face_source)],
-        device=m.device,
-    )
+    return [
+        ops.Launch(
+            porosity_from_solid,
+            dim=tuple(mc.grid.shape),
+            inputs=[
+                wp.float64(mc.cell_volume),
+                mc.config.porosity_floor,
+                mc.interval_dt,
+                mode,
+                c.cell_solid,
+                carried,
+                c.cell_force,
+            ],
+            outputs=[
+                c.cell_solid_prev,
+                c.cell_force_prev,
+                c.cell_gate,
+                fs.cell_porosity,
+                w.fluid.cell_source,
+                c.cell_delta_porosity,
+                c.low_porosity,
+            ],
+            device=m.device,
+        ),
+        ops.Launch(
+            face_porosity_from_cells,
+            dim=(nx + 1) * (ny + 1) * (nz + 1),
+            inputs=[m.fluid.mac_grid, flat(w, fs.cell_porosity)],
+            outputs=[faces(w, fs.face_porosity), faces(w, w.fluid.face_source)],
+            device=m.device,
+        ),
+    ]
 
 
-def _carried_volume(m, s, w) -> None:
+def _carried_volume(m, s, w) -> list:
     """cell_carried: the fixed particles' volume at the last fluid step (``cell_solid_static``, which
     ``_solid_volume`` updates after this) plus the free particles moved back by the table's displacement
     over the interval."""
-    ops.launch(
+    shift = ops.Launch(
         table_shift,
         dim=1,
         inputs=[step_clock(s)],
         outputs=[s.coupling.table_travel_prev, w.coupling.table_shift],
         device=m.device,
     )
-    _moving_volume(m, s, w.coupling.cell_carried, shift=w.coupling.table_shift)
+    return [shift, *_moving_volume(m, s, w.coupling.cell_carried, shift=w.coupling.table_shift)]
 
 
-def _static_volume(m, s) -> None:
+def _static_volume(m, s) -> list:
     mc = m.coupling
-    compute_solid_volume(mc.grid, m, s, s.coupling.cell_solid_static, periodic=mc.periodic, select=SELECT_STATIC)
+    return solid_volume(mc.grid, m, s, s.coupling.cell_solid_static, periodic=mc.periodic, select=SELECT_STATIC)
 
 
-def _moving_volume(m, s, out, shift=None) -> None:
-    """``out``: the fixed particles' volume (``cell_solid_static``) plus the other particles' (at x - shift)."""
+def _moving_volume(m, s, cell_out, shift=None) -> list:
+    """``cell_out``: the fixed particles' volume (``cell_solid_static``) plus the other particles' (at x - shift)."""
     mc = m.coupling
     base = s.coupling.cell_solid_static
-    compute_solid_volume(mc.grid, m, s, out, periodic=mc.periodic, select=SELECT_MOVING, base=base, shift=shift)
+    return solid_volume(mc.grid, m, s, cell_out, periodic=mc.periodic, select=SELECT_MOVING, base=base, shift=shift)
 
 
-def _solid_volume(m, s) -> None:
+def _solid_volume(m, s) -> list:
     """cell_solid at the current positions: the fixed particles' base (recomputed first while the table
     moves them) plus the other particles."""
+    out = []
     if m.coupling.fixed_particles_move:
-        _static_volume(m, s)
-    _moving_volume(m, s, s.coupling.cell_solid)
+        out += _static_volume(m, s)
+    out += _moving_volume(m, s, s.coupling.cell_solid)
+    return out
 
 
 # ---------------------------------------------------------------------- after the fluid step
-def pad(m, s, w) -> None:
+def pad(m, s, w) -> list:
     """The fields the particles sample, with their ghost layer (kernels/coupling.py: pad_fields)."""
     mc, fs, wc = m.coupling, s.fluid, w.coupling
-    ops.launch(
-        pad_fields,
-        dim=mc.pad_total,
-        inputs=[
-            m.fluid.mac_grid,
-            mc.pad_maps,
-            force_law_struct(m, s),
-            faces(w, fs.face_velocity),
-            faces(w, fs.face_porosity),
-            flat(w, fs.cell_p_rel),
-            flat(w, s.cell_p_ex),  # zeros in the models that generate no separate p_ex
-            flat(w, fs.cell_porosity),
-        ],
-        outputs=[faces(w, wc.velocity_pad), faces(w, wc.pressure_gradient_pad), flat(w, wc.porosity_pad)],
-        device=m.device,
-    )
+    return [
+        ops.Launch(
+            pad_fields,
+            dim=mc.pad_total,
+            inputs=[
+                m.fluid.mac_grid,
+                mc.pad_maps,
+                force_law_struct(m, s),
+                faces(w, fs.face_velocity),
+                faces(w, fs.face_porosity),
+                flat(w, fs.cell_p_rel),
+                flat(w, s.cell_p_ex),  # zeros in the models that generate no separate p_ex
+                flat(w, fs.cell_porosity),
+            ],
+            outputs=[faces(w, wc.velocity_pad), faces(w, wc.pressure_gradient_pad), flat(w, wc.porosity_pad)],
+            device=m.device,
+        ),
+    ]
 
 
-def sample(m, s, w, first: bool = False) -> None:
+def sample(m, s, w, first: bool = False) -> list:
     """After a fluid step: the fluid velocity, acceleration, porosity and pressure force at each particle
     (what the particles feel over the next interval)."""
     mc, wc = m.coupling, w.coupling
-    pad(m, s, w)
-    ops.launch(
-        sample_fluid,
-        dim=m.particle_count,
-        inputs=[
-            m.fluid.mac_grid,
-            mc.origin,
-            m.particle_radius,
-            force_law_struct(m, s),
-            mc.interval_dt,
-            int(first),
-            int(mc.config.pressure_force and mc.config.pressure_gradient_force),
-            s.particle_x,
-            faces(w, wc.velocity_pad),
-            faces(w, wc.pressure_gradient_pad),
-            flat(w, wc.porosity_pad),
-        ],
-        outputs=[fluid_at_particles(s)],
-        device=m.device,
+    out = pad(m, s, w)
+    out.append(
+        ops.Launch(
+            sample_fluid,
+            dim=m.particle_count,
+            inputs=[
+                m.fluid.mac_grid,
+                mc.origin,
+                m.particle_radius,
+                force_law_struct(m, s),
+                mc.interval_dt,
+                int(first),
+                int(mc.config.pressure_force and mc.config.pressure_gradient_force),
+                s.particle_x,
+                faces(w, wc.velocity_pad),
+                faces(w, wc.pressure_gradient_pad),
+                flat(w, wc.porosity_pad),
+            ],
+            outputs=[fluid_at_particles(s)],
+            device=m.device,
+        )
     )
     if mc.config.drag_exchange == "implicit":
-        sample_drag_rate(m, s, w)
+        out += sample_drag_rate(m, s, w)
+    return out
 
 
-def sample_drag_rate(m, s, w) -> None:
+def sample_drag_rate(m, s, w) -> list:
     """The fluid's drag rate lambda at each particle (kernels/coupling.py: scatter_drag_rate, pad_drag_rate,
     gather_drag_rate), from the sample just taken; the exchange pads are left empty."""
+    out = []
     mc, wc = m.coupling, w.coupling
     law = force_law_struct(m, s)
     for a in wc.drag_rate_face:
-        ops.zero(a)
-    ops.launch(
-        scatter_drag_rate,
-        dim=m.particle_count,
-        inputs=[m.fluid.mac_grid, mc.origin, m.particle_radius, law, s.particle_x, s.particle_v, fluid_at_particles(s)],
-        outputs=[faces(w, wc.source_pad)],
-        device=m.device,
-    )
-    ops.launch(
-        fold_exchange,
-        dim=mc.face_pad_total,
-        inputs=[mc.pad_maps],
-        outputs=[faces(w, wc.source_pad), faces(w, wc.drag_rate_face)],
-        device=m.device,
-    )
-    ops.launch(
-        pad_drag_rate,
-        dim=mc.face_pad_total,
-        inputs=[m.fluid.mac_grid, mc.pad_maps, faces(w, wc.drag_rate_face), faces(w, s.fluid.face_porosity)],
-        outputs=[faces(w, wc.drag_rate_pad)],
-        device=m.device,
-    )
-    ops.launch(
-        gather_drag_rate,
-        dim=m.particle_count,
-        inputs=[m.fluid.mac_grid, mc.origin, s.particle_x, faces(w, wc.drag_rate_pad)],
-        outputs=[fluid_at_particles(s)],
-        device=m.device,
-    )
+        out.append(ops.Zero(a))
+    return out + [
+        ops.Launch(
+            scatter_drag_rate,
+            dim=m.particle_count,
+            inputs=[
+                m.fluid.mac_grid,
+                mc.origin,
+                m.particle_radius,
+                law,
+                s.particle_x,
+                s.particle_v,
+                fluid_at_particles(s),
+            ],
+            outputs=[faces(w, wc.source_pad)],
+            device=m.device,
+        ),
+        ops.Launch(
+            fold_exchange,
+            dim=mc.face_pad_total,
+            inputs=[mc.pad_maps],
+            outputs=[faces(w, wc.source_pad), faces(w, wc.drag_rate_face)],
+            device=m.device,
+        ),
+        ops.Launch(
+            pad_drag_rate,
+            dim=mc.face_pad_total,
+            inputs=[m.fluid.mac_grid, mc.pad_maps, faces(w, wc.drag_rate_face), faces(w, s.fluid.face_porosity)],
+            outputs=[faces(w, wc.drag_rate_pad)],
+            device=m.device,
+        ),
+        ops.Launch(
+            gather_drag_rate,
+            dim=m.particle_count,
+            inputs=[m.fluid.mac_grid, mc.origin, s.particle_x, faces(w, wc.drag_rate_pad)],
+            outputs=[fluid_at_particles(s)],
+            device=m.device,
+        ),
+    ]
 
 
 # ---------------------------------------------------------------------- host checks and output
@@ -487,35 +512,45 @@ def check(m, s) -> None:
 def compute_solid_volume(
     grid, model, state, cell_solid, weight=None, periodic=(0, 0, 0), select=SELECT_ALL, base=None, shift=None
 ) -> None:
+    """:func:`solid_volume`, run now."""
+    ops.run(solid_volume(grid, model, state, cell_solid, weight, periodic, select, base, shift))
+
+
+def solid_volume(
+    grid, model, state, cell_solid, weight=None, periodic=(0, 0, 0), select=SELECT_ALL, base=None, shift=None
+) -> list:
     """Set ``cell_solid`` (float64 [m^3], shape of the grid) to zero, or to a copy of ``base``, and add
     the share of every particle of ``select`` (SELECT_*); with ``weight`` (one float per particle)
     each share is multiplied by the particle's weight; ``periodic`` (3 flags) marks the axes whose
     volume wraps round instead of folding into the boundary cells; with ``shift`` (a device array of
     one ``wp.vec3d`` [m]) every particle counts as if it sat at x - shift."""
+    out = []
     if base is None:
-        ops.zero(cell_solid)
+        out.append(ops.Zero(cell_solid))
     else:
-        ops.copy(cell_solid, base)
-    ops.launch(
-        accumulate_solid_volume,
-        dim=model.particle_count,
-        inputs=[
-            wp.vec3d(*grid.origin),
-            wp.vec3d(*grid.spacing),
-            wp.vec3d(*[1.0 / h for h in grid.spacing]),
-            wp.vec3i(*grid.shape),
-            wp.vec3i(*[int(v) for v in periodic]),
-            model.particle_radius,
-            model.particle_fixed,
-            model.particle_prescribed_velocity,
-            int(weight is not None),
-            int(select),
-            int(shift is not None),
-            state.particle_x,
-            state.particle_x_residual,
-            model.particle_radius if weight is None else weight,
-            shift,  # (None: a null array, never read)
-        ],
-        outputs=[cell_solid],
-        device=model.device,
-    )
+        out.append(ops.Copy(cell_solid, base))
+    return out + [
+        ops.Launch(
+            accumulate_solid_volume,
+            dim=model.particle_count,
+            inputs=[
+                wp.vec3d(*grid.origin),
+                wp.vec3d(*grid.spacing),
+                wp.vec3d(*[1.0 / h for h in grid.spacing]),
+                wp.vec3i(*grid.shape),
+                wp.vec3i(*[int(v) for v in periodic]),
+                model.particle_radius,
+                model.particle_fixed,
+                model.particle_prescribed_velocity,
+                int(weight is not None),
+                int(select),
+                int(shift is not None),
+                state.particle_x,
+                state.particle_x_residual,
+                model.particle_radius if weight is None else weight,
+                shift,  # (None: a null array, never read)
+            ],
+            outputs=[cell_solid],
+            device=model.device,
+        ),
+    ]

@@ -81,36 +81,41 @@ def start_neighbors(model, skin: float, search: str, capacity: int) -> NeighborL
     )
 
 
-def build_neighbors(model, state):
-    """Rebuild ``state.neighbors`` (from all pairs, or binning into the cell list and then the list:
+def build_neighbors(model, state) -> list:
+    """The rebuild of ``state.neighbors`` (from all pairs, or binning into the cell list and then the list:
     ``neighbors.all_pairs``).  Kernels only: it runs inside a conditional graph node."""
     neighbors, overflow = state.neighbors, state.overflow
     cells = neighbors.cells
+    binning = []
     if not neighbors.all_pairs:
-        ops.launch(clear_cells, dim=cells.count.shape[0], outputs=[cells.count], device=model.device)
-        ops.launch(
-            bin_particles,
+        binning = [
+            ops.Launch(clear_cells, dim=cells.count.shape[0], outputs=[cells.count], device=model.device),
+            ops.Launch(
+                bin_particles,
+                dim=model.particle_count,
+                inputs=[state.particle_x],
+                outputs=[_cells(state), overflow],
+                device=model.device,
+            ),
+        ]
+    return binning + [
+        ops.Launch(
+            build_neighbor_list,
             dim=model.particle_count,
-            inputs=[state.particle_x],
-            outputs=[_cells(state), overflow],
+            inputs=[
+                int(neighbors.all_pairs),
+                model.particle_count,
+                model.particle_radius,
+                model.particle_fixed,
+                neighbors.skin,
+                neighbors.capacity,
+                _cells(state),
+                state.particle_x,
+            ],
+            outputs=[neighbors.count, neighbors.indices, neighbors.x_ref, neighbors.rebuild_flag, overflow],
             device=model.device,
         )
-    ops.launch(
-        build_neighbor_list,
-        dim=model.particle_count,
-        inputs=[
-            int(neighbors.all_pairs),
-            model.particle_count,
-            model.particle_radius,
-            model.particle_fixed,
-            neighbors.skin,
-            neighbors.capacity,
-            _cells(state),
-            state.particle_x,
-        ],
-        outputs=[neighbors.count, neighbors.indices, neighbors.x_ref, neighbors.rebuild_flag, overflow],
-        device=model.device,
-    )
+    ]
 
 
 def _cells(state) -> CellSlots:
@@ -126,9 +131,9 @@ def _cells(state) -> CellSlots:
     )
 
 
-def update_neighbors(m, s, w):
+def update_neighbors(m, s, w) -> list:
     """Stage 1: rebuild the neighbour list on the device when the displacement check asked for it."""
-    ops.capture_if(s.neighbors.rebuild_flag, on_true=lambda: build_neighbors(m, s))
+    return [ops.If(s.neighbors.rebuild_flag, on_true=build_neighbors(m, s))]
 
 
 # ---------------------------------------------------------------------- 2 contacts
@@ -186,7 +191,7 @@ def no_cell_force(device) -> SimpleNamespace:
     )
 
 
-def eval_contacts(m, s, w, parity: int, cell_forces: bool = False):
+def eval_contacts(m, s, w, parity: int, cell_forces: bool = False) -> list:
     """Stage 2: launch the kernel ``eval_contacts`` (or, with ``w.contact_lanes`` set, ``eval_contact_lanes``
     and ``merge_contact_lanes``; kernels/contact.py); ``parity`` selects the history buffer to read.
 
@@ -195,10 +200,11 @@ def eval_contacts(m, s, w, parity: int, cell_forces: bool = False):
     """
     contacts = s.contacts
     src, dst = contacts.buffers[parity], contacts.buffers[1 - parity]
+    cleared = []
     if cell_forces:
         mc = m.coupling
         origin, inv_spacing, shape, cell_sum = mc.origin, mc.inv_spacing, mc.cell_shape, s.coupling.cell_force
-        ops.zero(cell_sum)
+        cleared = [ops.Zero(cell_sum)]
     else:
         blank = w.no_cell_force
         origin, inv_spacing, shape, cell_sum = blank.origin, blank.inv_spacing, blank.shape, blank.sum
@@ -218,74 +224,81 @@ def eval_contacts(m, s, w, parity: int, cell_forces: bool = False):
     results = [_history(s, dst), s.particle_f, s.particle_torque, s.particle_overlap]
     lanes = w.contact_lanes
     if lanes is None:
-        ops.launch(
-            eval_contacts_kernel,
-            dim=m.particle_count,
-            inputs=common,
-            outputs=[cell_sum, *results, s.overflow],
+        return cleared + [
+            ops.Launch(
+                eval_contacts_kernel,
+                dim=m.particle_count,
+                inputs=common,
+                outputs=[cell_sum, *results, s.overflow],
+                device=m.device,
+            )
+        ]
+    return cleared + [
+        ops.Launch(
+            eval_contact_lanes,
+            dim=m.particle_count * lanes.lanes,
+            inputs=[*common, s.particle_overlap],
+            outputs=[cell_sum, lanes.partner, lanes.xi, lanes.sums],
             device=m.device,
-        )
-        return
-    ops.launch(
-        eval_contact_lanes,
-        dim=m.particle_count * lanes.lanes,
-        inputs=[*common, s.particle_overlap],
-        outputs=[cell_sum, lanes.partner, lanes.xi, lanes.sums],
-        device=m.device,
-    )
-    ops.launch(
-        merge_contact_lanes,
-        dim=m.particle_count,
-        inputs=[m.particle_count, contacts.capacity, lanes.partner, lanes.xi, lanes.sums],
-        outputs=[*results, s.overflow],
-        device=m.device,
-    )
+        ),
+        ops.Launch(
+            merge_contact_lanes,
+            dim=m.particle_count,
+            inputs=[m.particle_count, contacts.capacity, lanes.partner, lanes.xi, lanes.sums],
+            outputs=[*results, s.overflow],
+            device=m.device,
+        ),
+    ]
 
 
 # ---------------------------------------------------------------------- 3 + 4 fluid forces, integration; the clock
-def integrate(m, s, w):
-    """Stages 3 + 4: launch the leapfrog update of every particle, with the fluid forces of ``m.coupling``
-    (if any) from the fluid the particles sampled after the last fluid step."""
+def integrate(m, s, w) -> list:
+    """Stages 3 + 4: the leapfrog update of every particle, with the fluid forces of ``m.coupling`` (if
+    any) from the fluid the particles sampled after the last fluid step."""
     neighbors = s.neighbors
-    ops.launch(
-        integrate_particles,
-        dim=m.particle_count,
-        inputs=[
-            m.particle_inv_mass,
-            m.particle_inv_inertia,
-            m.particle_fixed,
-            m.particle_prescribed_velocity,
-            m.particle_radius,
-            m.opt.gravity,
-            0.5 * neighbors.skin,
-            force_law_struct(m, s),
-            step_clock(s),
-            s.particle_f,
-            s.particle_torque,
-            neighbors.x_ref,
-            fluid_at_particles(s),
-        ],
-        outputs=[_motion(s), s.particle_exchange_impulse, neighbors.rebuild_flag],
-        device=m.device,
-    )
+    return [
+        ops.Launch(
+            integrate_particles,
+            dim=m.particle_count,
+            inputs=[
+                m.particle_inv_mass,
+                m.particle_inv_inertia,
+                m.particle_fixed,
+                m.particle_prescribed_velocity,
+                m.particle_radius,
+                m.opt.gravity,
+                0.5 * neighbors.skin,
+                force_law_struct(m, s),
+                step_clock(s),
+                s.particle_f,
+                s.particle_torque,
+                neighbors.x_ref,
+                fluid_at_particles(s),
+            ],
+            outputs=[_motion(s), s.particle_exchange_impulse, neighbors.rebuild_flag],
+            device=m.device,
+        )
+    ]
 
 
-def tick(m, s, w):
-    """The clock: launch the one-thread update of ``s.clock`` at the end of a step (time, a(t), the table)."""
-    ops.launch(advance_clock, dim=1, outputs=[step_clock(s)], device=m.device)
+def tick(m, s, w) -> list:
+    """The clock: the one-thread update of ``s.clock`` at the end of a step (time, a(t), the table)."""
+    return [ops.Launch(advance_clock, dim=1, outputs=[step_clock(s)], device=m.device)]
 
 
 # ---------------------------------------------------------------------- the frames' health check
-def measure(model, state, overlap_out, finite_out) -> None:
+def measure(model, state, overlap_out, finite_out) -> list:
     """Per particle: its largest overlap (a fraction of the smaller radius) into ``overlap_out``, 1 into
     ``finite_out`` where x, v and omega are finite."""
-    ops.launch(
-        measure_state,
-        dim=model.particle_count,
-        inputs=[contact_model(model, state), _motion(state), _neighbors(state), state.neighbors.capacity],
-        outputs=[overlap_out, finite_out],
-        device=model.device,
-    )
+    return [
+        ops.Launch(
+            measure_state,
+            dim=model.particle_count,
+            inputs=[contact_model(model, state), _motion(state), _neighbors(state), state.neighbors.capacity],
+            outputs=[overlap_out, finite_out],
+            device=model.device,
+        )
+    ]
 
 
 def check_initial_overlap(sim, limit: float) -> None:
@@ -295,8 +308,7 @@ def check_initial_overlap(sim, limit: float) -> None:
     from .errors import ConfigError
 
     m, s = sim.model, sim.state_data
-    build_neighbors(m, s)
-    eval_contacts(m, s, sim.work, 0, cell_forces=m.coupling is not None)
+    ops.run(build_neighbors(m, s) + eval_contacts(m, s, sim.work, 0, cell_forces=m.coupling is not None))
     need = s.overflow.numpy().copy()
     if need.any():
         grow(sim, *need.tolist())

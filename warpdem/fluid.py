@@ -312,7 +312,7 @@ class FluidSolver:
             raise SimulationError("FluidSolver.set_dt must be called before step()")
         self.clock = clock
         m, w = SimpleNamespace(fluid=self.model), SimpleNamespace(fluid=self.work)
-        advance(m, SimpleNamespace(fluid=self.state if state is None else state), w)
+        ops.run(advance(m, SimpleNamespace(fluid=self.state if state is None else state), w))
 
     # ------------------------------------------------------------------ host set-up
     def _impose_boundary_velocity(self, arrays: list[np.ndarray]) -> None:

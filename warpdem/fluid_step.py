@@ -202,18 +202,21 @@ def interior_face_count(shape) -> int:
 
 
 # ---------------------------------------------------------------------- 6-7 one fluid step
-def advance(m, s, w) -> None:
+def advance(m, s, w) -> list:
     """Stages 6 and 7 over the fluid interval: predictor + HSMAC, once per substep (at the end of the last,
     face_porosity_prev = face_porosity)."""
+    out = []
     for sub in range(m.fluid.substeps):
-        predict(m, s, w, sub)  # 6 predictor: u* of every free face
-        hsmac(m, s, w, commit_porosity=sub == m.fluid.substeps - 1)  # 7 HSMAC
+        out += predict(m, s, w, sub)  # 6 predictor: u* of every free face
+        out += hsmac(m, s, w, commit_porosity=sub == m.fluid.substeps - 1)  # 7 HSMAC
+    return out
 
 
 # ---------------------------------------------------------------------- 6 predictor
-def predict(m, s, w, sub: int = 0) -> None:
-    """Launch the predictor of every free face of ``s.fluid`` into ``w.fluid.velocity_star`` (held faces
+def predict(m, s, w, sub: int = 0) -> list:
+    """The predictor of every free face of ``s.fluid`` into ``w.fluid.velocity_star`` (held faces
     untouched); substep ``sub`` (the first starts from the porosities of the last fluid step's end)."""
+    out = []
     fm, fs, fw = m.fluid, s.fluid, w.fluid
     eps_old = fs.face_porosity_prev if sub == 0 else fs.face_porosity
     common = [
@@ -231,32 +234,37 @@ def predict(m, s, w, sub: int = 0) -> None:
     outputs = [faces(w, fw.velocity_star), _speed_bits(w, fs.max_speed)]
     if fm.predict_box is not None:
         box = fm.predict_box
-        ops.launch(
-            predict_interior,
-            dim=(3 * box[0], box[1], box[2]),
-            inputs=[fm.mac_grid, fm.ghost_maps, box[0], fm.scheme_id, *common],
-            outputs=outputs,
-            device=fm.device,
+        out.append(
+            ops.Launch(
+                predict_interior,
+                dim=(3 * box[0], box[1], box[2]),
+                inputs=[fm.mac_grid, fm.ghost_maps, box[0], fm.scheme_id, *common],
+                outputs=outputs,
+                device=fm.device,
+            )
         )
     if fm.predict_faces.shape[0] > 0:
-        ops.launch(
-            predict_listed,
-            dim=fm.predict_faces.shape[0],
-            inputs=[fm.mac_grid, fm.ghost_maps, fm.predict_faces, fm.scheme_id, *common],
-            outputs=outputs,
-            device=fm.device,
+        out.append(
+            ops.Launch(
+                predict_listed,
+                dim=fm.predict_faces.shape[0],
+                inputs=[fm.mac_grid, fm.ghost_maps, fm.predict_faces, fm.scheme_id, *common],
+                outputs=outputs,
+                device=fm.device,
+            )
         )
+    return out
 
 
 # ---------------------------------------------------------------------- 7 HSMAC
-def hsmac_sweep(m, s, w) -> None:
+def hsmac_sweep(m, s, w) -> list:
     """One HSMAC sweep over every cell (2 launches: red then black, or the Jacobi cell and face passes)."""
     fm, c, fw = m.fluid, m.fluid.config, w.fluid
     vel, eps = faces(w, s.fluid.face_velocity), faces(w, s.fluid.face_porosity)
     if fm.red_black:
         nx, ny, nz = fm.cell_shape
-        for color in (0, 1):
-            ops.launch(
+        return [
+            ops.Launch(
                 hsmac_cell_red_black,
                 dim=((nx + 1) // 2) * ny * nz,
                 inputs=[
@@ -272,83 +280,87 @@ def hsmac_sweep(m, s, w) -> None:
                 outputs=[vel, flat(w, fw.dp_step)],
                 device=fm.device,
             )
-        return
-    ops.launch(
-        hsmac_cell_jacobi,
-        dim=fm.cells,
-        inputs=[fm.mac_grid, fm.relaxation, c.density, c.inverse_bulk_modulus, fm.dt, vel, eps]
-        + [flat(w, fw.cell_source)],
-        outputs=[flat(w, fw.dp_step), flat(w, fw.dp_sweep)],
-        device=fm.device,
-    )
-    ops.launch(
-        hsmac_face_jacobi,
-        dim=fm.nodes,
-        inputs=[fm.mac_grid, fm.ghost_maps, c.density, fm.dt, flat(w, fw.dp_sweep)],
-        outputs=[vel],
-        device=fm.device,
-    )
+            for color in (0, 1)
+        ]
+    return [
+        ops.Launch(
+            hsmac_cell_jacobi,
+            dim=fm.cells,
+            inputs=[fm.mac_grid, fm.relaxation, c.density, c.inverse_bulk_modulus, fm.dt, vel, eps]
+            + [flat(w, fw.cell_source)],
+            outputs=[flat(w, fw.dp_step), flat(w, fw.dp_sweep)],
+            device=fm.device,
+        ),
+        ops.Launch(
+            hsmac_face_jacobi,
+            dim=fm.nodes,
+            inputs=[fm.mac_grid, fm.ghost_maps, c.density, fm.dt, flat(w, fw.dp_sweep)],
+            outputs=[vel],
+            device=fm.device,
+        ),
+    ]
 
 
-def _check(m, s, w, sweeps: int) -> None:
+def _check(m, s, w, sweeps: int) -> list:
     fm = m.fluid
-    ops.launch(
-        hsmac_check,
-        dim=1,
-        inputs=[fm.tolerance, fm.config.max_iterations, sweeps, fm.residual_slots],
-        outputs=[w.fluid.residual_scratch, s.fluid.solver_stats, s.fluid.solver_residuals, w.fluid.hsmac_condition],
-        device=fm.device,
-    )
+    return [
+        ops.Launch(
+            hsmac_check,
+            dim=1,
+            inputs=[fm.tolerance, fm.config.max_iterations, sweeps, fm.residual_slots],
+            outputs=[w.fluid.residual_scratch, s.fluid.solver_stats, s.fluid.solver_residuals, w.fluid.hsmac_condition],
+            device=fm.device,
+        ),
+    ]
 
 
-def measure_residual(m, s, w) -> None:
+def _continuity(m) -> list:
+    """What the residual of the continuity equation reads first: grid, residual slots, rho, 1/K, dt."""
+    fm = m.fluid
+    return [fm.mac_grid, fm.residual_slots, fm.config.density, fm.config.inverse_bulk_modulus, fm.dt]
+
+
+def measure_residual(m, s, w) -> list:
     """max_c |R_c| / eps_c of ``s.fluid`` into ``w.fluid.residual_scratch`` (float bits, per slot)."""
-    fm, c, fw = m.fluid, m.fluid.config, w.fluid
-    ops.launch(
-        hsmac_residual,
-        dim=fm.cells,
-        inputs=[
-            fm.mac_grid,
-            fm.residual_slots,
-            c.density,
-            c.inverse_bulk_modulus,
-            fm.dt,
-            faces(w, s.fluid.face_velocity),
-            faces(w, s.fluid.face_porosity),
-            flat(w, fw.cell_source),
-            flat(w, fw.dp_step),
-        ],
-        outputs=[fw.residual_scratch],
-        device=fm.device,
-    )
+    fw = w.fluid
+    velocity, porosity = faces(w, s.fluid.face_velocity), faces(w, s.fluid.face_porosity)
+    return [
+        ops.Launch(
+            hsmac_residual,
+            dim=m.fluid.cells,
+            inputs=[*_continuity(m), velocity, porosity, flat(w, fw.cell_source), flat(w, fw.dp_step)],
+            outputs=[fw.residual_scratch],
+            device=m.fluid.device,
+        ),
+    ]
 
 
-def _block(m, s, w) -> None:
-    for _ in range(m.fluid.config.check_interval):
-        hsmac_sweep(m, s, w)
-    measure_residual(m, s, w)
-    _check(m, s, w, m.fluid.config.check_interval)
+def _block(m, s, w) -> list:
+    k = m.fluid.config.check_interval
+    return [*(op for _ in range(k) for op in hsmac_sweep(m, s, w)), *measure_residual(m, s, w), *_check(m, s, w, k)]
 
 
-def hsmac(m, s, w, commit_porosity: bool = False) -> None:
+def hsmac(m, s, w, commit_porosity: bool = False) -> list:
     """Take u* (``w.fluid.velocity_star``) into ``s.fluid`` and sweep until max_c |R_c| / eps_c <= tolerance
     or max_iterations (checked every k sweeps on the device); then p += p - p^n and, with
     ``commit_porosity``, face_porosity_prev = face_porosity."""
-    fm, c, fs, fw = m.fluid, m.fluid.config, s.fluid, w.fluid
-    ops.launch(
+    fm, fs, fw = m.fluid, s.fluid, w.fluid
+    begin = ops.Launch(
         hsmac_begin,
         dim=fm.nodes,
-        inputs=[fm.mac_grid, fm.residual_slots, c.density, c.inverse_bulk_modulus, fm.dt, faces(w, fw.velocity_star)]
-        + [faces(w, fs.face_porosity), flat(w, fw.cell_source)],
+        inputs=[*_continuity(m), faces(w, fw.velocity_star), faces(w, fs.face_porosity), flat(w, fw.cell_source)],
         outputs=[faces(w, fs.face_velocity), flat(w, fw.dp_step), fw.residual_scratch, fs.solver_stats],
         device=fm.device,
     )
-    _check(m, s, w, 0)
-    ops.capture_while(fw.hsmac_condition, lambda: _block(m, s, w))
-    ops.launch(
-        hsmac_finish,
-        dim=fm.nodes,
-        inputs=[fm.mac_grid, int(commit_porosity), flat(w, fw.dp_step), faces(w, fs.face_porosity)],
-        outputs=[flat(w, fs.cell_p_rel), faces(w, fs.face_porosity_prev)],
-        device=fm.device,
-    )
+    return [
+        begin,
+        *_check(m, s, w, 0),
+        ops.While(fw.hsmac_condition, _block(m, s, w)),
+        ops.Launch(
+            hsmac_finish,
+            dim=fm.nodes,
+            inputs=[fm.mac_grid, int(commit_porosity), flat(w, fw.dp_step), faces(w, fs.face_porosity)],
+            outputs=[flat(w, fs.cell_p_rel), faces(w, fs.face_porosity_prev)],
+            device=fm.device,
+        ),
+    ]

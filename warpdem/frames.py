@@ -134,18 +134,20 @@ def frame_arrays(sim, full: bool) -> dict[str, wp.array]:
     return arrays
 
 
-def health_launches(sim, buffers: tuple, _count: int = 1, _first: int = 0) -> None:
-    """The device part of ``Simulation.health()`` (launches only, recordable): the neighbour list rebuilt
-    when its flag is set, the measure into ``buffers`` (overlap, finite), the peak overlap since the last
-    frame copied into ``buffers[2]`` and reset."""
+def health_program(sim, buffers: tuple, _first: int = 0, _count: int = 1) -> list:
+    """The device part of ``Simulation.health()`` as data: the neighbour list rebuilt when its flag is
+    set, the measure into ``buffers`` (overlap, finite), the peak overlap since the last frame copied
+    into ``buffers[2]`` and reset."""
     from .dem import measure, update_neighbors
 
     m, s = sim.model, sim.state_data
     overlap, finite, peak = buffers
-    update_neighbors(m, s, sim.work)
-    measure(m, s, overlap, finite)
-    ops.copy(peak, s.particle_overlap)
-    ops.zero(s.particle_overlap)
+    return [
+        *update_neighbors(m, s, sim.work),
+        *measure(m, s, overlap, finite),
+        ops.Copy(peak, s.particle_overlap),
+        ops.Zero(s.particle_overlap),
+    ]
 
 
 def health(sim):
@@ -168,18 +170,18 @@ def health(sim):
         if not (need[0] or need[2]):
             return SimpleNamespace(overlap=ids(overlap), peak=ids(peak), finite=ids(finite))
         grow(sim, int(need[0]), 0, int(need[2]))  # the frame's rebuilt list is incomplete
-        build_neighbors(m, s)
+        ops.run(build_neighbors(m, s))
     else:
         peak = None
         if s.neighbors.rebuild_flag.numpy()[0]:
-            build_neighbors(m, s)
+            ops.run(build_neighbors(m, s))
             need = s.overflow.numpy().copy()
             if need[0] or need[2]:  # the list would be incomplete: grow and rebuild
                 grow(sim, int(need[0]), 0, int(need[2]))
-                build_neighbors(m, s)
+                ops.run(build_neighbors(m, s))
     overlap = wp.empty(m.particle_count, dtype=real, device=m.device)
     finite = wp.empty(m.particle_count, dtype=int, device=m.device)
-    measure(m, s, overlap, finite)
+    ops.run(measure(m, s, overlap, finite))
     if peak is None:
         peak = s.particle_overlap.numpy().copy()
         ops.zero(s.particle_overlap)
@@ -271,7 +273,7 @@ class FrameGather:
         key = ("measure", *((s.uid, s.layout_version) for s in sims))
         if key not in self._plans:
             try:
-                launches = [functools.partial(health_launches, s, self._buffers(s)) for s in sims]
+                launches = [functools.partial(health_program, s, self._buffers(s)) for s in sims]
                 parts = batched_wide(launches, 1, self.device)
                 plans = [([sims[k] for k in members], plan) for members, plan in parts]
             except UnsupportedStep as exc:  # each world's measure launched by itself
@@ -283,7 +285,7 @@ class FrameGather:
         plans = self._plans[key]
         if plans is None:
             for s in sims:
-                health_launches(s, self._buffers(s))
+                ops.run(health_program(s, self._buffers(s)))
             return
         for _worlds, plan in plans:
             plan.launch(0, 1)

@@ -1,22 +1,19 @@
-"""The device operations a step is made of: kernel launches, copies, zero and fill, and the device-side
-conditional and loop.
+"""The device operations a step is made of, as data: kernel launches, copies, zero and fill, and the
+device-side conditional and loop.
 
-Each call goes straight to Warp, except while :func:`recording` is active on the calling thread: then
-nothing runs and the operation, with its arguments, is appended to the recording; a conditional records
-both branches and a loop its body.  A recording is the step as data (``warpdem.step.program``):
-:func:`run` runs it again (what a captured graph holds), the persistent step kernel and the wide launches
-over worlds are written from it.  The step's
-code (the stage launchers of ``warpdem.kernels``, the solvers' step methods, ``Simulation``) calls
-these instead of Warp's own, so the persistent step kernel sees every operation of a step without
-intercepting Warp; ``tests/test_architecture.py`` checks that those modules call no launch-like Warp
-function directly.
+A stage launcher returns the operations it makes (``[Launch(...), ...]``); ``warpdem.step.program``
+joins them into the steps' program, the step as data.  :func:`run` runs a program through Warp
+(graph-capturable: what a captured graph holds); the persistent step kernel (``warpdem/persistent.py``)
+and the wide launches over worlds (``warpdem/wide.py``) are made from the same lists.  Set-up code
+that launches once, outside any step, calls :func:`launch`, :func:`copy`, :func:`zero` and
+:func:`fill`, which run at once.  The step's modules (the stage launchers, the solvers, ``Simulation``)
+call these instead of Warp's own: ``tests/test_architecture.py`` checks that they call no launch-like
+Warp function directly.
 """
 
 from __future__ import annotations
 
 import inspect
-import threading
-from contextlib import contextmanager
 
 import numpy as np
 import warp as wp
@@ -34,159 +31,102 @@ PYTHON_SCALARS = {int: wp.int32, float: wp.float32, bool: wp.bool}
 
 
 class Launch:
-    def __init__(self, kernel, dim, args, device=None):
-        self.kernel, self.dim, self.args, self.device = kernel, dim, args, device
+    """``wp.launch(kernel, dim, inputs, outputs, device)``: ``args`` the inputs then the outputs."""
+
+    def __init__(self, kernel, dim, inputs=(), outputs=(), device=None):
+        self.kernel, self.device = kernel, device
+        self.dim = (int(dim),) if np.isscalar(dim) else tuple(int(d) for d in dim)
+        self.args = [*inputs, *outputs]
 
 
 class Zero:
+    """``array.zero_()``."""
+
     def __init__(self, array):
         self.array = array
 
 
 class Fill:
+    """``array.fill_(value)``."""
+
     def __init__(self, array, value):
         self.array, self.value = array, value
 
 
 class Copy:
-    def __init__(self, dest, src, dest_offset, src_offset, count):
-        self.dest, self.src, self.dest_offset, self.src_offset, self.count = dest, src, dest_offset, src_offset, count
+    """``wp.copy(dest, src, dest_offset, src_offset, count)`` (``count`` 0: all of ``src``)."""
+
+    def __init__(self, dest, src, dest_offset: int = 0, src_offset: int = 0, count: int = 0):
+        self.dest, self.src = dest, src
+        self.dest_offset, self.src_offset, self.count = int(dest_offset), int(src_offset), int(count) or int(src.size)
 
 
 class If:
-    def __init__(self, condition, on_true, on_false):
-        self.condition, self.on_true, self.on_false = condition, on_true, on_false
+    """``wp.capture_if(condition, ...)``: the operations ``on_true`` (else ``on_false``) when the device
+    flag ``condition`` (an int32 array) is set."""
+
+    def __init__(self, condition, on_true=(), on_false=()):
+        self.condition, self.on_true, self.on_false = condition, list(on_true), list(on_false)
 
 
 class While:
+    """``wp.capture_while(condition, ...)``: the operations ``body`` while the device flag ``condition``
+    is set."""
+
     def __init__(self, condition, body):
-        self.condition, self.body = condition, body
+        self.condition, self.body = condition, list(body)
 
 
-_local = threading.local()
-
-
-def _stack() -> list | None:
-    return getattr(_local, "stack", None)
-
-
-@contextmanager
-def recording():
-    """Record instead of run, on this thread: yields the list the operations are appended to.  A recording
-    inside another takes the operations of its block; the outer one goes on after it."""
-    before = _stack()
-    _local.stack = [[]]
-    try:
-        yield _local.stack[0]
-    finally:
-        _local.stack = before
-
-
-def _nested(fn) -> list:
-    stack = _stack()
-    stack.append([])
-    try:
-        if fn is not None:
-            if not callable(fn):
-                raise TypeError("a recorded conditional or loop needs a callable body, not a captured graph")
-            fn()
-    finally:
-        ops = stack.pop()
-    return ops
-
-
-def launch(kernel, dim, inputs=(), outputs=(), device=None) -> None:
-    """``wp.launch(kernel, dim, inputs, outputs, device)``."""
-    stack = _stack()
-    if stack is None:
-        wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=device)
-        return
-    dims = (int(dim),) if np.isscalar(dim) else tuple(int(d) for d in dim)
-    stack[-1].append(Launch(kernel, dims, [*inputs, *outputs], device))
-
-
-def copy(dest, src, dest_offset: int = 0, src_offset: int = 0, count: int = 0) -> None:
-    """``wp.copy(dest, src, dest_offset, src_offset, count)``."""
-    stack = _stack()
-    if stack is None:
-        wp.copy(dest, src, dest_offset, src_offset, count)
-        return
-    stack[-1].append(Copy(dest, src, int(dest_offset), int(src_offset), int(count) or int(src.size)))
-
-
-def zero(array) -> None:
-    """``array.zero_()``."""
-    stack = _stack()
-    if stack is None:
-        array.zero_()
-    else:
-        stack[-1].append(Zero(array))
-
-
-def fill(array, value) -> None:
-    """``array.fill_(value)``."""
-    stack = _stack()
-    if stack is None:
-        array.fill_(value)
-    else:
-        stack[-1].append(Fill(array, value))
-
-
-def capture_if(condition, on_true=None, on_false=None) -> None:
-    """``wp.capture_if(condition, on_true, on_false)``: a branch on a device flag (callables)."""
-    stack = _stack()
-    if stack is None:
-        wp.capture_if(condition, on_true=on_true, on_false=on_false)
-    else:
-        stack[-1].append(If(condition, _nested(on_true), _nested(on_false)))
-
-
-def capture_while(condition, body) -> None:
-    """``wp.capture_while(condition, body)``: a loop on a device flag (a callable)."""
-    stack = _stack()
-    if stack is None:
-        wp.capture_while(condition, while_body=body)
-    else:
-        stack[-1].append(While(condition, _nested(body)))
-
-
-def record(launch_steps, count: int) -> list[list]:
-    """The operations of steps 0 .. count - 1, one list per step (``launch_steps(count, first)`` launches
-    through :mod:`warpdem.ops`, which records instead of running inside :func:`warpdem.ops.recording`)."""
-    steps = []
-    for k in range(count):
-        with recording() as recorded:
-            launch_steps(1, k)
-        steps.append(recorded)
-    return steps
+def record(program_of, count: int) -> list[list]:
+    """Steps 0 .. count - 1 of ``program_of(first, count)`` (a program of those steps), one list per step."""
+    return [list(program_of(k, 1)) for k in range(count)]
 
 
 def run(program: list) -> None:
-    """The recorded operations ``program`` (a :func:`recording`'s list) in order, through the functions
-    above: run (graph-capturable: a conditional's and a loop's bodies become their callables), or, inside
-    a recording, recorded again as they are."""
+    """The operations ``program`` in order, through Warp (graph-capturable: a conditional's and a loop's
+    bodies become their callables)."""
     for op in program:
         if isinstance(op, Launch):
-            launch(op.kernel, op.dim, inputs=op.args, device=op.device)
+            wp.launch(op.kernel, dim=op.dim, inputs=op.args, device=op.device)
         elif isinstance(op, Zero):
-            zero(op.array)
+            op.array.zero_()
         elif isinstance(op, Fill):
-            fill(op.array, op.value)
+            op.array.fill_(op.value)
         elif isinstance(op, Copy):
-            copy(op.dest, op.src, op.dest_offset, op.src_offset, op.count)
+            wp.copy(op.dest, op.src, op.dest_offset, op.src_offset, op.count)
         elif isinstance(op, If):
             on_false = (lambda body=op.on_false: run(body)) if op.on_false else None
-            capture_if(op.condition, on_true=lambda body=op.on_true: run(body), on_false=on_false)
+            wp.capture_if(op.condition, on_true=lambda body=op.on_true: run(body), on_false=on_false)
         elif isinstance(op, While):
-            capture_while(op.condition, lambda body=op.body: run(body))
+            wp.capture_while(op.condition, while_body=lambda body=op.body: run(body))
         else:
-            raise TypeError(f"not a recorded operation: {op!r}")
+            raise TypeError(f"not an operation: {op!r}")
+
+
+def launch(kernel, dim, inputs=(), outputs=(), device=None) -> None:
+    """``wp.launch(kernel, dim, inputs, outputs, device)`` now (set-up code)."""
+    wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=device)
+
+
+def copy(dest, src, dest_offset: int = 0, src_offset: int = 0, count: int = 0) -> None:
+    """``wp.copy(dest, src, dest_offset, src_offset, count)`` now (set-up code)."""
+    wp.copy(dest, src, dest_offset, src_offset, count)
+
+
+def zero(array) -> None:
+    """``array.zero_()`` now (set-up code)."""
+    array.zero_()
+
+
+def fill(array, value) -> None:
+    """``array.fill_(value)`` now (set-up code)."""
+    array.fill_(value)
 
 
 def struct(cache: dict, cls, source=None, **fields):
     """The Warp struct ``cls`` holding ``fields`` (a launch argument), kept in ``cache`` under its fields'
     identities: the same object at every launch of the same arrays (a struct is packed once, and the
-    persistent kernel's recording sees one argument), made again when an array is replaced.  The fields
+    persistent kernel's program sees one argument), made again when an array is replaced.  The fields
     not given are ``source``'s attributes of the same names."""
     if source is not None:
         fields = {k: fields[k] if k in fields else getattr(source, k) for k in inspect.get_annotations(cls.cls)}

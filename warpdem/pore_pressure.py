@@ -97,19 +97,21 @@ def check_settings(config: PorePressureConfig | None, fluid_config, coupling_con
         )
 
 
-def generate(m, s, w) -> None:
+def generate(m, s, w) -> list:
     """Stage 5, after the porosity and the gate: the paper's p_ex of this interval into ``s.cell_p_ex``
     (nothing else; nothing in the other models)."""
     if not separate(m.pore_pressure):
-        return
+        return []
     c = s.coupling
-    ops.launch(
-        generate_excess_pressure,
-        dim=s.cell_p_ex.shape,
-        inputs=[wp.float64(m.pore_pressure.bulk_modulus), c.cell_gate, c.cell_delta_porosity],
-        outputs=[s.cell_p_ex],
-        device=m.device,
-    )
+    return [
+        ops.Launch(
+            generate_excess_pressure,
+            dim=s.cell_p_ex.shape,
+            inputs=[wp.float64(m.pore_pressure.bulk_modulus), c.cell_gate, c.cell_delta_porosity],
+            outputs=[s.cell_p_ex],
+            device=m.device,
+        ),
+    ]
 
 
 def excess_pressure(m, s) -> np.ndarray:

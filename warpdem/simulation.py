@@ -115,10 +115,14 @@ class Simulation:
             check_initial_overlap(self, max_initial_overlap)
 
     # ------------------------------------------------------------------ the steps
+    def program(self, first: int, count: int) -> list:
+        """Steps ``first .. first + count - 1`` as data (warpdem/step.py ``program``): what a captured graph
+        holds, and what the persistent kernel and a batch of worlds are made from."""
+        return program(self.model, self.state_data, self.work, first, count)
+
     def launch_steps(self, count: int, first: int) -> None:
-        """Steps ``first .. first + count - 1`` as data (warpdem/step.py ``program``), run: what a captured
-        graph holds, and what the persistent kernel and a batch of worlds are written from."""
-        ops.run(program(self.model, self.state_data, self.work, first, count))
+        """Run steps ``first .. first + count - 1`` (:meth:`program`) launch by launch."""
+        ops.run(self.program(first, count))
 
     def run_launches(self, count: int) -> None:
         """Run ``count`` steps in stretches of ``graph_steps``: a captured graph each, or a launch of the

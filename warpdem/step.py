@@ -3,10 +3,10 @@
 :class:`~warpdem.model.State` (what evolves) and the :class:`Work` (one step's scratch), as MuJoCo Warp's
 ``forward(m, d)`` and Newton's ``step(state_in, state_out, control, contacts, dt)`` read.
 
-A stage launches kernels through :mod:`warpdem.ops` only: launches, zeros, copies, and the device-side
-branch and loop (``ops.capture_if``, ``ops.capture_while``), so that the same function is captured as a
-graph, recorded into the persistent step kernel (warpdem/persistent.py) or launched over many worlds at
-once (warpdem/wide.py).
+A stage returns the operations it makes, as data (:mod:`warpdem.ops`: launches, zeros, fills, copies,
+and the device-side branch and loop, ``ops.If`` and ``ops.While``), so that the same program is run and
+captured as a graph, walked by the persistent step kernel (warpdem/persistent.py) or launched over many
+worlds at once (warpdem/wide.py).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import warp as wp
 
-from . import coupling, dem, fluid_step, ops, pore_pressure
+from . import coupling, dem, fluid_step, pore_pressure
 
 
 @dataclass(frozen=True)
@@ -100,33 +100,32 @@ def fluid_steps_after(m, k: int) -> bool:
 
 
 def program(m, s, w, first: int, count: int) -> list:
-    """Steps ``first .. first + count - 1`` as data: the operations their stages launch, in order
-    (warpdem/ops.py: Launch, Zero, Fill, Copy, If, While), built by the same launchers.  ``ops.run``
-    runs it (a captured graph holds that), and the persistent step kernel and the wide launches over worlds
-    are written from it (warpdem/persistent.py, warpdem/wide.py)."""
-    with ops.recording() as recorded:
-        for k in range(first, first + count):
-            step(m, s, w, k)
-    return recorded
+    """Steps ``first .. first + count - 1`` as data: the operations their stages make, in order
+    (warpdem/ops.py: Launch, Zero, Fill, Copy, If, While).  ``ops.run`` runs it (a captured graph holds
+    that), and the persistent step kernel and the wide launches over worlds are made from it
+    (warpdem/persistent.py, warpdem/wide.py)."""
+    return [op for k in range(first, first + count) for op in step(m, s, w, k)]
 
 
-def step(m, s, w, k: int) -> None:
-    """DEM step number ``k`` (0-based) and, after the last of a fluid interval, the fluid step: launches
-    only (graph-capturable).  The numbers are the stages of docs/architecture.md."""
+def step(m, s, w, k: int) -> list:
+    """DEM step number ``k`` (0-based) and, after the last of a fluid interval, the fluid step: its
+    operations (graph-capturable).  The numbers are the stages of docs/architecture.md."""
     fluid_now = fluid_steps_after(m, k)
     coupled = m.coupling is not None
+    out = []
     if m.particle_count:
-        dem.update_neighbors(m, s, w)  # 1 neighbours (when the skin demands)
-        dem.eval_contacts(m, s, w, k % 2, cell_forces=coupled and fluid_now)  # 2 contacts (+ the gate's sums)
-        dem.integrate(m, s, w)  # 3 fluid forces + 4 leapfrog
+        out += dem.update_neighbors(m, s, w)  # 1 neighbours (when the skin demands)
+        out += dem.eval_contacts(m, s, w, k % 2, cell_forces=coupled and fluid_now)  # 2 contacts (+ the gate's sums)
+        out += dem.integrate(m, s, w)  # 3 fluid forces + 4 leapfrog
     if fluid_now:
         if coupled:
-            coupling.porosity(m, s, w)  # 5 porosity, gate, volume source, momentum exchange
-            pore_pressure.generate(m, s, w)  # 5 the paper's p_ex = -K_w G d(eps)
-        fluid_step.advance(m, s, w)  # 6 predictor + 7 HSMAC, over N dt
+            out += coupling.porosity(m, s, w)  # 5 porosity, gate, volume source, momentum exchange
+            out += pore_pressure.generate(m, s, w)  # 5 the paper's p_ex = -K_w G d(eps)
+        out += fluid_step.advance(m, s, w)  # 6 predictor + 7 HSMAC, over N dt
         if coupled:
-            coupling.sample(m, s, w)  # u, du/dt, grad(p_rel + p_ex), eps at the beads for the next interval
-    dem.tick(m, s, w)  # clock, a(t), the table
+            out += coupling.sample(m, s, w)  # u, du/dt, grad(p_rel + p_ex), eps at the beads for the next interval
+    out += dem.tick(m, s, w)  # clock, a(t), the table
+    return out
 
 
 __all__ = ["Option", "Work", "build", "fluid_steps_after", "program", "step"]

@@ -298,7 +298,7 @@ def _walk(nodes: list):
 
 
 def batched_wide(worlds, period: int, device) -> list[tuple[list[int], "WideSteps"]]:
-    """The worlds (``launch_steps`` callables) as one :class:`WideSteps` per step structure:
+    """The worlds (``program(first, count)`` callables) as one :class:`WideSteps` per step structure:
     [(indices of its worlds, in order), program], the structures in the order of their first world."""
     recorded = [record(f, int(period)) for f in worlds]
     groups: dict = {}

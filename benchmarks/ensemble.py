@@ -14,7 +14,8 @@ all M worlds would take at the measured rate.
 ``--frame-interval`` with the health check, the histories and per-cell records, checkpoints) of M worlds
 in lockstep (:func:`warpdem.ensemble.run_worlds`) for ``--duration`` of shaking, after a warm-up run
 that compiles its kernels: world-steps/s over the frame loop (the worlds' ``shaking_wall_time_s``)
-against the kernel's rate above at the same M, and per frame the wall time of the batched steps, of the
+against the kernel's rate above at the same M (each ``--kernel``: the batch of ``run_worlds``),
+and per frame the wall time of the batched steps, of the
 frames' gather (warpdem/frames.py: the health measure over the worlds, one copy launch, one read-back),
 of the rest (each world's host Python: its health check and on_frame on the host copies), the share of
 the loop's wall time that is not the batched steps, and the device-to-host copies (``wp.array.numpy``)
@@ -109,7 +110,7 @@ def end_to_end(args, module, seeds: int, out: dict) -> list[dict]:
 
     from warpdem.ensemble import run_worlds
 
-    kernel_rate = {r["worlds"]: r["world_steps_per_s"] for r in out.get("worlds", []) if r["kernel"] == "persistent"}
+    kernel_rate = {(r["kernel"], r["worlds"]): r["world_steps_per_s"] for r in out.get("worlds", [])}
     spent = {"advance": 0.0, "read_frames": 0.0, "reads": 0}
     advance, read_frames, numpy = Batch.advance, Batch.read_frames, wp.array.numpy
 
@@ -127,7 +128,7 @@ def end_to_end(args, module, seeds: int, out: dict) -> list[dict]:
         spent["reads"] += 1
         return numpy(a)
 
-    def run(m: int, duration: float, tmp: Path) -> tuple[list, float, list]:
+    def run(m: int, duration: float, tmp: Path, kernel: str) -> tuple[list, float, list]:
         """The M worlds' runs: their summaries, the wall time, and (time, spent) at every lockstep round."""
         tasks = []
         for w in range(m):
@@ -144,7 +145,7 @@ def end_to_end(args, module, seeds: int, out: dict) -> list[dict]:
             tasks.append(functools.partial(module.run, p, folder, args.device, quiet=True, figures=False))
         marks = []
         t0 = time.perf_counter()
-        results = run_worlds(tasks, progress=lambda *_: marks.append((time.perf_counter(), dict(spent))))
+        results = run_worlds(tasks, lambda *_: marks.append((time.perf_counter(), dict(spent))), kernel)
         wall = time.perf_counter() - t0
         failed = [r for r in results if not isinstance(r, dict)]
         if failed:
@@ -152,16 +153,18 @@ def end_to_end(args, module, seeds: int, out: dict) -> list[dict]:
         return results, wall, marks
 
     rows = out["end_to_end"] = []
-    print(f"{'worlds':>6} {'frames':>6} {'kernel ws/s':>12} {'e2e ws/s':>10} {'e2e/kernel':>10} {'steps ms/fr':>11} "
-          f"{'gather ms/fr':>12} {'rest ms/fr':>10} {'frames %':>8} {'reads/fr':>8} {'wall [s]':>8}")  # fmt: skip
+    print(f"{'kernel':>10} {'worlds':>6} {'frames':>6} {'kernel ws/s':>12} {'e2e ws/s':>10} {'e2e/kernel':>10} "
+          f"{'steps ms/fr':>11} {'gather ms/fr':>12} {'rest ms/fr':>10} {'frames %':>8} {'reads/fr':>8} "
+          f"{'wall [s]':>8}")  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
-        run(2, 2 * args.frame_interval, Path(tmp) / "warm-up")  # compiles the batch's and the frames' kernels
-        for m in args.worlds:
+        for kernel, m in [(k, m) for k in args.kernel for m in args.worlds]:
+            if m == args.worlds[0]:  # compiles the batch's and the frames' kernels
+                run(2, 2 * args.frame_interval, Path(tmp) / f"warm-up-{kernel}", kernel)
             Batch.advance, Batch.read_frames = timed("advance", advance), timed("read_frames", read_frames)
             wp.array.numpy = counted
             spent.update(advance=0.0, read_frames=0.0, reads=0)
             try:
-                results, wall, marks = run(m, args.duration, Path(tmp))
+                results, wall, marks = run(m, args.duration, Path(tmp) / kernel, kernel)
             finally:
                 Batch.advance, Batch.read_frames, wp.array.numpy = advance, read_frames, numpy
             # lockstep rounds (a mark at the end of each one's world work): 0 builds the worlds, 1 reads frame 0
@@ -174,10 +177,11 @@ def end_to_end(args, module, seeds: int, out: dict) -> list[dict]:
             loop = t_b - t_a
             rate = m * steps / loop
             row = {
+                "kernel": kernel,
                 "worlds": m,
                 "frames": frames,
                 "steps_per_frame": steps // frames,
-                "kernel_world_steps_per_s": kernel_rate.get(m),
+                "kernel_world_steps_per_s": kernel_rate.get((kernel, m)),
                 "end_to_end_world_steps_per_s": rate,
                 "steps_ms_per_frame": 1e3 * (b["advance"] - a["advance"]) / frames,
                 "gather_ms_per_frame": 1e3 * (b["read_frames"] - a["read_frames"]) / frames,
@@ -187,10 +191,11 @@ def end_to_end(args, module, seeds: int, out: dict) -> list[dict]:
             row["rest_ms_per_frame"] = 1e3 * loop / frames - row["steps_ms_per_frame"] - row["gather_ms_per_frame"]
             row["frames_share"] = 1.0 - row["steps_ms_per_frame"] / (1e3 * loop / frames)  # of the loop's wall time
             rows.append(row)
-            k = kernel_rate.get(m) or float("nan")
+            k = kernel_rate.get((kernel, m)) or float("nan")
             print(
-                f"{m:>6} {frames:>6} {k:>12,.0f} {rate:>10,.0f} {rate / k:>10.2f} {row['steps_ms_per_frame']:>11.1f} "
-                f"{row['gather_ms_per_frame']:>12.2f} {row['rest_ms_per_frame']:>10.1f} "
+                f"{kernel:>10} {m:>6} {frames:>6} {k:>12,.0f} {rate:>10,.0f} {rate / k:>10.2f} "
+                f"{row['steps_ms_per_frame']:>11.1f} {row['gather_ms_per_frame']:>12.2f} "
+                f"{row['rest_ms_per_frame']:>10.1f} "
                 f"{100 * row['frames_share']:>8.1f} {row['device_reads_per_frame']:>8.1f} {wall:>8.1f}",
                 flush=True,
             )

@@ -26,8 +26,8 @@ timeout 180 $B --kernel persistent --block-dim 64 --worlds 1 64 256 1024 --steps
 fi
 if [ "$PART" = e2e ] || [ "$PART" = all ]; then
 # end to end: the scene's own runs of M worlds with their output frames (warpdem/frames.py) against the
-# kernel's rate at the same M; the packings from $PACKINGS/cache (benchmarks/deposit_packings.py)
-WARPDEM_CACHE="$PACKINGS/cache" timeout 240 $B --kernel persistent --block-dim 64 --worlds 16 256 --steps 1000 \
+# kernel's rate at the same M, both ways; the packings from $PACKINGS/cache (benchmarks/deposit_packings.py)
+WARPDEM_CACHE="$PACKINGS/cache" timeout 360 $B --kernel persistent wide --block-dim 64 --worlds 16 256 --steps 1000 \
   --warmup 200 --end-to-end --duration 0.02 $(files slab) --json "$RESULTS/slab-e2e.json"
 # the liquefaction column (1e4 beads, one world, captured graphs): the per-kernel profile, steps/s
 timeout 120 $B --worlds --column --json "$RESULTS/column.json"

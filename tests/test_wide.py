@@ -106,3 +106,21 @@ def test_wide_worlds_of_different_sizes_end_as_their_single_runs():
         assert_same_state(a, b)
     assert [s.model.particle_count for s in batch.sims] == [1, 3, 5]
     assert all(s.contact_count().sum() > 0 for s in batch.sims), "the beads should have landed"
+
+
+def test_auto_launches_many_cuda_worlds_wide_and_keeps_the_persistent_kernel_otherwise(monkeypatch):
+    """Batch(kernel="auto"): the persistent kernel on the CPU at any M and on CUDA below
+    WIDE_FROM_WORLDS, the wide launches on CUDA from there on (the crossover measured on an H100,
+    docs/performance.md); a kernel named is kept."""
+    import types
+
+    import warp as wp
+
+    from warpdem import ensemble
+    from warpdem.ensemble import WIDE_FROM_WORLDS, batch_kernel
+
+    assert [batch_kernel("auto", m, "cpu") for m in (2, WIDE_FROM_WORLDS, 10 * WIDE_FROM_WORLDS)] == ["persistent"] * 3
+    assert batch_kernel("wide", 2, "cpu") == "wide" and batch_kernel("persistent", 10**5, "cpu") == "persistent"
+    monkeypatch.setattr(wp, "get_device", lambda device: types.SimpleNamespace(is_cuda=True))
+    assert ensemble.batch_kernel("auto", WIDE_FROM_WORLDS - 1, "cuda:0") == "persistent"
+    assert ensemble.batch_kernel("auto", WIDE_FROM_WORLDS, "cuda:0") == "wide"

@@ -6,7 +6,9 @@ have the same structure -- the same operations in the same order, with sizes, po
 their own -- run as one launch of the persistent step kernel (:mod:`warpdem.persistent`), world w in
 thread block w.  On CUDA the blocks run side by side; on the CPU one launch runs them one after
 another.  With ``Batch(kernel="wide")`` every operation of the step is instead one launch over
-(world, index) for all the worlds (:mod:`warpdem.wide`).  Either way a world's kernel code is the one
+(world, index) for all the worlds (:mod:`warpdem.wide`); ``kernel="auto"`` (the default) takes that
+way for the worlds of one CUDA device from :data:`WIDE_FROM_WORLDS` on (:func:`batch_kernel`, chosen
+by measurement).  Either way a world's kernel code is the one
 it runs alone, so its result is the same bit for bit (on the CPU).
 
 Two ways in:
@@ -43,9 +45,23 @@ log = logging.getLogger("warpdem")
 
 _local = threading.local()
 
-#: Batch(kernel=...): how the worlds of one step structure are launched ("auto": "persistent", the way
-#: measured on a GPU; "wide" is chosen by name until its GPU rates are measured against it)
+#: Batch(kernel=...): how the worlds of one step structure are launched ("auto": :func:`batch_kernel`)
 BATCH_KERNELS = ("auto", "persistent", "wide")
+#: "auto" launches the worlds of a CUDA device wide from this many on, below it with the persistent kernel:
+#: measured on an H100 (the seed slab, float64, docs/performance.md), world-steps/s persistent against wide:
+#: 8.5e5 / 4.7e5 at M = 64, 2.25e6 / 1.43e6 at 256, 2.60e6 / 2.53e6 at 1 024, 1.96e6 / 3.34e6 at 4 096
+WIDE_FROM_WORLDS = 2048
+
+
+def batch_kernel(kernel: str, worlds: int, device) -> str:
+    """The way ``worlds`` worlds of one ``device`` are launched for ``Batch(kernel=kernel)``: "auto" is
+    "wide" on CUDA from :data:`WIDE_FROM_WORLDS` worlds on, else "persistent" (on the CPU the persistent
+    kernel is the faster at every M: docs/performance.md)."""
+    if kernel != "auto":
+        return kernel
+    import warp as wp
+
+    return "wide" if wp.get_device(device).is_cuda and worlds >= WIDE_FROM_WORLDS else "persistent"
 
 
 class Batch:
@@ -59,7 +75,7 @@ class Batch:
             (one launch of the persistent step kernel per stretch of steps, a thread block per world:
             warpdem/persistent.py), "wide" (every operation of the step one launch over (world, index)
             for all worlds, replayed as captured graphs: warpdem/wide.py) or "auto" (default:
-            "persistent"; :data:`BATCH_KERNELS`)
+            :func:`batch_kernel`, by the device and the number of worlds)
     """
 
     def __init__(self, sims: Sequence = (), kernel: str = "auto") -> None:
@@ -168,9 +184,6 @@ class Batch:
         """[(worlds, PersistentSteps or WideSteps)] of every step structure the batch has launched."""
         return [part for plans in self._plans.values() for part in plans]
 
-    def wide(self) -> bool:
-        """Whether the batch's worlds are launched wide (``kernel``)."""
-        return self.kernel == "wide"
 
     def _plans_for(self, group: list) -> list:
         """[(worlds, PersistentSteps or WideSteps)]: one launch per step structure among ``group``."""
@@ -181,9 +194,9 @@ class Batch:
         plans = self._plans.get(key)
         if plans is None:
             first = group[0]
-            launches = [s.launch_steps for s in group]
+            launches = [s.program for s in group]
             try:
-                if self.wide():
+                if batch_kernel(self.kernel, len(group), first.device) == "wide":
                     parts = batched_wide(launches, first.step_period, first.device)
                 else:
                     parts = batched_steps(launches, first.step_period, first.device, first.block_dim)
@@ -250,11 +263,13 @@ class _OncePerMessage(logging.Filter):
 
 class _Lockstep:
     """The turns of :func:`run_worlds`: one world thread runs at a time; the main thread advances the
-    waiting worlds together once every unfinished world waits in a step call."""
+    waiting worlds together once every unfinished world waits in a step call.  A turn is handed over
+    by an event per world (``go``) and one back to the main thread (``back``): a turn wakes one thread,
+    so a round of M turns costs O(M), not O(M^2) wake-ups of every waiting thread."""
 
     def __init__(self, count: int) -> None:
-        self.cond = threading.Condition()
-        self.turn: int | None = None  # the world whose thread may run
+        self.go = [threading.Event() for _ in range(count)]  # world w may run
+        self.back = threading.Event()  # the running world waits in a step call, or has finished
         self.state = ["ready"] * count  # ready | waiting | done
         self.requests: dict[int, tuple] = {}  # world -> (sim, steps, frames.FrameRequest or None)
         self.failure: list = [None] * count  # an exception from advance() for that world
@@ -262,40 +277,43 @@ class _Lockstep:
     def world(self) -> int:
         return _local.world
 
+    def wait_for_turn(self, w: int) -> None:
+        self.go[w].wait()
+        self.go[w].clear()
+
     def wait_for_step(self, sim, steps: int, frame=None) -> None:
         w = self.world()
-        with self.cond:
-            self.requests[w] = (sim, steps, frame)
-            self.state[w] = "waiting"
-            self.turn = None
-            self.cond.notify_all()
-            self.cond.wait_for(lambda: self.turn == w)
+        self.requests[w] = (sim, steps, frame)
+        self.state[w] = "waiting"
+        self.back.set()
+        self.wait_for_turn(w)
         if self.failure[w] is not None:
             exc, self.failure[w] = self.failure[w], None
             raise exc
 
     def finish(self, w: int) -> None:
-        with self.cond:
-            self.state[w] = "done"
-            self.turn = None
-            self.cond.notify_all()
+        self.state[w] = "done"
+        self.back.set()
 
     def give_turn(self, w: int) -> None:
         """Let world ``w`` run until it waits in a step call or finishes."""
-        with self.cond:
-            self.turn = w
-            self.cond.notify_all()
-            self.cond.wait_for(lambda: self.turn is None)
+        self.back.clear()
+        self.go[w].set()
+        self.back.wait()
 
 
-def run_worlds(tasks: Sequence[Callable[[], object]], progress: Callable[[int, int, int], None] | None = None) -> list:
+def run_worlds(
+    tasks: Sequence[Callable[[], object]],
+    progress: Callable[[int, int, int], None] | None = None,
+    kernel: str = "auto",
+) -> list:
     """Run ``tasks`` (one per world; each builds and runs its own simulations) in lockstep, their
-    steps batched (module docstring).  Returns, per world, what its task returned or the exception it
-    raised (an exception ends that world only; :class:`KeyboardInterrupt` and
+    steps batched (module docstring) by a :class:`Batch` of ``kernel``.  Returns, per world, what its
+    task returned or the exception it raised (an exception ends that world only; :class:`KeyboardInterrupt` and
     :class:`warpdem.runner.Interrupted` end every world at its next output frame, each having written
     its checkpoint).  ``progress(finished worlds, worlds, world-steps so far)`` is called after every
     batched call."""
-    batch = Batch()
+    batch = Batch(kernel=kernel)
     lock = _Lockstep(len(tasks))
     batch.lockstep = lock
     results: list = [None] * len(tasks)
@@ -303,8 +321,7 @@ def run_worlds(tasks: Sequence[Callable[[], object]], progress: Callable[[int, i
     def body(w: int, task) -> None:
         set_current_batch(batch)
         _local.world = w
-        with lock.cond:
-            lock.cond.wait_for(lambda: lock.turn == w)
+        lock.wait_for_turn(w)
         try:
             results[w] = task()
         except BaseException as exc:  # reported per world to the caller

@@ -192,8 +192,9 @@ def no_cell_force(device) -> SimpleNamespace:
 
 
 def eval_contacts(m, s, w, parity: int, cell_forces: bool = False) -> list:
-    """Stage 2: launch the kernel ``eval_contacts`` (or, with ``w.contact_lanes`` set, ``eval_contact_lanes``
-    and ``merge_contact_lanes``; kernels/contact.py); ``parity`` selects the history buffer to read.
+    """Stage 2: the launch of the kernel ``eval_contacts`` (or, with ``w.contact_lanes`` set, of
+    ``eval_contact_lanes`` and ``merge_contact_lanes``; kernels/contact.py); ``parity`` selects the history
+    buffer to read.
 
     With ``cell_forces`` (the last step of a fluid interval, with a coupling), ``s.coupling.cell_force`` is
     zeroed and each contact's normal force added to the cell of its contact point (the pore-pressure gate).

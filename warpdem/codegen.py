@@ -27,7 +27,7 @@ from .precision import cache_root, write_generated
 
 
 def check_stages(kernels) -> None:
-    """Every recorded kernel is a stage the generated kernel can import (from its module, by its name)."""
+    """Every launched kernel is a stage the generated kernel can import (from its module, by its name)."""
     for k in kernels:
         if getattr(k, "stage", None) is None:
             raise UnsupportedStep(f"kernel {k.key} is not a stage (warpdem.kernels.stage): it has no function to call")
@@ -122,7 +122,7 @@ class Generator:
         self.P: list[int] = []
         self.I: list[int] = []
         self.F: list[float] = []
-        self.keep: list = []  # every recorded array, kept alive as long as the kernel can read it
+        self.keep: list = []  # every array of the program, kept alive as long as the kernel can read it
 
     # ---- names
     def names(self) -> tuple:

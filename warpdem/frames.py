@@ -11,7 +11,7 @@ does, per device, for all the worlds at a frame (:class:`FrameGather`):
 
 1. the device part of ``Simulation.health()`` for the worlds that check their health there (the
    neighbour list rebuilt where its flag asks for it, ``kernels/health.py``'s ``measure_state``, the peak
-   overlap since the last frame kept and reset), recorded once per world and launched over (world,
+   overlap since the last frame kept and reset), made once per world and launched over (world,
    index) as :mod:`warpdem.wide` launches a step: one launch per operation for all the worlds of one
    structure;
 2. one launch of :class:`~warpdem.capacity.SpanCopier` copying every world's frame arrays

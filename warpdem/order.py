@@ -92,7 +92,7 @@ def permute(sim, order: np.ndarray) -> None:
         b.xi.assign(b.xi.numpy().reshape(n, cap, 3)[order].reshape(-1, 3))
     sim.memory.order = sim.memory.order[order]
     ops.fill(sim.neighbors.rebuild_flag, 1)
-    sim.layout_changed()  # a new Model: the launches are recorded again
+    sim.layout_changed()  # a new Model: the programs are made again
     sim.snapshots.last = None  # a snapshot holds the old memory order: no rewind across a reorder
 
 

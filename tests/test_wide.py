@@ -124,3 +124,29 @@ def test_auto_launches_many_cuda_worlds_wide_and_keeps_the_persistent_kernel_oth
     monkeypatch.setattr(wp, "get_device", lambda device: types.SimpleNamespace(is_cuda=True))
     assert ensemble.batch_kernel("auto", WIDE_FROM_WORLDS - 1, "cuda:0") == "persistent"
     assert ensemble.batch_kernel("auto", WIDE_FROM_WORLDS, "cuda:0") == "wide"
+
+
+def test_auto_falls_back_to_the_persistent_kernel_when_the_worlds_cannot_go_wide(packing, monkeypatch):  # noqa: F811
+    """A step the wide launches cannot replay: "auto" (here made to choose them) runs the persistent kernel
+    instead, and each world ends as its single run, bit for bit; "wide", asked for by name, is refused."""
+    from warpdem import ensemble, wide
+    from warpdem.errors import SimulationError
+    from warpdem.ops import UnsupportedStep
+
+    p, data = packing
+
+    def refuse(*args, **kwargs):
+        raise UnsupportedStep("a test refusal")
+
+    monkeypatch.setattr(ensemble, "batch_kernel", lambda kernel, worlds, device: "wide")
+    monkeypatch.setattr(wide, "batched_wide", refuse)
+    alone = _sims(p, data, VARIANTS[:2], "graph")
+    for sim in alone:
+        sim.step(60)
+    batch = Batch(_sims(p, data, VARIANTS[:2], "auto"))
+    batch.step(60)
+    assert not any(isinstance(plan, WideSteps) for _worlds, plan in batch.launches())
+    for a, b in zip(alone, batch.sims, strict=True):
+        assert_same_state(a, b)
+    with pytest.raises(SimulationError, match="cannot be batched: a test refusal"):
+        Batch(_sims(p, data, VARIANTS[:2], "auto"), kernel="wide").step(10)

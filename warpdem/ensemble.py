@@ -195,10 +195,17 @@ class Batch:
         if plans is None:
             first = group[0]
             launches = [s.program for s in group]
+            way = batch_kernel(self.kernel, len(group), first.device)
             try:
-                if batch_kernel(self.kernel, len(group), first.device) == "wide":
-                    parts = batched_wide(launches, first.step_period, first.device)
-                else:
+                if way == "wide":
+                    try:
+                        parts = batched_wide(launches, first.step_period, first.device)
+                    except UnsupportedStep as exc:
+                        if self.kernel != "auto":
+                            raise
+                        log.warning("the worlds cannot be launched wide (%s): the persistent kernel instead", exc)
+                        way = "persistent"
+                if way == "persistent":
                     parts = batched_steps(launches, first.step_period, first.device, first.block_dim)
             except UnsupportedStep as exc:
                 raise SimulationError(f"these worlds cannot be batched: {exc}") from None

@@ -96,12 +96,12 @@ def test_wide_worlds_of_different_sizes_end_as_their_single_runs():
             out.append(b)
         return out
 
-    kwargs = {"dt": 2e-5, "step_kernel": "graph"}
-    alone = [wd.Simulation(b.finalize("cpu"), **kwargs) for b in builders()]
+    alone = [wd.Simulation(b.finalize("cpu"), dt=2e-5, step_kernel="graph") for b in builders()]
     for sim in alone:
         sim.step(4000)
-    batch = wd.Batch.from_builders(builders(), "cpu", kernel="wide", **kwargs)
+    batch = wd.Batch.from_builders(builders(), "cpu", kernel="wide", dt=2e-5)
     batch.step(4000)
+    assert [len(worlds) for worlds, plan in batch.launches() if isinstance(plan, WideSteps)] == [3]
     for a, b in zip(alone, batch.sims, strict=True):
         assert_same_state(a, b)
     assert [s.model.particle_count for s in batch.sims] == [1, 3, 5]
@@ -150,3 +150,38 @@ def test_auto_falls_back_to_the_persistent_kernel_when_the_worlds_cannot_go_wide
         assert_same_state(a, b)
     with pytest.raises(SimulationError, match="cannot be batched: a test refusal"):
         Batch(_sims(p, data, VARIANTS[:2], "auto"), kernel="wide").step(10)
+
+
+@pytest.mark.parametrize("sweep, lanes", [("red_black", 3), ("jacobi", 1)])
+def test_wide_coupled_worlds_with_every_stage_end_as_their_single_runs(sweep, lanes):
+    """Worlds of a coupled scene that runs every stage (the paper's p_ex, the implicit drag exchange and
+    its drag-rate sampling, both HSMAC orders, several contact lanes per particle), their beads placed
+    differently, launched wide: each ends in its single run's state bit for bit."""
+    import warpdem as wd
+    from warpdem.coupling import CouplingConfig
+    from warpdem.fluid import FluidConfig, FluidGrid
+    from warpdem.pore_pressure import PorePressureConfig
+
+    def builder(w: int):
+        b = wd.SceneBuilder()
+        mat = wd.Material(1e7, 0.3, 2500.0)
+        x = np.stack(np.meshgrid(*[np.arange(2) * 2.2e-3 + 1.5e-3] * 3, indexing="ij"), -1).reshape(-1, 3)
+        b.add_particles(x + 1e-4 * w * np.array([1.0, 0.5, 2.0]), 1e-3, mat)
+        b.add_plane((0, 0, 0), (0, 0, 1), mat)
+        fluid = FluidConfig(velocity_scale=0.05, sweep=sweep)
+        b.set_fluid(FluidGrid((3, 3, 3), (2e-3,) * 3), fluid, CouplingConfig(drag_exchange="implicit"),
+                    PorePressureConfig("paper"))  # fmt: skip
+        return b
+
+    kwargs = {"dt": 1e-5, "fluid_substeps": 2, "contact_lanes": lanes}
+    alone = [wd.Simulation(builder(w).finalize("cpu"), step_kernel="graph", **kwargs) for w in range(3)]
+    for sim in alone:
+        sim.step(60)
+    batch = wd.Batch.from_builders([builder(w) for w in range(3)], "cpu", kernel="wide", **kwargs)
+    batch.step(60)
+    assert [len(worlds) for worlds, plan in batch.launches() if isinstance(plan, WideSteps)] == [3]
+    for a, b in zip(alone, batch.sims, strict=True):
+        assert_same_state(a, b)
+        for name in ("p_rel", "p_ex", "porosity", "velocity"):
+            np.testing.assert_array_equal(getattr(a.fields(), name), getattr(b.fields(), name), err_msg=name)
+    assert not np.array_equal(batch.sims[0].fields().p_rel, batch.sims[2].fields().p_rel)

@@ -251,7 +251,7 @@ class _Flagged:
 
 
 class _Builder:
-    """The nodes of the worlds' programs (one recorded list of operations per world), walked side by
+    """The nodes of the worlds' programs (one list of operations per world), walked side by
     side: one node per operation, holding every world's arguments."""
 
     def __init__(self, device) -> None:
@@ -300,28 +300,28 @@ def _walk(nodes: list):
 def batched_wide(worlds, period: int, device) -> list[tuple[list[int], "WideSteps"]]:
     """The worlds (``program(first, count)`` callables) as one :class:`WideSteps` per step structure:
     [(indices of its worlds, in order), program], the structures in the order of their first world."""
-    recorded = [record(f, int(period)) for f in worlds]
+    programs = [record(f, int(period)) for f in worlds]
     groups: dict = {}
-    for w, steps in enumerate(recorded):
+    for w, steps in enumerate(programs):
         groups.setdefault(tuple(structure(s) for s in steps), []).append(w)
-    return [(members, WideSteps([recorded[w] for w in members], period, device)) for members in groups.values()]
+    return [(members, WideSteps([programs[w] for w in members], period, device)) for members in groups.values()]
 
 
 class WideSteps:
-    """A batch of worlds of one step structure (each world's recorded steps, from :func:`batched_wide`)
+    """A batch of worlds of one step structure (each world's steps as lists of operations, from :func:`batched_wide`)
     stepped by launches over (world, index); :meth:`launch` runs any number of steps from any phase of
     the period, as a captured graph per (phase, count), made at its first use."""
 
-    def __init__(self, recorded: list[list[list]], period: int, device) -> None:
-        first = [tuple(structure(s) for s in recorded[0])]
-        for w, steps in enumerate(recorded[1:], 1):
+    def __init__(self, programs: list[list[list]], period: int, device) -> None:
+        first = [tuple(structure(s) for s in programs[0])]
+        for w, steps in enumerate(programs[1:], 1):
             if [tuple(structure(s) for s in steps)] != first:
                 raise UnsupportedStep(f"world {w} does not share world 0's step structure")
         self.device = wp.get_device(device)
         self.period = int(period)
-        self.worlds = len(recorded)
+        self.worlds = len(programs)
         builder = _Builder(self.device)
-        self.steps = [builder.nodes([r[k] for r in recorded], -1) for k in range(self.period)]
+        self.steps = [builder.nodes([r[k] for r in programs], -1) for k in range(self.period)]
         self._keep = builder.keep
         self.slots = max(builder.slots, 1)
         self.pred = wp.zeros(self.worlds * self.slots, dtype=wp.int32, device=self.device)

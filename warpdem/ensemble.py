@@ -184,7 +184,6 @@ class Batch:
         """[(worlds, PersistentSteps or WideSteps)] of every step structure the batch has launched."""
         return [part for plans in self._plans.values() for part in plans]
 
-
     def _plans_for(self, group: list) -> list:
         """[(worlds, PersistentSteps or WideSteps)]: one launch per step structure among ``group``."""
         from .persistent import UnsupportedStep, batched_steps

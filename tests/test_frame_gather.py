@@ -40,9 +40,15 @@ def _world(p, folder, amplitude):
 
 
 def _frame_results(folder) -> dict:
-    """The run's frame results as its checkpoint holds them (float64, not rounded as history.csv is)."""
+    """The run's frame results as its checkpoint keeps them (float64, not rounded as history.csv is):
+    the history, and the frame record with its pieces."""
+    from warpdem.runner import read_record
+
     with np.load(folder / "checkpoint.npz") as data:
-        return {k: data[k] for k in data.files if k.startswith(("extra_history", "extra_record_"))}
+        out = {k: data[k] for k in data.files if k.startswith("extra_history")}
+    out.update(read_record(folder / "checkpoint.npz"))
+    assert any(k.startswith("series_") for k in out), sorted(out)
+    return out
 
 
 class _Counter:

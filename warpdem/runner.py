@@ -264,8 +264,9 @@ class FrameRecord:
     """Fields sampled at output frames: named series (one array per frame, the same shape each
     time) and named snapshots (one array each, taken at chosen frames).
 
-    Stored in checkpoints beside the :class:`History` (so a resumed run continues them instead of
-    starting its files from the frame it resumed at)."""
+    Kept with the checkpoint of :func:`run_frames` (so a resumed run continues them instead of starting
+    its files from the frame it resumed at): the snapshots in the checkpoint, the series in append-only
+    pieces beside it (:func:`read_record`), so that a checkpoint does not grow with the run."""
 
     def __init__(self, series: list[str]) -> None:
         self.series: dict[str, list[np.ndarray]] = {name: [] for name in series}
@@ -279,6 +280,10 @@ class FrameRecord:
 
     def snap(self, name: str, value) -> None:
         self.snapshots[name] = np.array(value, copy=True)
+
+    def rows(self) -> int:
+        """The frames recorded so far."""
+        return len(next(iter(self.series.values()), []))
 
     def stacked(self, name: str) -> np.ndarray:
         """The series ``name`` as one array, frames first."""
@@ -297,6 +302,60 @@ class FrameRecord:
             a = np.asarray(data.get(f"series_{name}", np.zeros(0)))
             self.series[name] = [] if a.size == 0 else [np.array(r) for r in a]
         self.snapshots = {k[len("snap_") :]: np.asarray(v) for k, v in data.items() if k.startswith("snap_")}
+
+
+#: the kind and format of a record piece (:func:`run_frames`), a file beside its checkpoint
+RECORD_PIECE, RECORD_PIECE_FORMAT = "record piece", 1
+
+
+def record_piece_path(checkpoint, first: int) -> Path:
+    """The record piece of ``checkpoint`` that starts at frame row ``first``."""
+    c = Path(checkpoint)
+    return c.with_name(f"{c.stem}.record-{first:08d}.npz")
+
+
+def _write_record_piece(checkpoint, record: FrameRecord, first: int, token: str) -> int:
+    """Rows ``first ..`` of ``record``'s series as a piece beside ``checkpoint``; returns the rows written."""
+    from .files import save_checked_npz
+
+    rows = record.rows()
+    if rows > first:
+        series = {f"series_{n}": np.stack(v[first:rows]) for n, v in record.series.items()}
+        meta = {"first": np.array(first, np.int64), "rows": np.array(rows, np.int64), "token": np.array(token)}
+        save_checked_npz(record_piece_path(checkpoint, first), RECORD_PIECE, RECORD_PIECE_FORMAT, **meta, **series)
+    return rows
+
+
+def _read_record_pieces(checkpoint, rows: int, token: str) -> dict[str, np.ndarray]:
+    """The series of the first ``rows`` frame rows, from the pieces of ``checkpoint`` (run ``token``)."""
+    from .files import CorruptFile, load_checked_npz
+
+    parts: dict[str, list] = {}
+    first = 0
+    while first < rows:
+        path = record_piece_path(checkpoint, first)
+        data = load_checked_npz(path, RECORD_PIECE, RECORD_PIECE_FORMAT)
+        if str(data["token"]) != token or int(data["first"]) != first or int(data["rows"]) <= first:
+            raise CorruptFile(f"record piece {path} does not belong to the checkpoint {checkpoint}")
+        end = min(int(data["rows"]), rows)
+        for k, v in data.items():
+            if k.startswith("series_"):
+                parts.setdefault(k, []).append(v[: end - first])
+        first = end
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def read_record(checkpoint) -> dict[str, np.ndarray]:
+    """The :class:`FrameRecord` of a :func:`run_frames` checkpoint as :meth:`FrameRecord.arrays` gives it
+    (``series_<name>`` frames first, ``snap_<name>``): its snapshots and the pieces beside it."""
+    from .checkpoint import CHECKPOINT_FORMAT
+    from .files import load_checked_npz
+
+    data = load_checked_npz(checkpoint, "checkpoint", CHECKPOINT_FORMAT)
+    out = {k[len("extra_record_") :]: v for k, v in data.items() if k.startswith("extra_record_snap_")}
+    if "extra_record_rows" in data:
+        out.update(_read_record_pieces(checkpoint, int(data["extra_record_rows"]), str(data["extra_record_token"])))
+    return out
 
 
 _ADVISED: list = []
@@ -357,9 +416,12 @@ def run_frames(
     On SIGINT/SIGTERM the current frame is finished, the checkpoint written, and :class:`Interrupted`
     raised.  Returns the :class:`RunStats` of the whole run, a resumed run's included.
     """
+    import secrets
+
     check_frame_interval("frame_interval", frame_interval, sim.dt)
     frame = 0
     stats = RunStats()  # the whole run's, the part before a resume included
+    token, written = secrets.token_hex(8), 0  # the run's record pieces: whose, and the rows they hold
     if resume is not None:
         extra = sim.load_checkpoint(resume, identity=run_identity())
         frame = int(extra.get("frame", 0))
@@ -367,7 +429,13 @@ def run_frames(
         if history is not None and "history" in extra:
             history.restore(extra["history"])
         if record is not None:
-            record.restore({k[len("record_") :]: v for k, v in extra.items() if k.startswith("record_")})
+            data = {k[len("record_") :]: v for k, v in extra.items() if k.startswith("record_")}
+            if "record_rows" in extra:  # the series in pieces beside the checkpoint
+                token = str(extra["record_token"])
+                data.update(_read_record_pieces(resume, int(extra["record_rows"]), token))
+                if checkpoint is not None and Path(checkpoint).resolve() == Path(resume).resolve():
+                    written = int(extra["record_rows"])  # (else the new checkpoint gets pieces of its own)
+            record.restore(data)
         log.info("resumed from %s at t = %.6g s (frame %d)", resume, sim.time, frame)
     steps_per_frame = round(frame_interval / sim.dt)
     total_steps = max(0, round((until - sim.time) / sim.dt))
@@ -375,13 +443,19 @@ def run_frames(
     advise_small_scene(sim)
 
     def save():
+        nonlocal written
         if checkpoint is not None:
             extra = {"frame": np.array(frame), "stats_steps": np.array(stats.steps, np.int64)}
             extra["stats_wall_time"] = np.array(stats.wall_time)
             if history is not None:
                 extra["history"] = history.array()
-            if record is not None:
-                extra.update({f"record_{k}": v for k, v in record.arrays().items()})
+            if record is not None:  # the new rows first, as a piece; the checkpoint then counts them
+                if written == 0:
+                    for old in Path(checkpoint).parent.glob(f"{Path(checkpoint).stem}.record-*.npz"):
+                        old.unlink()  # another run's pieces
+                written = _write_record_piece(checkpoint, record, written, token)
+                extra.update({"record_rows": np.array(written, np.int64), "record_token": np.array(token)})
+                extra.update({f"record_snap_{k}": v for k, v in record.snapshots.items()})
             sim.save_checkpoint(checkpoint, extra, identity=run_identity())
 
     first_write()

@@ -47,7 +47,7 @@ def test_the_pieces_hold_the_series_and_the_checkpoint_does_not(tmp_path):
         assert not [k for k in data.files if k.startswith("extra_record_series_")]
         assert int(data["extra_record_rows"]) == 21
     # a checkpoint every 3 frames (at frames 3, 6, .. 18: rows 0-3, 4-6, ...) and at the end (rows 19-20)
-    firsts = sorted(int(p.stem.rsplit("-", 1)[1]) for p in tmp_path.glob("ck.record-*.npz"))
+    firsts = sorted(int(p.stem) for p in (tmp_path / "ck.record").glob("*.npz"))
     assert firsts == [0, 4, 7, 10, 13, 16, 19]
     got, want = read_record(ckpt), record.arrays()
     assert sorted(got) == sorted(want)
@@ -73,7 +73,7 @@ def test_a_resumed_run_continues_the_pieces_and_refuses_another_runs(tmp_path):
     other.mkdir()
     _run(10 * FRAME, other / "ck.npz")
     shutil.copy(record_piece_path(other / "ck.npz", 4), record_piece_path(keep / "ck.npz", 4))
-    with pytest.raises(CorruptFile, match=r"record piece .*ck.record-00000004.npz does not belong"):
+    with pytest.raises(CorruptFile, match=r"record piece .*ck.record/00000004.npz does not belong"):
         _run(20 * FRAME, keep / "ck.npz", resume=keep / "ck.npz")
 
 
@@ -90,7 +90,7 @@ def test_a_checkpoint_with_the_series_inside_still_resumes(tmp_path):
     series = {f"extra_record_{k}": v for k, v in read_record(ckpt).items() if k.startswith("series_")}
     data = {k: v for k, v in data.items() if k not in ("extra_record_rows", "extra_record_token")}
     save_checked_npz(ckpt, "checkpoint", CHECKPOINT_FORMAT, **data, **series)
-    for piece in tmp_path.glob("ck.record-*.npz"):
+    for piece in (tmp_path / "ck.record").glob("*.npz"):
         piece.unlink()
     resumed = _run(20 * FRAME, ckpt, resume=ckpt)
     want = whole.arrays()

@@ -309,9 +309,10 @@ RECORD_PIECE, RECORD_PIECE_FORMAT = "record piece", 1
 
 
 def record_piece_path(checkpoint, first: int) -> Path:
-    """The record piece of ``checkpoint`` that starts at frame row ``first``."""
+    """The record piece of ``checkpoint`` that starts at frame row ``first``, in the folder
+    ``<checkpoint stem>.record`` beside it."""
     c = Path(checkpoint)
-    return c.with_name(f"{c.stem}.record-{first:08d}.npz")
+    return c.with_name(f"{c.stem}.record") / f"{first:08d}.npz"
 
 
 def _write_record_piece(checkpoint, record: FrameRecord, first: int, token: str) -> int:
@@ -320,6 +321,7 @@ def _write_record_piece(checkpoint, record: FrameRecord, first: int, token: str)
 
     rows = record.rows()
     if rows > first:
+        record_piece_path(checkpoint, first).parent.mkdir(exist_ok=True)
         series = {f"series_{n}": np.stack(v[first:rows]) for n, v in record.series.items()}
         meta = {"first": np.array(first, np.int64), "rows": np.array(rows, np.int64), "token": np.array(token)}
         save_checked_npz(record_piece_path(checkpoint, first), RECORD_PIECE, RECORD_PIECE_FORMAT, **meta, **series)
@@ -451,7 +453,7 @@ def run_frames(
                 extra["history"] = history.array()
             if record is not None:  # the new rows first, as a piece; the checkpoint then counts them
                 if written == 0:
-                    for old in Path(checkpoint).parent.glob(f"{Path(checkpoint).stem}.record-*.npz"):
+                    for old in record_piece_path(checkpoint, 0).parent.glob("*.npz"):
                         old.unlink()  # another run's pieces
                 written = _write_record_piece(checkpoint, record, written, token)
                 extra.update({"record_rows": np.array(written, np.int64), "record_token": np.array(token)})

@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import secrets
 import shutil
 import signal
 import sys
@@ -418,8 +419,6 @@ def run_frames(
     On SIGINT/SIGTERM the current frame is finished, the checkpoint written, and :class:`Interrupted`
     raised.  Returns the :class:`RunStats` of the whole run, a resumed run's included.
     """
-    import secrets
-
     check_frame_interval("frame_interval", frame_interval, sim.dt)
     frame = 0
     stats = RunStats()  # the whole run's, the part before a resume included

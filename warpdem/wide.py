@@ -40,9 +40,8 @@ log = logging.getLogger("warpdem")
 _TEMPLATE = """def {name}(_args: wp.array(dtype=_Args), _pred: wp.array(dtype=wp.int32), _any: wp.array(dtype=wp.int32),
         _nslot: int, _slot: int, _out: int):
     _w, _x = wp.tid()
-    if _slot >= 0:
-        if _pred[_w * _nslot + _slot] == 0:
-            return
+    if _world_off(_pred, _nslot, _slot, _w):
+        return
     _a = _args[_w]
     if _x >= _a.n_:
         return
@@ -54,6 +53,15 @@ _UNRAVEL = {
     2: "    _i1 = _x % _a.d1_\n    _i0 = _x // _a.d1_\n",
     3: "    _i2 = _x % _a.d2_\n    _r = _x // _a.d2_\n    _i1 = _r % _a.d1_\n    _i0 = _r // _a.d1_\n",
 }
+
+
+@wp.func
+def world_off(pred: wp.array(dtype=wp.int32), nslot: int, slot: int, w: int) -> bool:
+    """Whether world ``w`` skips an operation inside a branch or loop: its predicate ``slot`` is 0
+    (``slot`` < 0: outside any, no world skips)."""
+    if slot < 0:  # (pred is never read outside a branch or loop: there is no slot -1)
+        return False
+    return pred[w * nslot + slot] == 0
 
 
 def _parameters(kernel) -> list[tuple[str, object]]:
@@ -86,7 +94,7 @@ def _stage_module(module_name: str) -> dict:
         text = _TEMPLATE.format(
             name=name, unravel=_UNRAVEL[kernel.indices], call=", ".join(index + [f"_a.{n}" for n, _t in params])
         )
-        scope = {"wp": wp, "_Args": args, "_stage": kernel.inlined}
+        scope = {"wp": wp, "_Args": args, "_stage": kernel.inlined, "_world_off": world_off}
         exec(compile(text, f"<wide {module_name}.{kernel.key}>", "exec"), scope)  # noqa: S102
         fn = scope[name]
         fn.__module__ = __name__
@@ -118,9 +126,8 @@ def array_kernels(dtype) -> dict:
     def fill(_args: wp.array(dtype=fill_args), _pred: wp.array(dtype=wp.int32), _any: wp.array(dtype=wp.int32),
              _nslot: int, _slot: int, _out: int):  # fmt: skip
         w, x = wp.tid()
-        if _slot >= 0:
-            if _pred[w * _nslot + _slot] == 0:
-                return
+        if world_off(_pred, _nslot, _slot, w):
+            return
         a = _args[w]
         if x < a.a.shape[0]:
             a.a[x] = a.v
@@ -128,9 +135,8 @@ def array_kernels(dtype) -> dict:
     def copy(_args: wp.array(dtype=copy_args), _pred: wp.array(dtype=wp.int32), _any: wp.array(dtype=wp.int32),
              _nslot: int, _slot: int, _out: int):  # fmt: skip
         w, x = wp.tid()
-        if _slot >= 0:
-            if _pred[w * _nslot + _slot] == 0:
-                return
+        if world_off(_pred, _nslot, _slot, w):
+            return
         a = _args[w]
         if x < a.n_:
             a.dst[a.dst_at + x] = a.src[a.src_at + x]
